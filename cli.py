@@ -614,11 +614,17 @@ def _scan_options(f):
 
 @cli.command()
 @_scan_options
+@click.option("--iio", "iio", is_flag=True, help="List the Linux IIO devices (kernel drivers) instead.")
+@click.option("--iio-root", default=None, type=click.Path(file_okay=False),
+              help="Sysfs folder of IIO devices (default /sys/bus/iio/devices).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/config.md, scan JSON).")
-def scan(bus: int | None, emulate: str | None, as_json: bool) -> None:
+def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, as_json: bool) -> None:
     """Find and identify I2C gyros (read-only probes, like i2cdetect), behind muxes too."""
     from drivers.config import scan_buses
 
+    if iio or iio_root:
+        _scan_iio(iio_root, as_json, bus is not None or emulate is not None)
+        return
     results = scan_buses(bus=bus, emulate=emulate)
     if as_json:
         _print_json({"version": 1, "buses": [r.as_dict() for r in results]})
@@ -634,6 +640,26 @@ def scan(bus: int | None, emulate: str | None, as_json: bool) -> None:
             what = d.part or "unknown"
             who = f"  who-am-i 0x{d.who_am_i:02x}" if d.who_am_i is not None else ""
             click.echo(f"  0x{d.address:02x} {at:>8}  {what}{who}")
+
+
+def _scan_iio(root: str | None, as_json: bool, with_bus: bool) -> None:
+    from drivers.iio import SYSFS_ROOT, scan_iio
+    from hil.errors import BadInput
+
+    if with_bus:
+        raise BadInput("--iio: give it alone, not with --bus or --emulate")
+    devs = scan_iio(root or SYSFS_ROOT)
+    if as_json:
+        _print_json({"version": 1, "root": root or SYSFS_ROOT, "iio": [d.as_dict() for d in devs]})
+        return
+    click.echo(f"{root or SYSFS_ROOT}: {len(devs)} IIO device(s), {sum(d.is_gyro for d in devs)} gyro(s)")
+    for d in devs:
+        what = (f"gyro {''.join(d.axes)}, scale {d.scale!r} rad/s" if d.is_gyro else "no gyro channels")
+        rate = "" if d.sampling_frequency is None else f", {d.sampling_frequency:g} Hz"
+        buf = ", buffered " + " ".join(f"{k}={v}" for k, v in d.scan_types.items()
+                                       if k.startswith("in_anglvel") or k == "in_timestamp") \
+            if d.buffered else ", no buffer"
+        click.echo(f"  {d.id}  {d.name}: {what}{rate}{buf}")
 
 
 @cli.command()

@@ -7,6 +7,7 @@ A bench config is a TOML file (``examples/serial-16.toml``). Tables read here:
                   the scenario, inline stimulus/errors/model/spread, seed,
                   device clock and ``[[emulation.faults]]``.
 ``[[i2c]]``       I2C arrays: parsed by :func:`_i2c_sources` (not handled yet).
+``[[iio]]``       gyros bound to Linux kernel IIO drivers (:class:`drivers.iio.IIOConfig`).
 
 :func:`load_bench` checks the whole file before anything is opened (every
 mistake is one :class:`~hil.errors.BadInput` naming ``file: table.key``);
@@ -27,7 +28,8 @@ from hil.errors import BadInput
 __all__ = ["BenchConfig", "load_bench", "build_sources", "build_emulators"]
 
 #: Top-level tables a bench config may have (I2C ones: hil.bench / drivers.config).
-KNOWN_TABLES = ("serial", "emulation", "i2c", "bench", "buses", "defaults", "muxes", "gyros", "faults")
+KNOWN_TABLES = ("serial", "emulation", "i2c", "bench", "buses", "defaults", "muxes", "gyros", "faults",
+                "iio")
 _I2C_TABLES = ("buses", "muxes", "gyros", "faults", "defaults", "bench")
 
 
@@ -40,6 +42,7 @@ class BenchConfig:
     emulation_table: dict | None = None
     i2c: tuple[dict, ...] = ()
     data: dict = field(default_factory=dict)
+    iio: tuple = ()  # IIOConfig, one per [[iio]] table
 
     def emulation_config(self):
         """The ``[emulation]`` table, checked (an empty one if absent)."""
@@ -97,7 +100,31 @@ def load_bench(config_path, *, port=None, reconnect: bool | None = None) -> Benc
     if not isinstance(i2c, list):
         raise BadInput(f"{path}: i2c: expected [[i2c]] tables")
     text = Path(path).read_text(encoding="utf-8")
-    return BenchConfig(path, text, tuple(serial), None, emu, tuple(i2c), data)
+    iio = _iio_configs(data, path, [c.name for c in serial])
+    return BenchConfig(path, text, tuple(serial), None, emu, tuple(i2c), data, iio=iio)
+
+
+def _iio_configs(data: dict, path: str, taken: list[str]) -> tuple:
+    """The ``[[iio]]`` tables, checked; array names unique across the bench."""
+    tables = data.get("iio", [])
+    if not tables:
+        return ()
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise BadInput(f"{path}: iio: expected [[iio]] tables")
+    from drivers.iio import IIOConfig
+
+    out = []
+    for i, t in enumerate(tables):
+        cfg = IIOConfig.from_dict(t, f"{path}: [[iio]][{i}]", Path(path).parent)
+        if cfg.name in taken or any(c.name == cfg.name for c in out):
+            raise BadInput(f"{path}: [[iio]][{i}].name: {cfg.name!r} is used by another array")
+        out.append(cfg)
+    return tuple(out)
+
+
+def _i2c_data(bench: BenchConfig) -> dict:
+    """The config without the tables the I2C parser does not know."""
+    return {k: v for k, v in bench.data.items() if k != "iio"}
 
 
 def _i2c_sources(bench: BenchConfig, *, clock: str | None = None,
@@ -108,7 +135,7 @@ def _i2c_sources(bench: BenchConfig, *, clock: str | None = None,
     from drivers import config as i2c_config
     from hil.bench import parse_bench
 
-    cfg = i2c_config.check(parse_bench(bench.data, bench.path, bench.text, Path(bench.path).parent))
+    cfg = i2c_config.check(parse_bench(_i2c_data(bench), bench.path, bench.text, Path(bench.path).parent))
     return i2c_config.i2c_sources(cfg, clock=clock, duration_s=duration_s, tick_ns=tick_ns)
 
 
@@ -119,7 +146,7 @@ def check_i2c(bench: BenchConfig):
     from drivers import config as i2c_config
     from hil.bench import parse_bench
 
-    return i2c_config.check(parse_bench(bench.data, bench.path, bench.text, Path(bench.path).parent))
+    return i2c_config.check(parse_bench(_i2c_data(bench), bench.path, bench.text, Path(bench.path).parent))
 
 
 def build_sources(config_path, port=None, reconnect: bool | None = None, *,
@@ -133,14 +160,20 @@ def build_sources(config_path, port=None, reconnect: bool | None = None, *,
     from drivers.serial import SerialSource
 
     bench = bench or load_bench(config_path, port=port, reconnect=reconnect)
-    if not bench.serial and not bench.i2c and "gyros" not in bench.data:
-        raise BadInput(f"{bench.path}: no arrays ([[serial]] or [[gyros]] tables)")
+    if not bench.serial and not bench.i2c and "gyros" not in bench.data and not bench.iio:
+        raise BadInput(f"{bench.path}: no arrays ([[serial]], [[gyros]] or [[iio]] tables)")
     check_i2c(bench)  # every I2C mistake before any port or bus is opened
     i2c = _i2c_sources(bench, clock=clock, duration_s=duration_s, tick_ns=tick_ns)
     sources: list = []
     try:
         for cfg in bench.serial:
             sources.append(SerialSource(cfg))
+        if bench.iio:
+            from drivers.iio import IIOSource
+
+            until = None if duration_s is None else int(round(duration_s * 1e9))
+            for cfg in bench.iio:
+                sources.append(IIOSource(cfg, until_ns=until))
     except BaseException:
         for s in sources + i2c:
             s.close()
