@@ -88,7 +88,7 @@ def reference_encode(elements, values, rng):
     return bytes(scan), off
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.data())
 def test_layout_decode_matches_independent_encoder(data):
     types = data.draw(st.lists(element_types(), min_size=1, max_size=6))
@@ -103,7 +103,10 @@ def test_layout_decode_matches_independent_encoder(data):
             lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signed else (0, (1 << bits) - 1)
             if bits == 64 and not signed:
                 hi = (1 << 63) - 1  # decoded as int64
-            row.append([data.draw(st.integers(lo, hi)) for _ in range(repeat)])
+            # the extremes and their neighbours half of the time, else anything in range
+            edge = [lo, hi, min(max(0, lo), hi), min(lo + 1, hi), max(hi - 1, lo)]
+            row.append([rng.choice(edge) if rng.random() < 0.5 else rng.randint(lo, hi)
+                        for _ in range(repeat)])
         values.append(row)
     raw, scan_bytes = reference_encode(elements, values, rng)
 
