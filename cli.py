@@ -676,6 +676,29 @@ def init(bus: int | None, emulate: str | None, out: str, force: bool) -> None:
     click.echo(f"{out}: {gyros} gyro(s), {muxes} mux(es)")
 
 
+@cli.command()
+@click.option("--root", "root", default=None, type=click.Path(file_okay=False),
+              help="Look under this folder's dev/, sys/ and proc/ instead of the machine's (a copied tree).")
+@click.option("--no-scan", is_flag=True, help="Do not probe the I2C buses.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/cli-json.md).")
+def doctor(root: str | None, no_scan: bool, as_json: bool) -> None:
+    """Check this machine for a bench: I2C, serial ports, ptys, numba cache, packages, IIO."""
+    from drivers.doctor import Roots, run_checks
+    from hil.errors import SpecFailed
+
+    findings = run_checks(Roots.under(root) if root else Roots(), scan=not no_scan)
+    problems = [f for f in findings if f.status == "problem"]
+    if as_json:
+        _print_json({"version": 1, "ok": not problems, "checks": [f.as_dict() for f in findings]})
+    else:
+        for f in findings:
+            click.echo(f"{f.status:<8} {f.check}: {f.detail}")
+            if f.advice:
+                click.echo(f"         -> {f.advice}")
+    if problems:
+        raise SpecFailed(f"{len(problems)} problem(s) found: {', '.join(sorted({f.check for f in problems}))}")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: runs the CLI and maps errors to exit codes."""
     try:
