@@ -561,8 +561,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         meter.close()
     serial = {s.name: s.counters for s in sources if hasattr(s, "counters")}
     i2c = {s.name: s.stats() for s in sources if hasattr(s, "stats")}
+    iio = {s.name: s.iio_counters() for s in sources if hasattr(s, "iio_counters")}
     if as_json:
-        _print_json({"version": 1, **res.summary(), "clock": kind, "serial": serial, "i2c": i2c})
+        _print_json({"version": 1, **res.summary(), "clock": kind, "serial": serial, "i2c": i2c, "iio": iio})
         return
     for name, n in res.samples.items():
         c = serial.get(name, {})
@@ -572,6 +573,8 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         if base in i2c:
             st = i2c[base]
             extra = f", {st['missing']} chip-samples missing, {st['gaps']} gaps, {st['faulty']} chips faulty"
+        if name in iio:
+            extra = f", {iio[name]['lost']} scans lost in {iio[name]['gaps']} gaps"
         click.echo(f"{res.path}: {name}: {n} samples × {res.channels[name]} channels{extra}")
     if res.interrupted:
         click.echo(f"{res.path}: interrupted after {res.duration_s:.3f} s; the log is finalized", err=True)
