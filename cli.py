@@ -588,6 +588,10 @@ def _record_clock(option: str | None, bench, i2c) -> str:
         if option == "virtual":
             raise BadInput("--clock virtual: serial arrays run in real time")
         return "real"
+    if bench.iio:
+        if option == "virtual":
+            raise BadInput("--clock virtual: IIO arrays run in real time")
+        return "real"
     if i2c is None:
         return option or "real"
     if i2c.hardware_buses:

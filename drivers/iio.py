@@ -176,7 +176,7 @@ def _align(offset: int, size: int) -> int:
     return -(-offset // size) * size
 
 
-def scan_layout(elements) -> ScanLayout:
+def scan_layout(elements, where: str = "scan_elements") -> ScanLayout:
     """Lay out enabled elements as the IIO core does (iio_compute_scan_bytes):
     ascending ``_index``, each element at a multiple of its size, the scan
     padded to a multiple of the largest element."""
@@ -184,7 +184,8 @@ def scan_layout(elements) -> ScanLayout:
     idx = [e.index for e in els]
     if len(set(idx)) != len(idx):
         dup = next(i for i in idx if idx.count(i) > 1)
-        raise BadInput(f"scan_elements: index {dup} is used by two elements")
+        names = ", ".join(e.name for e in els if e.index == dup)
+        raise BadInput(f"{where}: index {dup} is used by two elements ({names})")
     off = 0
     largest = 1
     offsets = []
@@ -509,7 +510,7 @@ class IIOSource:
     """
 
     def __init__(self, config: IIOConfig, *, read_size: int = 1 << 16, until_ns: int | None = None,
-                 end_wait_s: float = 0.25) -> None:
+                 end_wait_s: float = 1.0) -> None:
         self.config = config
         self.until_ns = until_ns
         self.end_wait_s = float(end_wait_s)
@@ -584,7 +585,7 @@ class IIOSource:
             idx = _read_number(se / f"{el}_index", "scan index", int)
             typ = parse_type(_read_text(se / f"{el}_type", "scan type"), str(se / f"{el}_type"))
             elements.append(ScanElement(el, idx, typ))
-        self.layout = scan_layout(elements)
+        self.layout = scan_layout(elements, str(se))
         ts = next(e for e in self.layout.elements if e.name == TIMESTAMP)
         if ts.type.bits != 64 or not ts.type.signed:
             raise BadInput(f"{se}/{TIMESTAMP}_type: {format_type(ts.type)} (expected a signed "

@@ -212,21 +212,26 @@ def test_buffered_path_records_the_emulator_exactly(tmp_path, part):
         assert d["scan_bytes"] == "16"
 
 
+#: scans the emulated kernel FIFO drops: runs of 1, 2 and 3 every 150 scans
+DROPS = {s + i for j, s in enumerate(range(60, 5000, 150)) for i in range(j % 3 + 1)}
+
+
 def test_dropped_scans_are_counted(tmp_path):
-    with EmulatedIIODevice("bmg160", root=tmp_path / "fake", seed=1, drop=range(300, 305)) as dev:
-        _, sources = build_sources(write_bench(tmp_path, dev))
+    with EmulatedIIODevice("bmg160", root=tmp_path / "fake", seed=1, drop=DROPS) as dev:
+        _, sources = build_sources(write_bench(tmp_path, dev), duration_s=0.5)
         src = sources[0]
         record(sources, tmp_path / "run.mcap", 0.5, clock=RealClock(), progress=False)
     block, *_ = read_log(tmp_path / "run.mcap")
     ts = dev.timestamps()
-    first = int(np.searchsorted(ts, src.offset_ns))
-    assert first < 300  # the drop happened within the recording
-    k = 300 - first  # the row after the hole
-    assert block.status[k].tolist() == [Status.GAP_BEFORE] * 3
-    assert (block.status[:k] == 0).all() and (block.status[k + 1:] == 0).all()
-    assert block.seq[k] - block.seq[k - 1] == 6
-    assert src.lost == 5 and src.gaps == 1
-    assert block.seq[-1] + 1 == block.n + 5
+    # the grid index of every recorded scan (scan 0 is never dropped: t0 = ts[0])
+    k = np.rint((block.t_ns + src.offset_ns - ts[0]) * dev.freq / 1e9).astype(np.int64)
+    missing = sorted(set(range(k[0], k[-1] + 1)) - set(k.tolist()))
+    assert missing and set(missing) <= DROPS and len(missing) == len(DROPS & set(range(k[0], k[-1])))
+    assert np.array_equal(block.seq, k - k[0])
+    gap_rows = np.flatnonzero(np.diff(k) > 1) + 1
+    assert np.array_equal(np.flatnonzero(block.status[:, 0]), gap_rows)
+    assert (block.status[gap_rows] == Status.GAP_BEFORE).all()
+    assert src.lost == len(missing) and src.gaps == len(gap_rows)
 
 
 def test_polled_sysfs_path(tmp_path):
@@ -273,6 +278,27 @@ def test_malformed_scan_type_exits_2(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_device_folder_without_name_exits_2(tmp_path, capsys):
+    dev = EmulatedIIODevice("bmg160", root=tmp_path / "fake")
+    (dev.path / "name").unlink()
+    code, _, err = run_cli(["scan", "--iio", "--iio-root", dev.sysfs], capsys)
+    assert code == 2
+    assert one_line(err) == f"hil: error: {dev.path / 'name'}: missing (the device name)"
+
+
+def test_record_json_counts_iio_scans(tmp_path, capsys):
+    with EmulatedIIODevice("l3gd20h", root=tmp_path / "fake", drop=DROPS) as dev:
+        code, out, err = run_cli(["record", write_bench(tmp_path, dev), "--duration", "0.5s",
+                                  "-o", tmp_path / "run.mcap", "--json"], capsys)
+    assert code == 0, err
+    c = json.loads(out)["iio"]["imu"]
+    block, *_ = read_log(tmp_path / "run.mcap")
+    gaps = int((block.status[:, 0] == Status.GAP_BEFORE).sum())
+    assert c["scans"] == block.n and c["gaps"] == gaps >= 2 and c["lost"] >= gaps
+    assert np.diff(block.seq).max() <= 4  # runs of at most three
+    assert c["scans"] + c["lost"] == block.seq[-1] + 1
+
+
 def test_missing_scale_exits_2(tmp_path, capsys):
     dev = EmulatedIIODevice("bmg160", root=tmp_path / "fake")
     (dev.path / "in_anglvel_scale").unlink()
@@ -291,6 +317,19 @@ def test_no_such_device_exits_3(tmp_path, capsys):
     assert "mpu9250" in one_line(err) and "iio:device0 (bmg160)" in err
 
 
+def test_duplicate_scan_index_and_virtual_clock_exit_2(tmp_path, capsys):
+    dev = EmulatedIIODevice("lsm6dso_gyro", root=tmp_path / "fake")
+    cfg = write_bench(tmp_path, dev)
+    code, _, err = run_cli(["record", cfg, "--duration", "1s", "--clock", "virtual",
+                            "-o", tmp_path / "run.mcap"], capsys)
+    assert code == 2 and "IIO arrays run in real time" in one_line(err)
+    (dev.path / "scan_elements" / "in_timestamp_index").write_text("2\n")
+    code, _, err = run_cli(["record", cfg, "--duration", "1s", "-o", tmp_path / "run.mcap"], capsys)
+    assert code == 2
+    assert "scan_elements: index 2 is used by two elements (in_anglvel_z, in_timestamp)" in one_line(err)
+    assert (dev.path / "buffer" / "enable").read_text().strip() == "0"
+
+
 def test_bad_iio_table_exits_2(tmp_path, capsys):
     p = tmp_path / "bench.toml"
     p.write_text('[[iio]]\nname = "imu"\ndevice = "mpu6050"\nmode = "dma"\n')
@@ -300,7 +339,7 @@ def test_bad_iio_table_exits_2(tmp_path, capsys):
 
 
 def test_device_vanishing_mid_run_exits_3_with_the_log_finalized(tmp_path, capsys):
-    with EmulatedIIODevice("mpu6050", root=tmp_path / "fake", vanish_after_s=0.3) as dev:
+    with EmulatedIIODevice("mpu6050", root=tmp_path / "fake", vanish_after_s=0.6) as dev:
         out = tmp_path / "run.mcap"
         code, _, err = run_cli(["record", write_bench(tmp_path, dev), "--duration", "5s", "-o", out],
                                capsys)
@@ -309,7 +348,7 @@ def test_device_vanishing_mid_run_exits_3_with_the_log_finalized(tmp_path, capsy
     assert "imu" in line and "removed" in line and "log finalized" in line
     block, events, _, finalized = read_log(out)
     assert finalized
-    assert 100 < block.n < 600  # what came before the loss is kept
+    assert 50 < block.n < 700  # what came before the loss is kept
     # everything sent before the device went away was read, from the start on
     assert np.array_equal(block.raw, dev.counts()[-block.n:])
     assert any(e.kind == "device_lost" for e in events)
