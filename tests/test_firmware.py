@@ -2,7 +2,8 @@
 
 A stand-in for the Arduino API (Serial to stdout, micros() a fake clock,
 analogRead() a counter) lets the sketch run unchanged; its bytes are checked
-against the protocol's own encoder and decoded by the host's FrameDecoder.
+against the protocol's test vector V1 and unpacked by a COBS decoder written
+here (Cheshire & Baker 1999) and the host's strict frame parser.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.serial_protocol import FrameDecoder, encode_frame
+from drivers.serial_protocol import parse_payload
 
 ROOT = Path(__file__).resolve().parents[1]
 SKETCH = ROOT / "examples" / "firmware" / "gyrobench_stream" / "gyrobench_stream.ino"
@@ -69,31 +70,51 @@ def binary(tmp_path_factory):
     return exe
 
 
-def test_frame_matches_the_protocol_encoder(binary):
+def cobs_unstuff(block: bytes) -> bytes:
+    """One COBS packet back to its bytes: code k, then k-1 data bytes and a zero
+    unless k is 255 or the packet ends."""
+    out, i = bytearray(), 0
+    while i < len(block):
+        k = block[i]
+        assert k != 0 and i + k <= len(block), f"bad COBS code at {i}"
+        out += block[i + 1:i + k]
+        i += k
+        if k < 255 and i < len(block):
+            out.append(0)
+    return bytes(out)
+
+
+def frames(wire: bytes):
+    for packet in wire.split(b"\x00"):
+        if packet:
+            yield parse_payload(cobs_unstuff(packet))
+
+
+def test_frame_matches_the_protocol_vector(binary):
     out = subprocess.run([str(binary), "v1"], capture_output=True, check=True).stdout
-    assert out == encode_frame(1, 1000, np.array([[1, -2], [300, -32768]]), "int16")
     # V1's wire bytes of docs/serial-protocol.md §7
-    assert out.hex() == ("04470101020101010" "3e80301020202020201" "05feff2c010680bd2fed9d00").replace(" ", "")
+    assert out.hex() == ("04470101020101010" "3e80301020202020201" "05feff2c010680bd2fed9d00")
+    (h, samples), = frames(out)
+    assert (h.seq, h.t_us, h.rows) == (1, 1000, 2) and samples.tolist() == [[1, -2], [300, -32768]]
 
 
 def test_stream_timing_and_samples(binary):
     out = subprocess.run([str(binary)], capture_output=True, check=True).stdout
     assert out[0] == 0  # the start-up delimiter
-    dec = FrameDecoder(4, "int16", max_rows=10, synced=True)
-    b = dec.feed(out)
-    c = dec.counters.as_dict()
-    assert c["resyncs"] == 0 and c["crc_errors"] == 0
-    assert b.seq.tolist() == list(range(b.n_frames))
+    got = list(frames(out))  # every CRC checks (parse_payload raises otherwise)
+    assert [h.seq for h, _ in got] == list(range(len(got)))
+    assert all(h.channels == 4 for h, _ in got)
     # rows on the 1 ms grid from 1 ms; the frame hit by the 3.5 ms stall is cut
     # after 25 ms, the next one starts at 28 ms: 26 and 27 ms are missing
-    assert b.t_us[:4].tolist() == [1000, 11000, 21000, 28000]
-    assert b.rows.tolist() == [10, 10, 5, 10, 10, 10]
-    t = b.t_us[b.frame_index].astype(np.int64) + 1000 * b.row_in_frame
+    assert [h.t_us for h, _ in got][:4] == [1000, 11000, 21000, 28000]
+    assert [h.rows for h, _ in got] == [10, 10, 5, 10, 10, 10]
+    t = np.concatenate([h.t_us + 1000 * np.arange(h.rows) for h, _ in got])
     assert np.all(np.diff(t) == np.where(t[1:] == 28000, 3000, 1000))
     # every read in order: the ADC counter runs on, the stall costs no reads
-    i = np.arange(b.n_rows)[:, None] * 4 + np.arange(4)[None, :]
+    samples = np.concatenate([s for _, s in got])
+    i = np.arange(samples.shape[0])[:, None] * 4 + np.arange(4)[None, :]
     pins = np.array([14, 15, 16, 17])[None, :]
-    assert np.array_equal(b.samples, ((pins * 37 + i) & 1023) - 512)
+    assert np.array_equal(samples, ((pins * 37 + i) & 1023) - 512)
 
 
 def test_the_sketch_in_the_docs_is_the_file():
