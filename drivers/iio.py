@@ -259,16 +259,24 @@ def decode_scans(data, layout: ScanLayout) -> np.ndarray:
 # =========================================================================== sysfs
 
 
-def _read_text(path: Path, what: str = "") -> str:
+def _sysfs(path: Path, op, what: str = "", value=None):
+    """Run ``op()`` on a sysfs file: a missing file or one we may not touch is a
+    BadInput naming it; any other failure (the driver refused, the device went
+    away) a DeviceError."""
     try:
-        return path.read_text(encoding="ascii", errors="replace").strip()
+        return op()
     except FileNotFoundError:
         raise BadInput(f"{path}: missing{' (' + what + ')' if what else ''}") from None
     except PermissionError:
-        raise BadInput(f"{path}: permission denied (run as a user allowed to read the IIO "
-                       f"device, e.g. a udev rule giving the iio group access)") from None
+        raise BadInput(f"{path}: permission denied (a udev rule giving your group access to "
+                       f"the IIO device, or root; docs/hardware.md)") from None
     except OSError as e:
-        raise DeviceError(f"{path}: cannot read ({e.strerror})") from None
+        act = "cannot read" if value is None else f"write of {value!r} refused"
+        raise DeviceError(f"{path}: {act} ({e.strerror})") from None
+
+
+def _read_text(path: Path, what: str = "") -> str:
+    return _sysfs(path, lambda: path.read_text(encoding="ascii", errors="replace").strip(), what)
 
 
 def _read_number(path: Path, what: str = "", kind=float):
@@ -280,16 +288,11 @@ def _read_number(path: Path, what: str = "", kind=float):
 
 
 def _write_text(path: Path, value) -> None:
-    try:
+    def write():
         with open(path, "w", encoding="ascii") as f:
             f.write(f"{value}\n")
-    except FileNotFoundError:
-        raise BadInput(f"{path}: missing") from None
-    except PermissionError:
-        raise BadInput(f"{path}: permission denied (writing IIO buffer settings needs write "
-                       f"access to the device's sysfs files, e.g. a udev rule or root)") from None
-    except OSError as e:
-        raise DeviceError(f"{path}: write of {value!r} refused ({e.strerror})") from None
+
+    _sysfs(path, write, value=value)
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import grp
 import json
 import os
 import re
@@ -57,7 +58,7 @@ def test_i2c_buses_found(tmp_path):
 
 def test_no_permission_on_i2c(tmp_path):
     roots = tree(tmp_path, i2c=(1,))
-    group = doctor._group_name(os.stat(tmp_path / "dev" / "i2c-1").st_gid)
+    group = grp.getgrgid(os.stat(tmp_path / "dev" / "i2c-1").st_gid).gr_name
     f = only(doctor.check_i2c_access(roots, uid=USER, groups=[USER]), "problem")
     assert f.kind == "i2c_permission"
     assert f.advice == ADVICE["i2c_permission"].format(group=group)

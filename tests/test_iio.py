@@ -247,6 +247,33 @@ def test_polled_sysfs_path(tmp_path):
     assert block.t_ns.tolist() == [10_000_000 * (i + 1) for i in range(5)]
 
 
+def test_polled_device_vanishing(tmp_path):
+    import shutil
+
+    from drivers.iio import IIOConfig, IIOSource
+    from hil.errors import DeviceError
+
+    dev = EmulatedIIODevice("bmg160", root=tmp_path / "fake")
+    src = IIOSource(IIOConfig("imu", "bmg160", mode="sysfs", sysfs_root=str(dev.sysfs)))
+    blocks, events = src.poll(10_000_000)
+    assert blocks[0].n == 1 and not events
+    shutil.rmtree(dev.path)
+    blocks, events = src.poll(20_000_000)
+    assert not blocks and [e.kind for e in events] == ["device_lost"]
+    with pytest.raises(DeviceError, match="imu: .*iio:device0: gone"):
+        src.poll(30_000_000)
+
+
+def test_example_config_loads():
+    from drivers.bench import load_bench
+
+    b = load_bench(Path(__file__).resolve().parents[1] / "examples" / "rpi-iio-mpu6050.toml")
+    (c,) = b.iio
+    assert (c.name, c.device, c.mode, c.sampling_frequency, c.buffer_length) == \
+        ("imu", "mpu6050", "buffer", 1000.0, 1024)
+    assert c.sysfs_root == "/sys/bus/iio/devices" and c.dev_root == "/dev"
+
+
 def test_scan_iio_lists_the_device(tmp_path, capsys):
     dev = EmulatedIIODevice("mpu6050", root=tmp_path / "fake")
     code, out, err = run_cli(["scan", "--iio", "--iio-root", dev.sysfs, "--json"], capsys)
