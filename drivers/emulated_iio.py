@@ -121,9 +121,9 @@ class EmulatedIIODevice:
         self.drop = set(int(k) for k in drop)
         self.batch_s = float(batch_s)
         sc = load_scenario("static") if scenario is None else scenario
-        self._scenario = sc.with_changes(gyros=1, axes=("x", "y", "z"), sample_rate=self.freq,
+        self.scenario = sc.with_changes(gyros=1, axes=("x", "y", "z"), sample_rate=self.freq,
                                          output="rate", faults=())
-        self._seed = int(seed)
+        self.seed = int(seed)
         self.sent_counts: list[np.ndarray] = []
         self.sent_timestamps: list[np.ndarray] = []
         self.layout: ScanLayout | None = None
@@ -170,7 +170,7 @@ class EmulatedIIODevice:
         from hil.emulator import EmulatedArray
 
         # compile the emulator's kernels now, not while a reader waits for scans
-        EmulatedArray(self._scenario, seed=self._seed, array="iio").read(1)
+        EmulatedArray(self.scenario, seed=self.seed, array="iio").read(1)
         self._thread = threading.Thread(target=self._run_guarded, name=f"iio-{self.id}", daemon=True)
         self._thread.start()
         return self
@@ -208,7 +208,7 @@ class EmulatedIIODevice:
         os.set_blocking(fd, True)
         clk = TIMESTAMP_CLOCKS[self.clock]
         self.layout = lay = self._layout()
-        emu = EmulatedArray(self._scenario, seed=self._seed, array="iio")
+        emu = EmulatedArray(self.scenario, seed=self.seed, array="iio")
         info = np.iinfo(np.int16)
         gyro_cols = {e.name: i for i, e in enumerate(lay.elements)}
         t0 = time.clock_gettime_ns(clk)

@@ -198,6 +198,11 @@ def test_buffered_path_records_the_emulator_exactly(tmp_path, part):
     assert block.channels == ("imu.x", "imu.y", "imu.z")
     # every scan stamped within the recording is in the log (nothing lost at the end)
     assert n == int(np.searchsorted(ts, src.offset_ns + int(0.6e9), side="right")) - first
+    # the counts are the emulator's rates quantised by the scale (a fresh emulator, same seed)
+    from hil.emulator import EmulatedArray
+
+    rates, _ = EmulatedArray(dev.scenario, seed=dev.seed).read(counts.shape[0])
+    assert np.array_equal(counts, np.clip(np.rint(rates.values / scale), -32768, 32767))
     # the static scenario's rates are not all zero counts: the test is not vacuous
     assert np.abs(counts).max() > 0 and len(np.unique(counts[:, 0])) > 3
     d = devices[0]
