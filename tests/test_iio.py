@@ -239,6 +239,30 @@ def test_dropped_scans_are_counted(tmp_path):
     assert src.lost == len(missing) and src.gaps == len(gap_rows)
 
 
+def test_scans_split_across_reads(tmp_path):
+    """Reads of 7 bytes cut every 16-byte scan: the partial ones wait for their rest."""
+    import time
+
+    from drivers.iio import IIOConfig, IIOSource
+
+    with EmulatedIIODevice("mpu6050", root=tmp_path / "fake", seed=2) as dev:
+        src = IIOSource(IIOConfig("imu", "mpu6050", sysfs_root=str(dev.sysfs), dev_root=str(dev.dev_root)),
+                        read_size=7)
+        blocks = []
+        for i in range(1, 16):
+            time.sleep(0.02)
+            blocks += src.poll(i * 20_000_000)[0]
+        src.close()
+        dev.stop()
+    b = concat(blocks)
+    counts, ts = dev.counts(), dev.timestamps()
+    first = int(np.searchsorted(ts, src.offset_ns))
+    assert b.n > 100
+    assert np.array_equal(b.raw, counts[first:first + b.n])
+    assert np.array_equal(b.t_ns + src.offset_ns, ts[first:first + b.n])
+    assert (dev.path / "buffer" / "enable").read_text().strip() == "0"
+
+
 def test_polled_sysfs_path(tmp_path):
     dev = EmulatedIIODevice("icm42688-gyro", root=tmp_path / "fake")
     for a, v in zip("xyz", (123, -45, 32767)):
