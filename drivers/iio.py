@@ -203,17 +203,22 @@ def _decode_kernel(buf, nscans, scan_bytes, offsets, sizes, big, signed, bits, s
     """Decode ``nscans`` scans of ``buf`` into ``out[nscans, columns]`` (int64).
 
     Per element: the storage word (``sizes`` bytes, big or little endian),
-    shifted right, masked to ``bits``, sign-extended when signed.  Values of
-    64-bit unsigned elements above 2**63 wrap (no IIO gyro or timestamp has them).
+    shifted right by ``shift``, cut to ``bits``, sign-extended when signed.
+    Values of 64-bit unsigned elements above 2**63 wrap (no IIO gyro or
+    timestamp has them).
     """
-    for s in range(nscans):
-        base = s * scan_bytes
-        col = 0
-        for e in range(offsets.shape[0]):
-            size = sizes[e]
-            nb = bits[e]
-            for r in range(repeat[e]):
-                p = base + offsets[e] + r * size
+    col = 0
+    for e in range(offsets.shape[0]):
+        size = sizes[e]
+        # the field's top bit to bit 63, then back down: the arithmetic shift
+        # sign-extends, the logical one zero-fills (no mask, no branch per value)
+        up = np.uint64(64 - bits[e] - shift[e])
+        down = np.uint64(64 - bits[e])
+        sgn = signed[e]
+        for r in range(repeat[e]):
+            first = offsets[e] + r * size
+            for s in range(nscans):
+                p = s * scan_bytes + first
                 w = np.uint64(0)
                 if big[e]:
                     for k in range(size):
@@ -221,16 +226,12 @@ def _decode_kernel(buf, nscans, scan_bytes, offsets, sizes, big, signed, bits, s
                 else:
                     for k in range(size - 1, -1, -1):
                         w = (w << np.uint64(8)) | np.uint64(buf[p + k])
-                w = w >> np.uint64(shift[e])
-                if nb < 64:
-                    w = w & ((np.uint64(1) << np.uint64(nb)) - np.uint64(1))
-                    if signed[e] and (w >> np.uint64(nb - 1)) & np.uint64(1):
-                        out[s, col] = np.int64(w) - (np.int64(1) << np.int64(nb))
-                    else:
-                        out[s, col] = np.int64(w)
+                w = w << up
+                if sgn:
+                    out[s, col] = np.int64(w) >> np.int64(down)
                 else:
-                    out[s, col] = np.int64(w)
-                col += 1
+                    out[s, col] = np.int64(w >> down)
+            col += 1
 
 
 def _layout_arrays(layout: ScanLayout):
