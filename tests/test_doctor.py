@@ -58,13 +58,16 @@ def test_i2c_buses_found(tmp_path):
 
 def test_no_permission_on_i2c(tmp_path):
     roots = tree(tmp_path, i2c=(1,))
-    group = grp.getgrgid(os.stat(tmp_path / "dev" / "i2c-1").st_gid).gr_name
+    gid = os.stat(tmp_path / "dev" / "i2c-1").st_gid
+    try:
+        group = grp.getgrgid(gid).gr_name
+    except KeyError:  # a gid with no name is shown as its number
+        group = str(gid)
     f = only(doctor.check_i2c_access(roots, uid=USER, groups=[USER]), "problem")
     assert f.kind == "i2c_permission"
     assert f.advice == ADVICE["i2c_permission"].format(group=group)
     assert f"usermod -aG {group} $USER" in f.advice
     # in the device's group: allowed; a world-writable node too
-    gid = os.stat(tmp_path / "dev" / "i2c-1").st_gid
     only(doctor.check_i2c_access(roots, uid=USER, groups=[USER, gid]), "ok")
     os.chmod(tmp_path / "dev" / "i2c-1", 0o666)
     only(doctor.check_i2c_access(roots, uid=USER, groups=[USER]), "ok")
