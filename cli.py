@@ -284,12 +284,22 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
               help="How coefficients are read from the Allan curve.")
 @click.option("--draws", type=int, default=3, show_default=True, help="Random subsets per k for the improvement.")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
-def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json) -> None:
+@click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
+              help="Also write the spec's checks as JUnit XML (needs --spec; docs/ci.md).")
+def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json, junit_path) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec."""
     from fusion.report import summary_lines
     from hil.errors import SpecFailed
 
+    _check_junit_option(junit_path, spec_path, run)
     rep, files, failures = _run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws)
+    if junit_path:
+        from fusion.junit import report_suite, write_junit
+        from fusion.report import load_spec
+        from hil.config import load_toml
+
+        write_junit(junit_path, [report_suite(rep, load_spec(load_toml(spec_path), spec_path), spec_path)],
+                    inputs=(run, spec_path))
     if as_json:
         from pathlib import Path
 
@@ -303,6 +313,18 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
         for f in failures:
             click.echo(f"FAIL {f['series']}: {f['key']} = {f['value']} (min {f['min']}, max {f['max']})", err=True)
         raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
+
+
+def _check_junit_option(junit_path, spec_path, *inputs) -> None:
+    from hil.errors import BadInput
+    from hil.paths import distinct_output
+
+    if junit_path is None:
+        return
+    if spec_path is None:
+        raise BadInput("--junit: needs --spec SPEC.toml (each limit of the spec is one test case)")
+    for src in (spec_path, *inputs):
+        distinct_output(src, junit_path)
 
 
 def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="fit", draws=3):
@@ -447,20 +469,51 @@ def _int_list(ctx, param, value):
 @click.option("--dask", "dask_addr", default=None, help="tcp://HOST:PORT of a Dask scheduler, or 'local'.")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--json", "as_json", is_flag=True, help="Print sweep.json to stdout.")
-def sweep(scenario, ns, runs, duration, methods, rho, seed, workers, dask_addr, out_dir, as_json) -> None:
+@click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
+              help="SPEC.toml of MSE limits per method and N (docs/ci.md); failures exit 1.")
+@click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
+              help="Also write the spec's checks as JUnit XML (needs --spec).")
+def sweep(scenario, ns, runs, duration, methods, rho, seed, workers, dask_addr, out_dir, as_json, spec_path,
+          junit_path) -> None:
     """MSE against N for every fusion method, with 95 % confidence intervals."""
     from fusion.sweep import SWEEP_METHODS, SweepSpec, run_sweep, write_outputs
     from hil.errors import BadInput
 
     if workers is not None and workers < 1:
         raise BadInput(f"--workers: must be >= 1, got {workers}")
+    _check_junit_option(junit_path, spec_path)
     spec = SweepSpec(scenario, ns, runs, duration, seed,
                      tuple(m.strip() for m in methods.split(",")) if methods else SWEEP_METHODS, rho)
     spec.validate()
     spec.load()
+    if spec_path:
+        from fusion.sweep import load_sweep_spec
+        from hil.config import load_toml
+
+        sweep_limits = load_sweep_spec(load_toml(spec_path), spec_path, spec)
     result = run_sweep(spec, out_dir, workers=workers, dask=dask_addr)
     files = write_outputs(result, out_dir)
     data = result.to_json()
+    checks = []
+    if spec_path:
+        from fusion.sweep import check_sweep_spec
+
+        checks = check_sweep_spec(data, sweep_limits, spec_path)
+        if junit_path:
+            from fusion.junit import sweep_suite, write_junit
+
+            write_junit(junit_path, [sweep_suite(data, checks, spec_path)], inputs=(spec_path,))
+    _sweep_print(data, files, as_json)
+    failures = [c for c in checks if not c["passed"]]
+    if failures:
+        from hil.errors import SpecFailed
+
+        for f in failures:
+            click.echo(f"FAIL {f['series']}: {f['key']} = {f['value']} (min {f['min']}, max {f['max']})", err=True)
+        raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
+
+
+def _sweep_print(data: dict, files: dict, as_json: bool) -> None:
     if as_json:
         _print_json(data)
         return

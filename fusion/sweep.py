@@ -381,3 +381,82 @@ output against Ω): {data['floor']:.4e} (rad/s)². Noise = MSE − floor.</p>
 <h2>Table</h2><table><tr><th>N</th><th>method</th><th>MSE</th><th>95 % CI</th><th>noise</th>
 <th>improvement over one gyro</th></tr>{rows}</table></body></html>
 """)
+
+
+# ----------------------------------------------------------------------------- spec
+
+#: What a sweep spec may limit per method: a table by N, or (slope) one limit.
+SWEEP_SPEC_KEYS = ("mse", "noise", "improvement", "slope")
+
+
+def load_sweep_spec(data: dict, where: str, sweep: SweepSpec | None = None) -> dict:
+    """Check a sweep spec: ``[limits.<method>]`` with ``mse``, ``noise`` (MSE − floor) and
+    ``improvement`` (over one gyro) as tables ``{N = limit}``, and ``slope`` (of the noise
+    part against N, log-log) as one limit; a limit is a maximum or ``{min = .., max = ..}``.
+    With ``sweep``, a method or N it does not run is refused before anything runs."""
+    if set(data) - {"limits"}:
+        raise BadInput(f"{where}: unknown table {sorted(set(data) - {'limits'})[0]!r} (known: limits)")
+    limits = data.get("limits", {})
+    if not isinstance(limits, dict):
+        raise BadInput(f"{where}: limits: expected a table")
+    for method, table in limits.items():
+        if method not in SWEEP_METHODS:
+            raise BadInput(f"{where}: limits.{method}: unknown method (methods: {', '.join(SWEEP_METHODS)})")
+        if not isinstance(table, dict):
+            raise BadInput(f"{where}: limits.{method}: expected a table of {', '.join(SWEEP_SPEC_KEYS)}")
+        for key, val in table.items():
+            here = f"{where}: limits.{method}.{key}"
+            if key not in SWEEP_SPEC_KEYS:
+                raise BadInput(f"{here}: unknown key (known: {', '.join(SWEEP_SPEC_KEYS)})")
+            if key == "slope":
+                _limit(val, here)
+                continue
+            if not isinstance(val, dict) or not val:
+                raise BadInput(f"{here}: expected a table of N = limit, e.g. {{ 16 = 1e-4 }}")
+            for n, lim in val.items():
+                if not (n.isdigit() and int(n) >= 1):
+                    raise BadInput(f"{here}.{n}: expected a number of gyros N >= 1")
+                _limit(lim, f"{here}.{n}")
+    if sweep is not None:
+        check_sweep_spec({"n": sorted(set(sweep.ns)), "methods": list(sweep.methods), "slopes": {},
+                          "rows": [{"n": n, "method": m} for n in set(sweep.ns) for m in sweep.methods]},
+                         data, where)
+    return data
+
+
+def _limit(lim, where: str) -> tuple[float | None, float | None]:
+    if isinstance(lim, dict):
+        if not lim or set(lim) - {"min", "max"}:
+            raise BadInput(f"{where}: expected a number or {{min = .., max = ..}}, got {lim!r}")
+        vals, lo, hi = list(lim.values()), lim.get("min"), lim.get("max")
+    else:
+        vals, lo, hi = [lim], None, lim
+    if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in vals):
+        raise BadInput(f"{where}: expected a number or {{min = .., max = ..}}, got {lim!r}")
+    return lo, hi
+
+
+def check_sweep_spec(data: dict, spec: dict, where: str) -> list[dict]:
+    """Every check of a sweep spec on ``SweepResult.to_json()``: rows {series, key, value,
+    min, max, passed}; a spec naming a method or N the sweep did not run is BadInput."""
+    rows = {(r["n"], r["method"]): r for r in data["rows"]}
+    out = []
+    for method, table in spec.get("limits", {}).items():
+        if method not in data["methods"]:
+            raise BadInput(f"{where}: limits.{method}: the sweep did not run {method!r} "
+                           f"(methods: {', '.join(data['methods'])})")
+        for key, val in table.items():
+            if key == "slope":
+                targets = [("slope", data["slopes"].get(method), val)]
+            else:
+                targets = []
+                for n, lim in val.items():
+                    if (int(n), method) not in rows:
+                        raise BadInput(f"{where}: limits.{method}.{key}.{n}: no N = {n} in the sweep "
+                                       f"(N: {', '.join(map(str, data['n']))})")
+                    targets.append((f"{key}_N{int(n)}", rows[(int(n), method)].get(key), lim))
+            for name, v, lim in targets:
+                lo, hi = _limit(lim, where)
+                ok = v is not None and math.isfinite(v) and (lo is None or v >= lo) and (hi is None or v <= hi)
+                out.append({"series": method, "key": name, "value": v, "min": lo, "max": hi, "passed": ok})
+    return out
