@@ -9,52 +9,28 @@ reached through a ``.pth`` file. One example test fails on purpose; it must fail
 naming the limit it breaks.
 """
 
-import os
 import re
 import shutil
 import subprocess
-import sys
-import sysconfig
-import venv
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import gyrobench_pytest as plugin
+from venvhelpers import JUNK, child_env, copy_sources, install, make_venv
 
 pytest_plugins = ["pytester"]
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "pytest-plugin"
-SOURCES = ("pyproject.toml", "README.md", "cli.py", "gyrobench_pytest.py", "hil", "drivers", "fusion", "replay")
-JUNK = shutil.ignore_patterns("__pycache__", "*.pyc", "*.nbi", "*.nbc", "*.egg-info", "build")
 
 
 def clean_venv(where: Path) -> Path:
-    """A venv with the package installed from a copy of the sources; returns its python."""
-    src = where / "src"
-    src.mkdir()
-    for name in SOURCES:
-        p = ROOT / name
-        (shutil.copytree(p, src / name, ignore=JUNK) if p.is_dir() else shutil.copy2(p, src / name))
-    env_dir = where / "venv"
-    venv.EnvBuilder(with_pip=False, symlinks=True).create(env_dir)
-    py = env_dir / "bin" / "python"
-    site = Path(subprocess.run([py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                               capture_output=True, text=True, check=True).stdout.strip())
-    # the running environment's packages (numpy, numba, pytest, pip, setuptools), not this checkout
-    (site / "zz_parent_env.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    r = subprocess.run([py, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-                        "--no-index", str(src)], capture_output=True, text=True, cwd=where, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
+    """A new venv with the package installed from a copy of the sources; returns its python."""
+    py = make_venv(where / "venv")
+    install(py, copy_sources(where / "src"))
     return py
-
-
-def child_env() -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTEST_ADDOPTS", "PYTEST_PLUGINS")}
-    env["PYTHONDONTWRITEBYTECODE"] = "1"
-    return env
 
 
 @pytest.fixture(scope="module")
