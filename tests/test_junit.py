@@ -180,3 +180,20 @@ def test_bad_sweep_spec_exits_2_before_running(tmp_path, capsys, text, needle):
     assert code == 2 and needle in err and str(spec) in err, err
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "sw").exists()
+
+
+def test_the_sweep_spec_of_docs_ci_is_valid():
+    import re
+    import tomllib
+
+    from fusion.sweep import SweepSpec, load_sweep_spec
+
+    text = (ROOT / "docs" / "ci.md").read_text()
+    (block,) = re.findall(r"```toml\n(.*?)```", text, re.S)
+    spec = load_sweep_spec(tomllib.loads(block), "docs/ci.md",
+                           SweepSpec("seed", (1, 16), 2, methods=("raw", "average", "ekf")))
+    assert spec["limits"]["average"]["improvement"] == {"16": {"min": 8.0}}
+    from hil.errors import BadInput
+
+    with pytest.raises(BadInput, match="limits.average.mse.16: no N = 16"):
+        load_sweep_spec(tomllib.loads(block), "docs/ci.md", SweepSpec("seed", (1, 4), 2))
