@@ -137,6 +137,16 @@ def test_xml_escapes_names_and_reads_back_exact_numbers(tmp_path):
     assert {p.name: p.value for p in suites[0].properties()} == {"note": "<&>"}
 
 
+@pytest.mark.parametrize("bad", [
+    '<testsuites><testsuite name="a" tests="1" errors="0"><testcase name="x"/></testsuite></testsuites>',
+    '<testsuites><testsuite name="a" tests="1" failures="0" errors="0"><testcase name="x">'
+    '<properties><property name="v" value="1"/></properties></testcase></testsuite></testsuites>',
+    '<testsuites><testsuite name="a" tests="-1" failures="0" errors="0"/></testsuites>',
+])
+def test_the_schema_rejects_what_ci_readers_do_not_take(bad):
+    assert not XSD.validate(etree.fromstring(bad))
+
+
 SWEEP_ARGS = ("sweep", "--scenario", "seed", "--n", "1,4", "--runs", "2", "--duration", "0.1s",
               "--methods", "raw,average", "--workers", "1")
 
