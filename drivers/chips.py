@@ -95,10 +95,15 @@ class Lpf:
     divisor: float | None = None
     floor_hz: float = 0.0
     base_hz: float | None = None
+    by_odr: tuple = ()  # ((odr_hz, bw_hz), ...) where the cut-off depends on the ODR
+    delay_ms: float | None = None  # datasheet delay of the filter, where given
 
     def bandwidth(self, odr_hz: float) -> float | None:
         if self.bw_hz is not None:
             return self.bw_hz
+        for odr, bw in self.by_odr:
+            if abs(odr - odr_hz) < 1e-6:
+                return bw
         if self.divisor is not None:
             return max(self.floor_hz, odr_hz) / self.divisor
         return None
@@ -204,6 +209,8 @@ class ChipSpec:
     start_delay_ns: int = 0  # gyro start-up after configuration
     readonly_bits: dict = field(default_factory=dict)  # {reg: bits that read as 1}
     run_when: tuple = ()  # (Bits, value) pairs that hold while the gyro is sampling
+    lpf_order: int = 1  # order of the modelled output low-pass (docs/chips.md)
+    lpf_default: int | None = None  # low-pass code after reset (None: fixed by the ODR code)
 
     # ---- helpers shared by driver and emulator (no per-part branches) ----
 
@@ -281,6 +288,33 @@ class ChipSpec:
             regs[self.lpf_bits.reg] = self.lpf_bits.put(regs[self.lpf_bits.reg], lpf)
         return regs
 
+    def output_shaping(self, odr_hz: float, lpf: int | None = None, range_dps: float | None = None):
+        """The part's output chain at an ODR and low-pass code (default: the reset
+        code) as :class:`hil.shaping.Shaping` in rad/s: the modelled low-pass at
+        the rate it runs at, the decimation to the ODR and the range's LSB."""
+        from hil.shaping import Shaping
+
+        code = self.lpf_default if lpf is None else lpf
+        rate, bw = float(odr_hz), None
+        if self.lpf_bits is None:  # the ODR code fixes the filter (BMI088)
+            cands = [o for o in self.odrs if abs(o.hz - odr_hz) < 1e-6 and (lpf is None or o.code == lpf)]
+            bw = cands[0].bw_hz if cands else None
+        else:
+            f = self.lpf_from_code(code) if code is not None else None
+            if f is not None:
+                bw = f.bandwidth(odr_hz)
+                if f.base_hz is not None:
+                    rate = float(f.base_hz)
+                elif f.floor_hz > odr_hz:
+                    rate = float(f.floor_hz)
+        dec = max(1, int(round(rate / odr_hz)))
+        if abs(rate / odr_hz - dec) > 1e-9:
+            rate, dec = float(odr_hz), 1
+        if bw is not None and not bw < 0.45 * rate:
+            bw = None  # at or above the Nyquist rate of the filter: the output aliases, unfiltered
+        lsb = self.range_for(range_dps).rad_per_lsb if range_dps is not None else 0.0
+        return Shaping(rate_hz=rate, bandwidth_hz=bw, order=self.lpf_order, decimation=dec, lsb=lsb)
+
     def decode(self, read_reg) -> tuple[Range | None, float | None, Lpf | None]:
         """(range, ODR in Hz or None when off, lpf) from a register reader."""
         rng = self.range_from_code(self.range_bits.get(read_reg(self.range_bits.reg)))
@@ -336,11 +370,13 @@ MPU6050 = ChipSpec(
     odr_bits=None,
     odrs=(),
     lpf_bits=Bits(MPU6050_CONFIG, 0, 3),
-    # RM §4.3 DLPF_CFG table (gyroscope bandwidth, Fs):
-    lpfs=(Lpf(0, bw_hz=256, base_hz=8000), Lpf(1, bw_hz=188, base_hz=1000),
-          Lpf(2, bw_hz=98, base_hz=1000), Lpf(3, bw_hz=42, base_hz=1000),
-          Lpf(4, bw_hz=20, base_hz=1000), Lpf(5, bw_hz=10, base_hz=1000),
-          Lpf(6, bw_hz=5, base_hz=1000), Lpf(7, bw_hz=None, base_hz=8000)),  # 7: reserved
+    # RM §4.3 DLPF_CFG table (gyroscope bandwidth, delay, Fs); the filter structure is
+    # not published: modelled as a first-order low-pass at the bandwidth (docs/chips.md)
+    lpfs=(Lpf(0, bw_hz=256, base_hz=8000, delay_ms=0.98), Lpf(1, bw_hz=188, base_hz=1000, delay_ms=1.9),
+          Lpf(2, bw_hz=98, base_hz=1000, delay_ms=2.8), Lpf(3, bw_hz=42, base_hz=1000, delay_ms=4.8),
+          Lpf(4, bw_hz=20, base_hz=1000, delay_ms=8.3), Lpf(5, bw_hz=10, base_hz=1000, delay_ms=13.4),
+          Lpf(6, bw_hz=5, base_hz=1000, delay_ms=18.6), Lpf(7, bw_hz=None, base_hz=8000)),  # 7: reserved
+    lpf_default=0,  # RM §3: CONFIG resets to 0x00
     divider_bits=Bits(MPU6050_SMPLRT_DIV, 0, 8),
     drdy=(MPU6050_INT_STATUS, 0x01),
     drdy_clear_on_read=True,
@@ -426,6 +462,9 @@ ICM42688P = ChipSpec(
           Lpf(3, divisor=8, floor_hz=400), Lpf(4, divisor=10, floor_hz=400),
           Lpf(5, divisor=16, floor_hz=400), Lpf(6, divisor=20, floor_hz=400),
           Lpf(7, divisor=40, floor_hz=400), Lpf(14), Lpf(15)),
+    # §14.36 GYRO_CONFIG1 GYRO_UI_FILT_ORD resets to 01 = 2nd order (the driver keeps it)
+    lpf_order=2,
+    lpf_default=1,  # GYRO_ACCEL_CONFIG0 resets to 0x11
     divider_bits=None,
     drdy=(ICM42688_INT_STATUS, 0x08),
     drdy_clear_on_read=True,
@@ -507,8 +546,12 @@ LSM6DSO = ChipSpec(
     odrs=(Odr(12.5, 0x1), Odr(26, 0x2), Odr(52, 0x3), Odr(104, 0x4), Odr(208, 0x5),
           Odr(416, 0x6), Odr(833, 0x7), Odr(1666, 0x8), Odr(3332, 0x9), Odr(6664, 0xA)),
     lpf_bits=Bits(LSM6DSO_CTRL6_C, 0, 3),
-    # §9.17 FTYPE: bandwidth depends on ODR (table 60); UNCONFIRMED values, codes only
-    lpfs=tuple(Lpf(c) for c in range(8)),
+    # §9.17 FTYPE: the LPF1 bandwidth depends on ODR (table 60). UNCONFIRMED: the
+    # table's values are not typed in; every code is modelled with the chain's
+    # cut-off of about ODR/4 for ODR <= 833 Hz (docs/chips.md)
+    lpfs=tuple(Lpf(c, by_odr=tuple((o, o / 4.0) for o in (12.5, 26, 52, 104, 208, 416, 833)))
+               for c in range(8)),
+    lpf_default=0,
     divider_bits=None,
     drdy=(LSM6DSO_STATUS_REG, 0x02),
     drdy_clear_on_read=False,  # GDA clears when the output registers are read
@@ -650,8 +693,12 @@ L3GD20H = ChipSpec(
     # (the 12.5/25/50 Hz rates with LOW_ODR = 1 are not offered)
     odrs=(Odr(100, 0b00), Odr(200, 0b01), Odr(400, 0b10), Odr(800, 0b11)),
     lpf_bits=Bits(L3GD20H_CTRL1, 4, 2),
-    # BW [1:0]: cut-off depends on DR (table 21). UNCONFIRMED cut-offs, codes only
-    lpfs=tuple(Lpf(c) for c in range(4)),
+    # §7.2 table 21 "DR and BW configuration setting" (LOW_ODR = 0), cut-off [Hz] per
+    # BW code at DR 100/200/400/800 Hz; the filter is modelled as first order
+    lpfs=tuple(Lpf(c, by_odr=((100, (12.5, 25, 25, 25)[c]), (200, (12.5, 25, 50, 70)[c]),
+                              (400, (20, 25, 50, 110)[c]), (800, (30, 35, 50, 100)[c])))
+               for c in range(4)),
+    lpf_default=0,
     divider_bits=None,
     drdy=(L3GD20H_STATUS, 0x08),
     drdy_clear_on_read=False,  # ZYXDA clears when the output registers are read

@@ -53,6 +53,9 @@ class NoiseCoefficients:
     method: str                       # "slope" | "fit"
     tau_B: float = math.nan           # τ of the Allan minimum [s]
     sigma: dict = field(default_factory=dict)   # 1-σ uncertainty per term (fit), SI
+    interval: dict = field(default_factory=dict)   # term -> (lo, hi), 68 % interval, SI
+    tau_range: dict = field(default_factory=dict)  # term -> (τ first, τ last) used [s]
+    notes: dict = field(default_factory=dict)      # term -> why it is not identified
 
     def in_units(self) -> dict:
         """Report units: N °/√h, B °/h, K °/h/√h, Q µrad... and N in rad/s/√Hz."""
@@ -115,14 +118,40 @@ def _usable(res: AllanResult):
     return res.taus[ok], res.dev[ok], res.edf[ok]
 
 
-def _local_slopes(log_t, log_s, half_width):
-    """Least-squares slope of log σ vs log τ over ±half_width decades."""
-    out = np.full(log_t.shape, np.nan)
-    for i, c in enumerate(log_t):
-        sel = np.abs(log_t - c) <= half_width + 1e-12
-        if sel.sum() >= 2:
-            out[i] = np.polyfit(log_t[sel], log_s[sel], 1)[0]
-    return out
+#: Model tolerance on a log-log slope: a term's region may hold this much of a
+#: neighbouring term's slope (mixtures at the region's ends), beyond the
+#: statistical interval of the slope itself.
+SLOPE_TOL = 0.1
+#: A run of local slopes must span at least this many τ steps to be a region
+#: (a single −1 step from a 2× sample-and-hold is no quantization region).
+MIN_STEPS = 2
+#: A region's end-to-end slope must be known to ±0.4 at 68 % (a little less than
+#: the spacing of the nominal slopes), or it cannot tell its term from a neighbour.
+SLOPE_RESOLUTION = 0.4
+
+
+def _log_var(edf):
+    """Variance of ln σ̂ for σ̂² ~ σ² χ²(edf)/edf: ≈ 1/(2 edf) (NIST SP 1065 §5.3)."""
+    return 1.0 / (2.0 * np.maximum(edf, 0.5))
+
+
+def _diff_var(v_a, v_b):
+    """Variance of ln σ̂_b − ln σ̂_a for two τ of one record.
+
+    Overlapping estimates at τ_a < τ_b share data; they are modelled as nested
+    (the longer-τ estimate holds the information of the shorter one plus an
+    independent part), Cov = min(v_a, v_b), so Var = |v_b − v_a|, floored at a
+    quarter of v_a + v_b for two nearly equal τ."""
+    return np.maximum(np.abs(v_b - v_a), 0.25 * (v_a + v_b))
+
+
+def local_slopes(res: AllanResult):
+    """Log-log slopes between neighbouring τ and their standard errors:
+    (τ_left, τ_right, slope, se), arrays of length len(res) − 1."""
+    taus, dev, edf = _usable(res)
+    lt, ls, v = np.log(taus), np.log(dev), _log_var(edf)
+    d = np.diff(lt)
+    return taus[:-1], taus[1:], np.diff(ls) / d, np.sqrt(_diff_var(v[:-1], v[1:])) / d
 
 
 def _runs(mask):
@@ -137,34 +166,156 @@ def _runs(mask):
     return runs
 
 
-def slope_coefficients(res: AllanResult, tol: float = 0.15,
-                       half_width: float = 0.35) -> NoiseCoefficients:
-    """Slope read-off (IEEE Std 952 Annex C): for Q, N, K, R fit a line of the
-    nominal slope, weighted by edf, over the longest run of τ whose local slope
-    (over ±half_width decades) is within tol of it, and evaluate it at the
-    reference τ; B = σ_min / 0.6643 when the minimum is interior. NaN if a
-    term's slope never appears."""
+#: Columns of σ²(τ) fitted with a term over its region: the term first, then
+#: the shape of its leading neighbour (IEEE Std 952 C.1–C.5 forms).
+_CORRECTED = {"N": ("N", "shaping")}
+
+
+def _gls(taus, s2, v, names, iterations: int = 3):
+    """Generalised least squares of σ̂²(τ) on the columns ``names`` (see _design;
+    "shaping" is 1/τ² of either sign). Cov(σ̂²_k, σ̂²_l) = 4 m_k m_l min(v_k, v_l):
+    the nested model of _diff_var in the variance domain, m the model σ²."""
+    cols = {"shaping": 1.0 / taus ** 2}
+    X = np.column_stack([cols[k] if k in cols else _design(taus, k)[:, 0] for k in names])
+    model = s2.copy()
+    nested = 4.0 * np.minimum(v[:, None], v[None, :])
+    for _ in range(iterations):
+        C = nested * np.outer(model, model)
+        L = np.linalg.cholesky(C)
+        Xw = np.linalg.solve(L, X)
+        yw = np.linalg.solve(L, s2)
+        beta, *_ = np.linalg.lstsq(Xw, yw, rcond=None)
+        new = X @ beta
+        model = np.where(new > 0, new, s2)
+    cov = np.linalg.pinv(Xw.T @ Xw)
+    return beta, cov
+
+
+def _level(log_t, log_s, v, mu, sl, z):
+    """Fixed-slope line through points ``sl``: edf-weighted mean level of
+    ln σ − μ ln τ and its standard error under the nested covariance model."""
+    w = 1.0 / v[sl]
+    level = float(np.sum(w * (log_s[sl] - mu * log_t[sl])) / w.sum())
+    vv = v[sl]
+    cov = np.minimum(vv[:, None], vv[None, :])
+    se = math.sqrt(float(w @ cov @ w)) / float(w.sum())
+    return level, se
+
+
+_SLOPE_NAMES = {"Q": "−1", "N": "−½", "K": "+½", "R": "+1"}
+
+
+def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0) -> NoiseCoefficients:
+    """Region read-off (IEEE Std 952 Annex C; DESIGN.md §4), the default method.
+
+    The local log-log slope between neighbouring τ and its standard error (from
+    the edf of each point) decide where each term dominates: a step belongs to a
+    term of nominal slope μ when |slope − μ| ≤ z·se + tol. A region is a run of
+    at least MIN_STEPS such steps whose end-to-end slope is resolved to
+    ±SLOPE_RESOLUTION; of several, the one with the most information (Σ edf).
+
+    - Q, N, K, R: a line of the nominal slope fitted (weights edf) over the
+      region, read at τ = √3, 1, 3, √2 s.
+    - B: σ_min / 0.6643 at the minimum of the curve, when the minimum is interior
+      and a step next to it is flat (slope 0 within z·se + tol).
+
+    Each term has a 68 % interval (``interval``), the τ-range used
+    (``tau_range``), or NaN and a reason (``notes``). Short-τ shaping (filter
+    roll-off, sample-and-hold, decimation) has slopes of none of the terms, so it
+    never sets one."""
     taus, dev, edf = _usable(res)
-    log_t, log_s = np.log10(taus), np.log10(dev)
-    slopes = _local_slopes(log_t, log_s, half_width)
-    values = {}
+    log_t, log_s, v = np.log(taus), np.log(dev), _log_var(edf)
+    values, interval, tau_range, notes = {}, {}, {}, {}
+    if taus.size < 3:
+        for name in "QNBKR":
+            values[name] = math.nan
+            notes[name] = f"only {taus.size} τ with a non-zero deviation"
+        return NoiseCoefficients(method="slope", notes=notes, **values)
+    _, _, slope, se = local_slopes(res)
+    zscale = z
+    regions = {}
     for name, (mu, tau_ref) in SLOPES.items():
         if name == "B":
             continue
-        best = max(_runs(np.abs(slopes - mu) <= tol),
-                   key=lambda r: (edf[r[0]:r[1]].sum(), r[1] - r[0]), default=None)
+        ok = np.abs(slope - mu) <= zscale * se + tol
+        best, why = None, None
+        for a, b in _runs(ok):               # steps a..b-1 join points a..b
+            if b - a < MIN_STEPS:
+                why = why or (f"slope {_SLOPE_NAMES[name]} seen over {b - a} τ step only "
+                              f"(τ {taus[a]:.3g}–{taus[b]:.3g} s)")
+                continue
+            span = log_t[b] - log_t[a]
+            s_end = (log_s[b] - log_s[a]) / span
+            se_end = math.sqrt(float(_diff_var(v[a], v[b]))) / span
+            if zscale * se_end > SLOPE_RESOLUTION or abs(s_end - mu) > zscale * se_end + tol:
+                why = why or (f"τ {taus[a]:.3g}–{taus[b]:.3g} s: end-to-end slope {s_end:.2f} ± "
+                              f"{se_end:.2f} does not resolve {_SLOPE_NAMES[name]}")
+                continue
+            # The end points of a run border another regime (a filter roll-off,
+            # the next term): only points with the slope on both sides are used.
+            a, b = a + (a > 0), b - (b < taus.size - 1)
+            if b - a < 1:
+                why = why or (f"slope {_SLOPE_NAMES[name]} seen at τ {taus[a]:.3g} s only, between "
+                              "other regimes")
+                continue
+            info = float(edf[a:b + 1].sum())
+            if best is None or info > best[0]:
+                best = (info, a, b)
         if best is None:
             values[name] = math.nan
+            notes[name] = why or f"no τ-region with slope {_SLOPE_NAMES[name]}"
             continue
-        sl = slice(*best)
-        level = np.average(log_s[sl] - mu * log_t[sl], weights=edf[sl])
-        values[name] = 10.0 ** (level + mu * math.log10(tau_ref))
-    i_min = int(np.argmin(dev))
-    interior = 0 < i_min < dev.size - 1 and abs(slopes[i_min]) <= tol
-    b = dev[i_min] / B_FLOOR if interior else math.nan
-    return NoiseCoefficients(Q=values["Q"], N=values["N"], B=b, K=values["K"],
-                             R=values["R"], method="slope",
-                             tau_B=float(taus[i_min]) if interior else math.nan)
+        regions[name] = best[1:]
+    for name, (mu, tau_ref) in SLOPES.items():
+        if name not in regions:
+            continue
+        a, b = regions[name]
+        sl = slice(a, b + 1)
+        if name in _CORRECTED and b - a + 1 > len(_CORRECTED[name]):
+            # The term with its leading neighbour (docs/allan.md): N with the 1/τ²
+            # decay of output shaping, so a filter or sample-and-hold at the start
+            # of the region does not bend the line.
+            beta, cov = _gls(taus[sl], dev[sl] ** 2, v[sl], _CORRECTED[name])
+            c2, sd2 = beta[0], math.sqrt(max(cov[0, 0], 0.0))
+            if c2 > 0:
+                values[name] = math.sqrt(c2)
+                interval[name] = (math.sqrt(max(c2 - z * sd2, 0.0)), math.sqrt(c2 + z * sd2))
+                tau_range[name] = (float(taus[a]), float(taus[b]))
+                continue
+        level, lse = _level(log_t, log_s, v, mu, sl, z)
+        ref = level + mu * math.log(tau_ref)
+        values[name] = math.exp(ref)
+        interval[name] = (math.exp(ref - z * lse), math.exp(ref + z * lse))
+        tau_range[name] = (float(taus[a]), float(taus[b]))
+    # B: the flat minimum.
+    i = int(np.argmin(dev))
+    tau_b = math.nan
+    if i == 0:
+        values["B"], notes["B"] = math.nan, "the curve rises from the shortest τ: no minimum"
+    elif i == dev.size - 1:
+        values["B"], notes["B"] = math.nan, (f"the curve still falls at the longest τ ({taus[i]:.3g} s): "
+                                             "record too short to show the bias-instability floor")
+    else:
+        flat = np.abs(slope) <= zscale * se + tol
+        if not (flat[i - 1] or flat[i]):
+            values["B"], notes["B"] = math.nan, (f"minimum at τ {taus[i]:.3g} s is not flat "
+                                                 f"(slopes {slope[i - 1]:.2f}, {slope[i]:.2f})")
+        else:
+            a = i if not flat[i - 1] else next(j for j in range(i - 1, -1, -1) if j == 0 or not flat[j - 1])
+            b = i if not flat[i] else next(j for j in range(i + 1, dev.size) if j == dev.size - 1 or not flat[j])
+            values["B"] = dev[i] / B_FLOOR
+            lo, hi = _bounds_at(res, taus[i])
+            interval["B"] = (lo / B_FLOOR, hi / B_FLOOR)
+            tau_range["B"] = (float(taus[a]), float(taus[b]))
+            tau_b = float(taus[i])
+    return NoiseCoefficients(method="slope", tau_B=tau_b, interval=interval, tau_range=tau_range,
+                             notes=notes, **values)
+
+
+def _bounds_at(res: AllanResult, tau: float) -> tuple[float, float]:
+    """(lower, upper) confidence bounds of ``res`` at its τ nearest ``tau``."""
+    k = int(np.argmin(np.abs(res.taus - tau)))
+    return float(res.dev_lo[k]), float(res.dev_hi[k])
 
 
 def _design(taus, names):
