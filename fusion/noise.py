@@ -131,8 +131,11 @@ SLOPE_RESOLUTION = 0.4
 
 
 def _log_var(edf):
-    """Variance of ln σ̂ for σ̂² ~ σ² χ²(edf)/edf: ≈ 1/(2 edf) (NIST SP 1065 §5.3)."""
-    return 1.0 / (2.0 * np.maximum(edf, 0.5))
+    """Variance of ln σ̂ for σ̂² ~ σ² χ²(edf)/edf (NIST SP 1065 §5.3): ψ′(edf/2)/4,
+    ψ′ the trigamma function (Var ln χ²_ν = ψ′(ν/2)); ≈ 1/(2 edf) for large edf."""
+    from scipy.special import polygamma
+
+    return polygamma(1, np.maximum(edf, 0.5) / 2.0) / 4.0
 
 
 def _diff_var(v_a, v_b):
@@ -266,16 +269,60 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
             notes[name] = why or f"no τ-region with slope {_SLOPE_NAMES[name]}"
             continue
         regions[name] = best[1:]
+    # B: the flat minimum.
+    i = int(np.argmin(dev))
+    tau_b = math.nan
+    if i == 0:
+        values["B"], notes["B"] = math.nan, "the curve rises from the shortest τ: no minimum"
+    else:
+        flat = np.append(np.abs(slope) <= zscale * se + tol, False)
+        a, b = i, i
+        while a > 0 and flat[a - 1]:
+            a -= 1
+        while b < dev.size - 1 and flat[b]:
+            b += 1
+        if i == dev.size - 1 and not flat[i - 1]:
+            values["B"], notes["B"] = math.nan, (f"the curve still falls at the longest τ ({taus[i]:.3g} s): "
+                                                 "record too short to show the bias-instability floor")
+        elif not _resolved_flat(log_t, log_s, v, a, b, z, tol):
+            values["B"], notes["B"] = math.nan, (f"minimum at τ {taus[i]:.3g} s: no flat region around it "
+                                                 f"over {MIN_STEPS} or more τ steps, resolved from the "
+                                                 "neighbouring slopes")
+        else:
+            values["B"] = float(dev[i]) / B_FLOOR
+            lo, hi = _bounds_at(res, taus[i])
+            interval["B"] = (lo / B_FLOOR, hi / B_FLOOR)
+            tau_range["B"] = (float(taus[a]), float(taus[b]))
+            tau_b = float(taus[i])
+    if "K" not in regions and math.isfinite(tau_b):
+        # A rise from the floor that has not yet reached a clean +½ run: K is seen
+        # when the curve rises from the minimum to the longest τ beyond its
+        # interval (fitted below as the floor plus the +½ line).
+        a, b = int(np.searchsorted(taus, tau_b)), taus.size - 1
+        if b - a >= MIN_STEPS:
+            span = log_t[b] - log_t[a]
+            s_end = (log_s[b] - log_s[a]) / span
+            se_end = math.sqrt(float(_diff_var(v[a], v[b]))) / span
+            if s_end - zscale * se_end > 0:
+                regions["K"] = (a, b)
+                notes.pop("K", None)
     for name, (mu, tau_ref) in SLOPES.items():
         if name not in regions:
             continue
         a, b = regions[name]
         sl = slice(a, b + 1)
-        if name in _CORRECTED and b - a + 1 > len(_CORRECTED[name]):
+        cols = _CORRECTED.get(name, ())
+        if name == "K" and math.isfinite(tau_b) and tau_b < taus[a]:
+            # K with the floor it rises from, fitted from the minimum on: the points
+            # near the minimum carry the most edf and hold B's share of σ².
+            a = int(np.searchsorted(taus, tau_b))
+            sl = slice(a, b + 1)
+            cols = ("K", "B")
+        if cols and b - a + 1 > len(cols):
             # The term with its leading neighbour (docs/allan.md): N with the 1/τ²
             # decay of output shaping, so a filter or sample-and-hold at the start
             # of the region does not bend the line.
-            beta, cov = _gls(taus[sl], dev[sl] ** 2, v[sl], _CORRECTED[name])
+            beta, cov = _gls(taus[sl], dev[sl] ** 2, v[sl], cols)
             c2, sd2 = beta[0], math.sqrt(max(cov[0, 0], 0.0))
             if c2 > 0:
                 values[name] = math.sqrt(c2)
@@ -287,29 +334,20 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
         values[name] = math.exp(ref)
         interval[name] = (math.exp(ref - z * lse), math.exp(ref + z * lse))
         tau_range[name] = (float(taus[a]), float(taus[b]))
-    # B: the flat minimum.
-    i = int(np.argmin(dev))
-    tau_b = math.nan
-    if i == 0:
-        values["B"], notes["B"] = math.nan, "the curve rises from the shortest τ: no minimum"
-    elif i == dev.size - 1:
-        values["B"], notes["B"] = math.nan, (f"the curve still falls at the longest τ ({taus[i]:.3g} s): "
-                                             "record too short to show the bias-instability floor")
-    else:
-        flat = np.abs(slope) <= zscale * se + tol
-        if not (flat[i - 1] or flat[i]):
-            values["B"], notes["B"] = math.nan, (f"minimum at τ {taus[i]:.3g} s is not flat "
-                                                 f"(slopes {slope[i - 1]:.2f}, {slope[i]:.2f})")
-        else:
-            a = i if not flat[i - 1] else next(j for j in range(i - 1, -1, -1) if j == 0 or not flat[j - 1])
-            b = i if not flat[i] else next(j for j in range(i + 1, dev.size) if j == dev.size - 1 or not flat[j])
-            values["B"] = dev[i] / B_FLOOR
-            lo, hi = _bounds_at(res, taus[i])
-            interval["B"] = (lo / B_FLOOR, hi / B_FLOOR)
-            tau_range["B"] = (float(taus[a]), float(taus[b]))
-            tau_b = float(taus[i])
     return NoiseCoefficients(method="slope", tau_B=tau_b, interval=interval, tau_range=tau_range,
                              notes=notes, **values)
+
+
+def _resolved_flat(log_t, log_s, v, a, b, z, tol) -> bool:
+    """Points a..b make a floor: MIN_STEPS or more steps whose end-to-end slope is
+    resolved as 0 (to ±SLOPE_RESOLUTION at 68 %)."""
+    if b - a < MIN_STEPS:
+        return False
+    span = log_t[b] - log_t[a]
+    s_end = (log_s[b] - log_s[a]) / span
+    se_end = math.sqrt(float(_diff_var(v[a], v[b]))) / span
+    # nearer 0 than the ±½ of the neighbouring terms, and 0 within its interval
+    return z * se_end <= SLOPE_RESOLUTION and abs(s_end) < 0.25 and abs(s_end) <= z * se_end + tol
 
 
 def _bounds_at(res: AllanResult, tau: float) -> tuple[float, float]:

@@ -1,6 +1,7 @@
 """IEEE Std 952 coefficients recovered from synthetic gyro records whose
 parameters are known by construction."""
 
+import functools
 import math
 
 import numpy as np
@@ -141,3 +142,157 @@ def test_kalibr_yaml(tmp_path):
     assert "accelerometer_noise_density" not in fields
     with pytest.raises(BadInput, match="gyroscope_random_walk"):
         noise.kalibr_imu_yaml(noise.NoiseCoefficients(0, 1e-4, 0, math.nan, 0, "slope"), 100.0)
+
+
+# --------------------------------------------------------------------------- shaped outputs
+# Emulated static channels shaped as each part's output chain (drivers.chips
+# output_shaping): white rate noise at the filter's rate through the modelled
+# low-pass, decimated to the ODR, quantised; bias instability and rate random
+# walk (far below every filter's bandwidth) added at the ODR.
+
+from drivers import chips                        # noqa: E402
+from hil.errormodel import ErrorModel, ErrorProcess  # noqa: E402
+from hil.shaping import Shaper, hold_repeat      # noqa: E402
+
+SH_RATE = 100.0
+SH_ROWS = 1 << 17
+SH_CH = 8
+SH_N = noise.from_deg_per_sqrt_hour(0.15)
+SH_B = noise.from_deg_per_hour(4.0)
+SH_K = noise.from_deg_per_hour_sqrt_hour(12.3)   # in test_b_and_k_through_shaping
+
+
+def shaped(shaping, rows=SH_ROWS, channels=SH_CH, seed=0, hold=1):
+    white = ErrorProcess(ErrorModel(arw=SH_N), channels, shaping.rate_hz, seed=seed).noise(
+        rows * shaping.decimation // hold)
+    y = Shaper(shaping, channels).process(white)
+    y = hold_repeat(y, hold)
+    return y + colored(shaping.odr_hz * hold, y.shape[0], channels, seed + 1)
+
+
+@functools.lru_cache(maxsize=4)
+def colored(rate, rows, channels, seed):
+    """Bias instability + rate random walk at the output rate (shared by the settings)."""
+    model = ErrorModel(bias_instability=SH_B, bi_per_decade=2)
+    return ErrorProcess(model, channels, rate, seed=seed).noise(rows)
+
+
+SETTINGS = [  # (part, ODR, low-pass code): the reset (or driver-default) code and one other
+    (chips.MPU6050, 100.0, 3), (chips.MPU6050, 100.0, 2),
+    (chips.ICM42688P, 200.0, None), (chips.ICM42688P, 200.0, 5),
+    (chips.LSM6DSO, 104.0, None), (chips.LSM6DSO, 52.0, 2),
+    (chips.BMI088_GYRO, 100.0, 0x05), (chips.BMI088_GYRO, 100.0, 0x07),
+    (chips.L3GD20H, 100.0, None), (chips.L3GD20H, 100.0, 1),
+]
+
+
+def output_arw(shaping):
+    """N of the shaped output, from the chain's own design (scipy): white noise of
+    density N through the low-pass H, decimated by D without anti-aliasing, has the
+    density N·√(Σ_k |H(e^{j2πk/D})|²) (the aliases folded onto 0 Hz), plus the LSB's
+    white quantisation noise lsb²/12 per sample."""
+    from scipy.signal import sosfreqz
+
+    gain2 = 1.0
+    if shaping.bandwidth_hz is not None:
+        from hil.shaping import butterworth_sos
+
+        sos = butterworth_sos(shaping.order, shaping.bandwidth_hz, shaping.rate_hz)
+        _, h = sosfreqz(sos, worN=2 * np.pi * np.arange(shaping.decimation) / shaping.decimation)
+        gain2 = float(np.sum(np.abs(h) ** 2))
+    return math.sqrt(SH_N ** 2 * gain2 + shaping.lsb ** 2 / 12.0 / shaping.odr_hz)
+
+
+def medians(ys, rate):
+    cs = [noise.slope_coefficients(allan.oadev(ys[:, c], rate)) for c in range(ys.shape[1])]
+    for c in cs:   # every present term is identified, never 0
+        assert math.isfinite(c.N) and c.N > 0, c.notes
+    return float(np.median([c.N for c in cs]))
+
+
+@pytest.mark.parametrize("part,odr,code", SETTINGS, ids=[f"{p.part}-{o:g}-{c}" for p, o, c in SETTINGS])
+def test_region_readoff_recovers_terms_through_each_chip_filter(part, odr, code):
+    sh = part.output_shaping(odr, code, range_dps=250 if part is not chips.L3GD20H else 245)
+    assert sh.bandwidth_hz is None or sh.bandwidth_hz <= odr
+    n = medians(shaped(sh, rows=int(SH_ROWS * odr / SH_RATE)), sh.odr_hz)
+    assert rel(n, output_arw(sh)) < 0.10, (n / output_arw(sh), output_arw(sh) / SH_N)
+
+
+def test_b_and_k_through_shaping():
+    """B and K (the long-τ terms) through a slow part's output chain: 8 channels of
+    11.6 h at 12.5 Hz (LSM6DSO, its modelled low-pass), floor from ~12 s to ~500 s."""
+    sh = chips.LSM6DSO.output_shaping(12.5, None, range_dps=250)
+    rows, C = 1 << 19, 8
+    y = Shaper(sh, C).process(ErrorProcess(ErrorModel(arw=SH_N), C, sh.rate_hz, seed=3).noise(rows))
+    y += ErrorProcess(ErrorModel(bias_instability=SH_B, rrw=SH_K, bi_tau=(1.0, 1e4), bi_per_decade=1),
+                      C, sh.odr_hz, seed=4).noise(rows)
+    cs = [noise.slope_coefficients(allan.oadev(y[:, c], sh.odr_hz)) for c in range(C)]
+    for c in cs:
+        assert all(math.isfinite(getattr(c, k)) and getattr(c, k) > 0 for k in "NBK"), c.notes
+        assert all(k in c.interval and k in c.tau_range for k in "NBK")
+    n, b, k = (float(np.median([getattr(c, t) for c in cs])) for t in "NBK")
+    assert rel(n, output_arw(sh)) < 0.10 and rel(b, SH_B) < 0.25 and rel(k, SH_K) < 0.30, \
+        (n / output_arw(sh), b / SH_B, k / SH_K)
+    fit = [noise.fit_coefficients(allan.oadev(y[:, c], sh.odr_hz)) for c in range(C)]
+    assert all(f.B > 0 for f in fit)       # the cross-check does not zero B here either
+
+
+def test_two_fold_sample_and_hold_is_not_read_as_noise():
+    """A host polling twice per output update: the first octaves are not −½ (the
+    curve is held flat, then falls steeper), so they must not set N."""
+    from hil.shaping import Shaping
+
+    sh = Shaping(rate_hz=50.0)       # a 50 Hz ODR polled at 100 Hz
+    y = shaped(sh, hold=2)
+    _, _, slope, _ = noise.local_slopes(allan.oadev(y[:, 0], 2 * sh.odr_hz))
+    assert slope[0] > -0.25 and slope[1] - slope[0] < -0.3     # flat, then falling faster
+    n = medians(y, 2 * sh.odr_hz)
+    assert rel(n, SH_N) < 0.10, n / SH_N
+    fit = noise.fit_coefficients(allan.oadev(y[:, 0], 2 * sh.odr_hz))
+    assert rel(fit.N, SH_N) > 0.15          # the global fit is bent by the hold
+
+
+def test_intervals_cover_the_configured_values(capsys):
+    """68 % intervals of N cover the configured value in 60-76 % of 256 channels.
+    B's interval (the χ² interval of σ_min, NIST SP 1065 §5.3) is printed: it is
+    not narrower than 68 % (the pick of the minimum is not in it, so it is wider
+    than nominal in this set-up)."""
+    rate, rows, C = 10.0, 1 << 14, 256
+    n_true, b_true = 1e-3, 2e-4
+    model = ErrorModel(arw=n_true, bias_instability=b_true, bi_tau=(1.0, 1e5))
+    y = ErrorProcess(model, C, rate, seed=11).noise(rows)
+    hit = {"N": 0, "B": 0}
+    seen = {"N": 0, "B": 0}
+    for c in range(C):
+        co = noise.slope_coefficients(allan.oadev(y[:, c], rate))
+        for k, true in (("N", n_true), ("B", b_true)):
+            if k in co.interval:
+                seen[k] += 1
+                lo, hi = co.interval[k]
+                hit[k] += lo <= true <= hi
+    cov = {k: hit[k] / seen[k] for k in hit}
+    with capsys.disabled():
+        print(f"\ninterval coverage over {C} channels: N {cov['N']:.3f} ({seen['N']} identified), "
+              f"B {cov['B']:.3f} ({seen['B']} identified)")
+    assert seen["N"] == C and seen["B"] >= 0.4 * C
+    assert 0.60 <= cov["N"] <= 0.76 and cov["B"] >= 0.60, cov
+
+
+def test_readoffs_agree_with_allantools_and_an_ieee952_readoff():
+    """Independent reference: allantools' OADEV and an IEEE 952 Annex C read-off
+    written here (σ at τ = 1 s on the −½ line; σ_min/0.6643)."""
+    import allantools
+
+    sh = chips.L3GD20H.output_shaping(100.0, 1)
+    y = shaped(sh, channels=1, seed=5)[:, 0]
+    ours = noise.slope_coefficients(allan.oadev(y, sh.odr_hz))
+    taus, dev, _, _ = allantools.oadev(y, rate=sh.odr_hz, data_type="freq", taus="octave")[:4]
+    # −½ line: mean of σ·√τ over the octaves where σ√τ is flat to 3 % of its neighbour
+    sq = dev * np.sqrt(taus)
+    flat = [i for i in range(1, len(sq) - 1) if abs(sq[i + 1] / sq[i] - 1) < 0.05 and
+            abs(sq[i] / sq[i - 1] - 1) < 0.05 and taus[i] < 5.0]
+    n_ref = float(np.mean(sq[flat]))
+    assert rel(ours.N, n_ref) < 0.02, ours.N / n_ref
+    if math.isfinite(ours.B):
+        b_ref = float(dev.min()) / math.sqrt(2 * math.log(2) / math.pi)
+        assert rel(ours.B, b_ref) < 0.02, ours.B / b_ref

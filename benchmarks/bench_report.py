@@ -1,0 +1,85 @@
+"""`hil report` on 6 channels × 1e6 samples (target ≤ 15 s on one core), beside
+allantools' OADEV of the same channels, in one process.
+
+The log holds a realistic static record: white rate noise through a first-order
+12.5 Hz low-pass at 100 Hz (L3GD20H, BW code 00), quantised at the ±245 °/s LSB,
+plus bias instability and rate random walk. The report runs in-process through
+the CLI (read, Allan deviations, region read-off, five-term fit, subsets,
+plots, files). allantools computes only the six overlapping Allan deviations
+(no coefficients, plots or files): the ratio says what the whole report costs
+against the one statistic a user would otherwise compute.
+
+    python benchmarks/bench_report.py [--samples 1e6] [--channels 6]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/benchmarks/", 1)[0])
+
+from drivers import chips  # noqa: E402
+from fusion.noise import from_deg_per_hour, from_deg_per_hour_sqrt_hour, from_deg_per_sqrt_hour  # noqa: E402
+from hil.block import SampleBlock  # noqa: E402
+from hil.errormodel import ErrorModel, ErrorProcess  # noqa: E402
+from hil.log import LogWriter  # noqa: E402
+from hil.shaping import Shaper  # noqa: E402
+
+
+def write_log(path: Path, n: int, channels: int) -> np.ndarray:
+    sh = chips.L3GD20H.output_shaping(100.0, 0, range_dps=245)
+    white = ErrorProcess(ErrorModel(arw=from_deg_per_sqrt_hour(0.15)), channels, sh.rate_hz, seed=1)
+    colored = ErrorProcess(ErrorModel(bias_instability=from_deg_per_hour(4.0),
+                                      rrw=from_deg_per_hour_sqrt_hour(10.0)), channels, sh.odr_hz, seed=2)
+    shaper = Shaper(sh, channels)
+    names = tuple(f"g{i:02d}.z" for i in range(channels))
+    out = []
+    step = 100_000
+    with LogWriter(path) as w:
+        for a in range(0, n, step):
+            m = min(step, n - a)
+            v = shaper.process(white.noise(m)) + colored.noise(m)
+            seq = np.arange(a, a + m, dtype=np.int64)
+            w.write_block(SampleBlock(array="bench", channels=names, t_ns=(seq + 1) * 10_000_000, values=v,
+                                      raw=np.zeros(v.shape, np.int32), status=np.zeros(v.shape, np.uint8),
+                                      seq=seq))
+            out.append(v)
+    return np.concatenate(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=float, default=1e6)
+    ap.add_argument("--channels", type=int, default=6)
+    args = ap.parse_args()
+    n, c = int(args.samples), args.channels
+    import allantools
+
+    import cli
+
+    with tempfile.TemporaryDirectory() as d:
+        log = Path(d) / "static.mcap"
+        data = write_log(log, n, c)
+        # warm the numba caches on a short log, so the timing is the report itself
+        write_log(Path(d) / "warm.mcap", 20_000, c)
+        cli.main(["report", str(Path(d) / "warm.mcap"), "-o", str(Path(d) / "warm")], standalone_mode=False)
+        t0 = time.perf_counter()
+        cli.main(["report", str(log), "-o", str(Path(d) / "report")], standalone_mode=False)
+        t_ours = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for i in range(c):
+            allantools.oadev(data[:, i], rate=100.0, data_type="freq", taus="octave")
+        t_peer = time.perf_counter() - t0
+    print(f"hil report, {c} channels x {n:.0e} samples: {t_ours:.2f} s (target <= 15 s)")
+    print(f"allantools oadev of the same {c} channels:   {t_peer:.2f} s")
+    print(f"ratio report / allantools oadev: {t_ours / t_peer:.2f}")
+
+
+if __name__ == "__main__":
+    main()
