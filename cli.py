@@ -280,8 +280,8 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
 @click.option("--array", default=None, help="Array to report on (needed if the log has several).")
 @click.option("--fused", "fused_method", default=None,
               help="Method of the fused series (default: the first found in the log).")
-@click.option("--method", "coeff_method", type=click.Choice(["fit", "slope"]), default="fit", show_default=True,
-              help="How coefficients are read from the Allan curve.")
+@click.option("--method", "coeff_method", type=click.Choice(["fit", "slope"]), default="slope", show_default=True,
+              help="How coefficients are read from the Allan curve: slope = regions the curve shows (IEEE 952), fit = five-term cross-check.")
 @click.option("--draws", type=int, default=3, show_default=True, help="Random subsets per k for the improvement.")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json) -> None:
@@ -305,7 +305,7 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
         raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
 
 
-def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="fit", draws=3):
+def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="slope", draws=3):
     """Read the log (replay), build the report (fusion), check the spec, write the files."""
     from fusion.report import build_report, check_spec, load_spec, write_report
     from hil.config import load_toml

@@ -148,6 +148,12 @@ def _diff_var(v_a, v_b):
     return np.maximum(np.abs(v_b - v_a), 0.25 * (v_a + v_b))
 
 
+def _end_slope(log_t, log_s, v, a, b):
+    """Slope of ln σ against ln τ from point a to point b and its standard error."""
+    span = log_t[b] - log_t[a]
+    return (log_s[b] - log_s[a]) / span, math.sqrt(float(_diff_var(v[a], v[b]))) / span
+
+
 def local_slopes(res: AllanResult):
     """Log-log slopes between neighbouring τ and their standard errors:
     (τ_left, τ_right, slope, se), arrays of length len(res) − 1."""
@@ -247,9 +253,7 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
                 why = why or (f"slope {_SLOPE_NAMES[name]} seen over {b - a} τ step only "
                               f"(τ {taus[a]:.3g}–{taus[b]:.3g} s)")
                 continue
-            span = log_t[b] - log_t[a]
-            s_end = (log_s[b] - log_s[a]) / span
-            se_end = math.sqrt(float(_diff_var(v[a], v[b]))) / span
+            s_end, se_end = _end_slope(log_t, log_s, v, a, b)
             if zscale * se_end > SLOPE_RESOLUTION or abs(s_end - mu) > zscale * se_end + tol:
                 why = why or (f"τ {taus[a]:.3g}–{taus[b]:.3g} s: end-to-end slope {s_end:.2f} ± "
                               f"{se_end:.2f} does not resolve {_SLOPE_NAMES[name]}")
@@ -300,9 +304,7 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
         # interval (fitted below as the floor plus the +½ line).
         a, b = int(np.searchsorted(taus, tau_b)), taus.size - 1
         if b - a >= MIN_STEPS:
-            span = log_t[b] - log_t[a]
-            s_end = (log_s[b] - log_s[a]) / span
-            se_end = math.sqrt(float(_diff_var(v[a], v[b]))) / span
+            s_end, se_end = _end_slope(log_t, log_s, v, a, b)
             if s_end - zscale * se_end > 0:
                 regions["K"] = (a, b)
                 notes.pop("K", None)
@@ -343,9 +345,7 @@ def _resolved_flat(log_t, log_s, v, a, b, z, tol) -> bool:
     resolved as 0 (to ±SLOPE_RESOLUTION at 68 %)."""
     if b - a < MIN_STEPS:
         return False
-    span = log_t[b] - log_t[a]
-    s_end = (log_s[b] - log_s[a]) / span
-    se_end = math.sqrt(float(_diff_var(v[a], v[b]))) / span
+    s_end, se_end = _end_slope(log_t, log_s, v, a, b)
     # nearer 0 than the ±½ of the neighbouring terms, and 0 within its interval
     return z * se_end <= SLOPE_RESOLUTION and abs(s_end) < 0.25 and abs(s_end) <= z * se_end + tol
 

@@ -157,7 +157,7 @@ class ReportBuilder:
         self.rows += values.shape[0]
         self.t_last = int(t_ns[-1])
 
-    def result(self, *, method: str = "fit") -> dict:
+    def result(self, *, method: str = "slope") -> dict:
         """The report as a JSON-ready dict (docs/report-schema.md)."""
         series = [self._series_dict(s) for s in self.series + ([self.fused] if self.fused else [])
                   if s.allan.n_samples > 0]
@@ -234,7 +234,14 @@ class ReportBuilder:
 def _coeff_dict(c) -> dict:
     d = {k: (None if not math.isfinite(v) else v) for k, v in c.in_units().items()}
     d["tau_B_s"] = None if not math.isfinite(c.tau_B) else c.tau_B
-    d["si"] = {k: (None if not math.isfinite(getattr(c, k)) else getattr(c, k)) for k in "QNBKR"}
+    d["si"] = {k: (None if not math.isfinite(getattr(c, k)) else float(getattr(c, k))) for k in "QNBKR"}
+    # 68 % interval [lo, hi] in SI and τ-range [s] per identified term; why a term is not
+    d["interval_si"] = {k: [float(lo), float(hi)] for k, (lo, hi) in c.interval.items()}
+    if not c.interval and c.sigma:
+        d["interval_si"] = {k: [max(float(getattr(c, k)) - e, 0.0), float(getattr(c, k)) + e]
+                            for k, e in c.sigma.items()}
+    d["tau_range_s"] = {k: [float(a), float(b)] for k, (a, b) in c.tau_range.items()}
+    d["notes"] = dict(c.notes)
     return d
 
 
@@ -269,7 +276,7 @@ def load_spec(data: dict, where: str) -> dict:
     imp = data.get("improvement", {})
     if not isinstance(imp, dict) or set(imp) - {"min_mse_ratio", "min_arw_ratio"}:
         raise BadInput(f"{where}: improvement: allowed keys are min_mse_ratio, min_arw_ratio")
-    method = data.get("method", "fit")
+    method = data.get("method", "slope")
     if method not in ("fit", "slope"):
         raise BadInput(f"{where}: method: expected 'fit' or 'slope', got {method!r}")
     return data
@@ -278,7 +285,7 @@ def load_spec(data: dict, where: str) -> dict:
 def check_spec(report: dict, spec: dict, where: str) -> list[dict]:
     """Failing rows: {series, key, value, min, max}. A spec naming a channel absent
     from the report is BadInput."""
-    method = spec.get("method", report.get("coefficient_method", "fit"))
+    method = spec.get("method", report.get("coefficient_method", "slope"))
     channel_names = [s["name"] for s in report["series"] if s["kind"] == "channel"]
     failures = []
     for target, table in spec.get("limits", {}).items():
@@ -363,8 +370,9 @@ def plot_allan(report: dict, path) -> str:
             ax.fill_between(tau, s["sigma_lo"], s["sigma_hi"], color=line.get_color(), alpha=0.2, lw=0)
             si = s["coefficients"]["fit"]["si"]
             c = NoiseCoefficients(**{k: (si[k] or 0.0) for k in "QNBKR"}, method="fit")
-            ax.loglog(tau, model_deviation(c, tau), ls="--", color=line.get_color(), lw=1,
-                      label=f"{s['name']} fit (N {s['coefficients']['fit']['N_deg_per_sqrt_h'] or 0:.3g} °/√h)")
+            ax.loglog(tau, model_deviation(c, tau), ls=":", color=line.get_color(), lw=1,
+                      label=f"{s['name']} five-term fit")
+            _draw_regions(ax, s["coefficients"]["slope"], line.get_color(), s["name"])
         ax.plot([], [], color="0.65", lw=0.7, label="channels")
         ax.set_xlabel("τ, s")
         ax.set_ylabel("Allan deviation, rad/s")
@@ -372,6 +380,25 @@ def plot_allan(report: dict, path) -> str:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     return save(fig, path, 100)
+
+
+def _draw_regions(ax, coeffs: dict, color, name: str) -> None:
+    """The region read-off's lines (IEEE 952 slope through each term's value at its
+    reference τ) over the τ-range each used, that range shaded."""
+    from fusion.noise import B_FLOOR, SLOPES
+
+    for term, (lo, hi) in coeffs.get("tau_range_s", {}).items():
+        value = coeffs["si"].get(term)
+        if value is None:
+            continue
+        mu, tau_ref = SLOPES[term]
+        t = np.geomspace(lo, hi, 16)
+        sig = np.full(t.shape, value * B_FLOOR) if term == "B" else value * (t / tau_ref) ** mu
+        ax.loglog(t, sig, ls="--", lw=1.5, color=color)
+        ax.axvspan(lo, hi, color=color, alpha=0.06, lw=0)
+        ax.annotate(term, (math.sqrt(lo * hi), float(np.sqrt(sig[0] * sig[-1]))), color=color, fontsize=8,
+                    textcoords="offset points", xytext=(0, 6))
+    ax.plot([], [], ls="--", lw=1.5, color=color, label=f"{name} regions (N {coeffs['N_deg_per_sqrt_h'] or 0:.3g} °/√h)")
 
 
 def plot_improvement(report: dict, path) -> str:
@@ -435,6 +462,17 @@ _TABLE_KEYS = (("N_deg_per_sqrt_h", "N °/√h"), ("B_deg_per_h", "B °/h"), ("K
                ("Q_urad", "Q µrad"), ("R_deg_per_h2", "R °/h²"), ("N_rad_per_s_sqrt_hz", "N rad/s/√Hz"))
 
 
+def _num(v) -> str:
+    """One CSV cell: a plain number (shortest round-trip form; numpy scalars too) or
+    empty for a missing / non-finite value."""
+    if v is None or isinstance(v, bool):
+        return ""
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    x = float(v)
+    return repr(x) if math.isfinite(x) else ""
+
+
 def _fmt(v) -> str:
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4g}"
 
@@ -458,18 +496,18 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True) -> dict:
         for m in ("fit", "slope"):
             c = s["coefficients"][m]
             rows.append(",".join([s["name"], s["axis"], s["kind"], m] +
-                                 ["" if c.get(k) is None else repr(c[k]) for k, _ in _TABLE_KEYS] + [repr(s["mse"])]))
+                                 [_num(c.get(k)) for k, _ in _TABLE_KEYS] + [_num(s["mse"])]))
     (out / "coefficients.csv").write_text("\n".join(rows) + "\n")
     files["coefficients_csv"] = str(out / "coefficients.csv")
     lines = ["series,axis,tau_s,sigma,sigma_lo,sigma_hi,edf"]
     for s in report["series"]:
-        lines += [f"{s['name']},{s['axis']},{t!r},{v!r},{lo!r},{hi!r},{e!r}"
+        lines += [",".join([s["name"], s["axis"]] + [_num(x) for x in (t, v, lo, hi, e)])
                   for t, v, lo, hi, e in zip(s["tau"], s["sigma"], s["sigma_lo"], s["sigma_hi"], s["edf"])]
     (out / "allan.csv").write_text("\n".join(lines) + "\n")
     files["allan_csv"] = str(out / "allan.csv")
     lines = ["axis,k,draws,mse,mse_min,mse_max,mse_ratio,arw_deg_per_sqrt_h,arw_ratio"]
     for axis, imp in report["improvement"].items():
-        lines += [",".join([axis] + [repr(r[c]) for c in ("k", "draws", "mse", "mse_min", "mse_max", "mse_ratio",
+        lines += [",".join([axis] + [_num(r[c]) for c in ("k", "draws", "mse", "mse_min", "mse_max", "mse_ratio",
                                                           "arw_deg_per_sqrt_h", "arw_ratio")])
                   for r in imp["table"]]
     (out / "improvement.csv").write_text("\n".join(lines) + "\n")
@@ -614,7 +652,7 @@ def _rechunk(stream):
 def build_report(stream, *, log_path: str, array: str, channels, rate: float, total_rows: int, units: str,
                  scale_factor: float | None = None, has_reference: bool = False, settle_ns: int = 0,
                  fused_method: str | None = None, fused_axes=None, draws: int = 3, seed: int = 0,
-                 method: str = "fit", progress: bool | None = None) -> dict:
+                 method: str = "slope", progress: bool | None = None) -> dict:
     """A report from ``stream`` = iterable of (SampleBlock, truth[n, 3] | None, fused[n, a] | None)
     (``replay.align.aligned`` gives exactly that)."""
     from fusion.average import channel_groups

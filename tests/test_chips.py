@@ -330,3 +330,41 @@ def test_every_part_table_is_consistent():
         for r in spec.ranges:
             # sensitivity x full scale fits in int16 (within 0.2 %)
             assert r.dps * r.lsb_per_dps <= 32768 * 1.002
+
+
+# --------------------------------------------------------------------------- output filters
+
+
+@pytest.mark.parametrize("part,odr,code,bw,rate,dec", [
+    (chips.MPU6050, 100.0, 3, 42, 1000.0, 10),      # RM §4.3: DLPF_CFG 3 = 42 Hz at 1 kHz
+    (chips.MPU6050, 1000.0, 0, 256, 8000.0, 8),     # DLPF_CFG 0 = 256 Hz at 8 kHz
+    (chips.ICM42688P, 1000.0, None, 250.0, 1000.0, 1),   # reset: ODR/4
+    (chips.ICM42688P, 200.0, 5, 25.0, 400.0, 2),    # max(400, ODR)/16
+    (chips.BMI088_GYRO, 100.0, 0x05, 12, 100.0, 1),
+    (chips.BMI088_GYRO, 200.0, 0x04, 23, 200.0, 1),
+    (chips.L3GD20H, 100.0, None, 12.5, 100.0, 1),   # table 21: DR 00, BW 00
+    (chips.L3GD20H, 400.0, 3, 110, 400.0, 1),
+])
+def test_output_shaping_follows_the_datasheet_tables(part, odr, code, bw, rate, dec):
+    sh = part.output_shaping(odr, code)
+    assert (sh.bandwidth_hz, sh.rate_hz, sh.decimation) == (bw, rate, dec)
+    assert sh.odr_hz == odr
+
+
+def test_shaper_matches_scipy_and_is_block_invariant():
+    from scipy.signal import sosfilt, sosfilt_zi
+
+    from hil.shaping import Shaper, butterworth_sos
+
+    sh = chips.ICM42688P.output_shaping(200.0, 5, range_dps=250)
+    x = np.random.default_rng(3).standard_normal((5000, 3)) * 0.01
+    sos = butterworth_sos(sh.order, sh.bandwidth_hz, sh.rate_hz)
+    zi = sosfilt_zi(sos)[:, :, None] * x[0][None, None, :]       # (sections, 2, channels)
+    ref = sosfilt(sos, x, axis=0, zi=zi)[0]
+    ref = np.rint(ref[::sh.decimation] / sh.lsb) * sh.lsb
+    whole = Shaper(sh, 3).process(x)
+    s = Shaper(sh, 3)
+    parts = np.concatenate([s.process(x[a:b]) for a, b in ((0, 7), (7, 1001), (1001, 5000))])
+    assert np.array_equal(whole, parts)
+    assert np.max(np.abs(whole - ref)) <= sh.lsb * 1.0001      # rounding ties aside, the same samples
+    assert np.mean(whole == ref) > 0.999

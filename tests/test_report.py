@@ -187,10 +187,48 @@ def test_spec_checks_every_axis_of_a_multi_axis_array():
     from fusion.report import check_spec
 
     def series(name, kind, axis, n):
-        return {"name": name, "kind": kind, "axis": axis, "coefficients": {"fit": {"N_deg_per_sqrt_h": n}}}
+        return {"name": name, "kind": kind, "axis": axis, "coefficients": {"slope": {"N_deg_per_sqrt_h": n}}}
 
     rep = {"array": "board", "improvement": {}, "series": [
         series("g00.x", "channel", "x", 0.3), series("g00.y", "channel", "y", 0.3),
         series("average", "average", "x", 5.0), series("average", "average", "y", 0.1)]}
     fails = check_spec(rep, {"limits": {"average": {"N_deg_per_sqrt_h": 1.0}}}, "spec.toml")
     assert [(f["series"], f["value"]) for f in fails] == [("average.x", 5.0)]
+
+
+def test_every_csv_cell_and_json_value_is_a_plain_number(long_log):
+    """coefficients.csv, allan.csv, improvement.csv: every cell past the name columns
+    parses as a float or is empty; report.json numeric fields are numbers or null."""
+    import csv
+
+    d, rep = long_log
+    text_cols = {"series", "axis", "kind", "method"}
+    for name in ("coefficients.csv", "allan.csv", "improvement.csv"):
+        rows = list(csv.DictReader((d / "report" / name).open()))
+        assert rows, name
+        for row in rows:
+            for col, cell in row.items():
+                if col in text_cols:
+                    continue
+                assert cell == "" or math.isfinite(float(cell)), (name, col, cell)
+                assert "np." not in cell and "(" not in cell, (name, col, cell)
+    raw = json.loads((d / "report" / "report.json").read_text())
+
+    def walk(obj, path):
+        if isinstance(obj, dict):
+            for k, v in obj.items():
+                if k not in ("notes", "name", "kind", "axis", "array", "log", "reference", "analysed",
+                             "coefficient_method", "files", "measure", "axes", "spec"):
+                    walk(v, f"{path}.{k}")
+        elif isinstance(obj, list):
+            for i, v in enumerate(obj):
+                walk(v, f"{path}[{i}]")
+        else:
+            assert obj is None or (isinstance(obj, (int, float)) and not isinstance(obj, bool)
+                                   and math.isfinite(obj)), (path, obj)
+
+    walk(raw, "report")
+    avg = next(s for s in raw["series"] if s["kind"] == "average")
+    c = avg["coefficients"]["slope"]
+    assert c["si"]["N"] > 0 and c["interval_si"]["N"][0] <= c["si"]["N"] <= c["interval_si"]["N"][1]
+    assert set(c["notes"]) | set(c["tau_range_s"]) == set("QNBKR")
