@@ -68,17 +68,19 @@ def main() -> None:
         data = write_log(log, n, c)
         # warm the numba caches on a short log, so the timing is the report itself
         write_log(Path(d) / "warm.mcap", 20_000, c)
-        cli.main(["report", str(Path(d) / "warm.mcap"), "-o", str(Path(d) / "warm")], standalone_mode=False)
-        t0 = time.perf_counter()
-        cli.main(["report", str(log), "-o", str(Path(d) / "report")], standalone_mode=False)
-        t_ours = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        cli.cli.main(args=["report", str(Path(d) / "warm.mcap"), "-o", str(Path(d) / "warm")], standalone_mode=False)
+        t0, c0 = time.perf_counter(), time.process_time()
+        cli.cli.main(args=["report", str(log), "-o", str(Path(d) / "report")], standalone_mode=False)
+        t_ours, c_ours = time.perf_counter() - t0, time.process_time() - c0
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(c):
             allantools.oadev(data[:, i], rate=100.0, data_type="freq", taus="octave")
-        t_peer = time.perf_counter() - t0
-    print(f"hil report, {c} channels x {n:.0e} samples: {t_ours:.2f} s (target <= 15 s)")
-    print(f"allantools oadev of the same {c} channels:   {t_peer:.2f} s")
-    print(f"ratio report / allantools oadev: {t_ours / t_peer:.2f}")
+        t_peer, c_peer = time.perf_counter() - t0, time.process_time() - c0
+    # CPU time of this process is what one core spends; wall time also holds the
+    # waits of a machine shared with other work.
+    print(f"hil report, {c} channels x {n:.0e} samples: {t_ours:.2f} s wall, {c_ours:.2f} s CPU (target <= 15 s)")
+    print(f"allantools oadev of the same {c} channels:   {t_peer:.2f} s wall, {c_peer:.2f} s CPU")
+    print(f"ratio report / allantools oadev (CPU): {c_ours / c_peer:.2f}")
 
 
 if __name__ == "__main__":
