@@ -614,6 +614,7 @@ class McapFileWriter:
         self._cstart: int | None = None
         self._cend = 0
         self._cindex: dict[int, list[tuple[int, int]]] = {}
+        self._cbulk: dict[int, list[np.ndarray]] = {}  # (log_time, offset) rows per channel
 
     @property
     def chunk_pending(self) -> int:
@@ -682,6 +683,46 @@ class McapFileWriter:
         if self._csize >= self.chunk_bytes:
             self.flush_chunk()
 
+    def add_message_records(self, records: np.ndarray, channel_ids: np.ndarray,
+                            log_times: np.ndarray, offsets: np.ndarray) -> None:
+        """Append ready-made Message records (opcode, length, channel, sequence,
+        times and payload already encoded) to the open chunk in one piece.
+
+        ``records`` is a uint8 buffer of whole records in log-time order;
+        ``channel_ids``, ``log_times`` and ``offsets`` (byte offset of each record
+        inside ``records``) describe them, one entry per record. The message
+        indexes, counts and time bounds are updated as :meth:`add_message` does.
+        Writers of many small fixed-layout messages (one per sample) use this.
+        """
+        k = int(channel_ids.shape[0])
+        if k == 0:
+            return
+        log_times = np.asarray(log_times, np.int64)
+        if log_times[0] < 0:
+            raise ValueError(f"log_time {int(log_times[0])} outside the unsigned 64-bit range")
+        base = self._csize
+        cids = np.asarray(channel_ids)
+        for cid in np.unique(cids).tolist():
+            sel = cids == cid
+            pairs = np.empty((int(np.count_nonzero(sel)), 2), np.uint64)
+            pairs[:, 0] = log_times[sel]
+            pairs[:, 1] = np.asarray(offsets)[sel] + base
+            self._cbulk.setdefault(cid, []).append(pairs)
+            self._counts[cid] += pairs.shape[0]
+        buf = np.ascontiguousarray(records, np.uint8)
+        self._parts.append(buf.tobytes())
+        self._csize += buf.size
+        lo, hi = int(log_times.min()), int(log_times.max())
+        if self._cstart is None or lo < self._cstart:
+            self._cstart = lo
+        self._cend = max(self._cend, hi)
+        self.message_count += k
+        if self._t_min is None or lo < self._t_min:
+            self._t_min = lo
+        self._t_max = max(self._t_max, hi)
+        if self._csize >= self.chunk_bytes:
+            self.flush_chunk()
+
     def flush_chunk(self) -> None:
         """Write the open chunk and its message indexes; flush the OS buffer."""
         if not self._parts:
@@ -703,9 +744,14 @@ class McapFileWriter:
         offsets = {}
         recs = []
         pos = idx_start
-        for cid, entries in self._cindex.items():
+        for cid in list(self._cindex) + [c for c in self._cbulk if c not in self._cindex]:
+            entries = self._cindex.get(cid, [])
             entries.sort()
-            arr = np.asarray(entries, dtype="<u8").tobytes()
+            arr = np.asarray(entries, dtype="<u8").reshape(-1, 2)
+            if cid in self._cbulk:
+                arr = np.concatenate([arr] + self._cbulk[cid])
+                arr = arr[np.lexsort((arr[:, 1], arr[:, 0]))]
+            arr = arr.astype("<u8").tobytes()
             rec = _record(OP_MESSAGE_INDEX, struct.pack("<HI", cid, len(arr)) + arr)
             offsets[cid] = pos
             pos += len(rec)

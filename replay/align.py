@@ -59,6 +59,13 @@ class _Follower:
         return out
 
 
+def follow(blocks, width: int, interpolate: bool = False) -> _Follower:
+    """A stream of ``(t_ns, rows[n, width])`` blocks, read as far as asked:
+    ``.rows_at(t)`` gives the rows at the times ``t`` (increasing over calls),
+    NaN where the stream has none (linear interpolation when ``interpolate``)."""
+    return _Follower(blocks, width, interpolate)
+
+
 def aligned(reader, array: str, *, truth: bool = True, method: str | None = None
             ) -> Iterator[tuple[SampleBlock, np.ndarray | None, np.ndarray | None]]:
     """(block, truth[n, 3] in x/y/z order or None, estimates[n, axes] or None) per sample block.
