@@ -25,6 +25,14 @@ def _print_json(obj) -> None:
     click.echo(json.dumps(strict_json(obj), indent=2, sort_keys=False, allow_nan=False))
 
 
+def _topic_option(f):
+    """``--topic T`` (repeatable) and ``--stamp``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
+    f = click.option("--stamp", type=click.Choice(["header", "log"]), default="header", show_default=True,
+                     help="ROS 2 bag input: sample time from header.stamp or the log time.")(f)
+    return click.option("--topic", "topics", multiple=True,
+                        help="ROS 2 bag input: read this sensor_msgs/msg/Imu topic (repeatable; default: all).")(f)
+
+
 def _duration(ctx, param, value):
     if value is None:
         return None
@@ -118,13 +126,14 @@ def simulate(scenario: str, duration: float, gyros: int | None, seed: int, state
                    f"({res.duration:g} s), S = {res.scale_factor:.6f}")
 
 @cli.command()
-@click.argument("run", metavar="RUN.mcap", type=click.Path(dir_okay=False))
+@click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/log-format.md).")
-def info(run: str, as_json: bool) -> None:
-    """Duration, arrays, channels and devices, sample counts, gaps, events of a log."""
+@_topic_option
+def info(run: str, as_json: bool, topics, stamp) -> None:
+    """Duration, arrays, channels and devices, sample counts, gaps, events of a log (or a ROS 2 IMU bag)."""
     from replay.info import format_info, log_info
 
-    data = log_info(run)
+    data = log_info(run, topics, stamp=stamp)
     if as_json:
         _print_json(data)
     else:
@@ -163,40 +172,71 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
 
 
 @cli.command("export")
-@click.argument("run", metavar="RUN.mcap", type=click.Path(dir_okay=False))
-@click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="DATA.csv")
+@click.argument("run", metavar="RUN.mcap", type=click.Path())
+@click.option("-o", "--out", required=True, type=click.Path(), help="DATA.csv, or DIR for --format ros2-imu")
+@click.option("--format", "fmt", type=click.Choice(["csv", "ros2-imu"]), default="csv", show_default=True,
+              help="csv, or ros2-imu: a rosbag2 directory of sensor_msgs/msg/Imu (docs/log-format.md).")
 @click.option("--array", default=None, help="Array to export (needed if the log has several).")
 @click.option("--units", type=click.Choice(["deg/s", "rad/s"]), default=None,
               help="Output units (default: as stored, exact).")
 @click.option("--channels", default=None, help="Comma-separated channel subset.")
-def export_cmd(run: str, out: str, array, units, channels) -> None:
-    """Write one array of a log as CSV (t_ns + one column per channel)."""
+@click.option("--devices", default=None, help="ros2-imu: comma-separated device subset (one topic each).")
+@click.option("--average", is_flag=True, help="ros2-imu: add the array average as its own topic.")
+@click.option("--fused", "fused_method", default=None, help="ros2-imu: add the estimates of this fusion method.")
+@_topic_option
+def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average, fused_method, topics,
+               stamp) -> None:
+    """Write one array of a log as CSV (t_ns + one column per channel) or a ROS 2 IMU bag."""
+    from hil.errors import BadInput
+    from replay.ros2_import import open_log
+
+    if fmt == "ros2-imu":
+        from replay.ros2_export import export_ros2_imu
+
+        if units or channels:
+            raise BadInput("--units/--channels: not for --format ros2-imu (rad/s, whole devices; use --devices)")
+        devs = [d.strip() for d in devices.split(",") if d.strip()] if devices else None
+        with open_log(run, topics, stamp=stamp) as r:
+            res = export_ros2_imu(run, out, array=array, devices=devs, average=average,
+                                  fused=fused_method, reader=r)
+        click.echo(f"{res['output']}: {res['messages']} sensor_msgs/msg/Imu messages on "
+                   f"{len(res['topics'])} topics from {res['rows']} rows of array {res['array']}")
+        return
+    if devices or average or fused_method:
+        raise BadInput("--devices/--average/--fused: only with --format ros2-imu")
     from replay.csvio import export_csv
 
     chans = [c.strip() for c in channels.split(",")] if channels else None
-    res = export_csv(run, out, array=array, units=units, channels=chans)
+    with open_log(run, topics, stamp=stamp) as r:
+        res = export_csv(run, out, array=array, units=units, channels=chans, reader=r)
     click.echo(f"{res['output']}: {res['rows']} rows of array {res['array']} ({res['units']})")
 
 
 @cli.command()
-@click.argument("run", metavar="RUN.mcap", type=click.Path(dir_okay=False))
+@click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("--speed", type=float, default=1.0, show_default=True, help="Pace at SPEED × real time.")
 @click.option("--max", "as_fast", is_flag=True, help="As fast as possible (no pacing).")
 @click.option("--array", default=None, help="Array to replay (default: all).")
 @click.option("--channels", default=None, help="Comma-separated channel subset (with --array).")
 @click.option("--from", "t_from", default=None, callback=_duration, help="Start after the log start: 10s, 5m.")
 @click.option("--to", "t_to", default=None, callback=_duration, help="End after the log start.")
+@click.option("--format", "fmt", type=click.Choice(["ndjson", "csv"]), default=None,
+              help="Stream the samples to stdout: one JSON object or CSV row per sample (docs/csv-format.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
-def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, as_json: bool) -> None:
+@_topic_option
+def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, fmt, as_json: bool,
+           topics, stamp) -> None:
     """Re-emit a log's SampleBlocks in log-time order, paced at --speed (or --max)."""
     import time
 
     from hil.errors import BadInput
-    from replay.reader import LogReader
+    from replay.ros2_import import open_log
 
     if t_from is not None and t_to is not None and t_to <= t_from:
         raise BadInput(f"--to {t_to:g} s must be after --from {t_from:g} s")
-    with LogReader(run) as r:
+    if fmt and as_json:
+        raise BadInput("--format streams samples to stdout; --json prints a summary: use one")
+    with open_log(run, topics, stamp=stamp) as r:
         first = next(iter(r.messages()), None)
         if first is None:
             raise BadInput(f"{run}: no messages")
@@ -206,7 +246,23 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
         blocks = samples = 0
         span = [None, None]
         wall = time.monotonic()
+        stream = None
+        if fmt:
+            from replay.stream import SampleStream
+
+            if fmt == "csv" and array is None and len(r.arrays()) > 1:
+                raise BadInput(f"{run}: --format csv streams one array; name one with --array "
+                               f"({', '.join(r.arrays())})")
+            stream = SampleStream(sys.stdout, fmt)
         for b in r.blocks(array, chans, t0, t1, speed=None if as_fast else speed):
+            if stream is not None:
+                try:
+                    stream.write(b)
+                except BrokenPipeError:  # the reader of the pipe is gone (e.g. `| head`)
+                    import os
+
+                    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                    return
             blocks += 1
             samples += b.n * len(b.channels)
             span[0] = int(b.t_ns[0]) if span[0] is None else span[0]
@@ -215,6 +271,9 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
     log_s = (span[1] - span[0]) / 1e9 if blocks else 0.0
     summary = {"version": 1, "path": run, "blocks": blocks, "channel_samples": samples,
                "log_seconds": log_s, "wall_seconds": wall, "finalized": r.finalized}
+    if fmt:
+        click.echo(f"{run}: streamed {samples} channel-samples in {blocks} blocks as {fmt}", err=True)
+        return
     if as_json:
         _print_json(summary)
     else:
@@ -223,7 +282,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 
 
 @cli.command()
-@click.argument("run", metavar="RUN.mcap", type=click.Path(dir_okay=False))
+@click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("--method", required=True, help="raw, average, ivw, ekf or ratekf (docs/fusion.md).")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="OUT.mcap: the input plus estimates.")
 @click.option("--array", "arrays", multiple=True, help="Fuse only this array (repeatable; default: all).")
@@ -233,13 +292,14 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @click.option("--plot", "plot_dir", default=None, type=click.Path(file_okay=False),
               help="Draw estimates against the truth (and EKF states against true states) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (docs/fusion.md).")
-def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
+@_topic_option
+def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp) -> None:
     """Fuse a log's arrays with one method; estimates and their variance go to OUT.mcap."""
     from fusion.online import FusionSink
     from replay.rewrite import rewrite
 
     from hil.errors import BadInput
-    from replay.reader import LogReader
+    from replay.ros2_import import open_log
 
     settings = {}
     if mask:
@@ -248,7 +308,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
         if method != "ekf":
             raise BadInput(f"--output {ekf_output}: only for --method ekf")
         settings["output"] = ekf_output
-    with LogReader(run) as r:
+    with open_log(run, topics, stamp=stamp) as r:
         present = r.arrays()
         sim = dict(r.metadata()).get("simulation", {})
     missing = [a for a in arrays if a not in present]
@@ -257,7 +317,8 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
     if "scale_factor" in sim:  # the emulated gyros' own S, for averages of z
         settings["scale_factor"] = float(sim["scale_factor"])
     sink = FusionSink(method, arrays=arrays or None, **settings)
-    counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6"})
+    counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6"},
+                     topics=topics, stamp=stamp)
     summary = _fuse_summary(out, method, counts, sink, plot_dir)
     if as_json:
         _print_json(summary)
@@ -273,7 +334,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
 
 
 @cli.command()
-@click.argument("run", metavar="RUN.mcap", type=click.Path(dir_okay=False))
+@click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Report folder.")
 @click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
               help="SPEC.toml with limits per coefficient and channel (docs/report-schema.md); failures exit 1.")
@@ -284,12 +345,14 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
               help="How coefficients are read from the Allan curve.")
 @click.option("--draws", type=int, default=3, show_default=True, help="Random subsets per k for the improvement.")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
-def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json) -> None:
+@_topic_option
+def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json, topics, stamp) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec."""
     from fusion.report import summary_lines
     from hil.errors import SpecFailed
 
-    rep, files, failures = _run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws)
+    rep, files, failures = _run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
+                                       topics=topics, stamp=stamp)
     if as_json:
         from pathlib import Path
 
@@ -305,19 +368,20 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
         raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
 
 
-def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="fit", draws=3):
+def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="fit", draws=3,
+                topics=(), stamp="header"):
     """Read the log (replay), build the report (fusion), check the spec, write the files."""
     from fusion.report import build_report, check_spec, load_spec, write_report
     from hil.config import load_toml
     from hil.errors import BadInput
     from replay.align import aligned
     from replay.info import log_info
-    from replay.reader import LogReader
+    from replay.ros2_import import open_log
 
     if draws < 1:
         raise BadInput(f"--draws: must be >= 1, got {draws}")
     spec = load_spec(load_toml(spec_path), spec_path) if spec_path else None
-    info = log_info(run)
+    info = log_info(run, topics, stamp=stamp)
     from hil.block import STATES_SUFFIX
 
     arrays = {a["name"]: a for a in info["arrays"] if not a["name"].endswith(STATES_SUFFIX)}
@@ -336,7 +400,7 @@ def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coe
         raise BadInput(f"{run}: no fused estimates by {fused_method!r} for array {array!r} "
                        f"(run `hil fuse {run} --method {fused_method} -o OUT.mcap` first)")
     fused_axes = next((f["axes"] for f in fused if f["method"] == fused_method), None)
-    with LogReader(run) as r:
+    with open_log(run, topics, stamp=stamp) as r:
         sim = dict(r.metadata()).get("simulation", {})
         S = float(sim["scale_factor"]) if "scale_factor" in sim else None
         if a["units"] == "z" and S is None:

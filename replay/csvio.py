@@ -21,6 +21,7 @@ rad/s when read as SampleBlocks, so exporting in deg/s is exact too.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 
@@ -185,14 +186,16 @@ def import_csv(csv_path, out_path, *, rate: float | None = None, units: str | No
 
 
 def export_csv(log_path, csv_path, *, array: str | None = None, channels=None,
-               units: str | None = None, t0: int | None = None, t1: int | None = None) -> dict:
+               units: str | None = None, t0: int | None = None, t1: int | None = None,
+               reader=None) -> dict:
     """Write one array of a log as CSV (``t_ns`` column + one column per channel).
 
     ``units``: "rad/s" or "deg/s"; default: the units stored in the log (so a
-    deg/s import exports as deg/s, bit for bit).
+    deg/s import exports as deg/s, bit for bit). ``reader``: an open reader to
+    use instead of opening ``log_path`` (e.g. a ROS 2 IMU bag, replay.ros2_import).
     """
     rows = 0
-    with LogReader(log_path) as r:
+    with (LogReader(log_path) if reader is None else contextlib.nullcontext(reader)) as r:
         arrays = r.arrays()
         if array is None:
             if len(arrays) != 1:

@@ -10,19 +10,20 @@ stays bounded: blocks are streamed.
 from __future__ import annotations
 
 from hil.log import LogWriter
-from replay.reader import LogReader
 
 
-def rewrite(in_path, out_path, sinks=(), *, drop_methods=()) -> dict:
+def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header") -> dict:
     """Copy ``in_path`` to ``out_path`` through ``sinks``; returns counts.
 
     Estimates already in the log are kept, except those of ``drop_methods``
-    (the methods the sinks compute again)."""
+    (the methods the sinks compute again). ``in_path`` may be a ROS 2 IMU bag
+    (``topics``/``stamp``: replay.ros2_import.open_log)."""
     from hil.paths import distinct_output
+    from replay.ros2_import import open_log
 
     distinct_output(in_path, out_path)
     counts = {"blocks": 0, "samples": 0, "truth": 0, "events": 0, "estimates": 0}
-    with LogReader(in_path) as r:
+    with open_log(in_path, topics, stamp=stamp) as r:
         meta = {name: md for name, md in r.metadata() if name not in ("device", "gyrobench")}
         atts = [(a["name"], a["data"], a["media_type"]) for a in r.attachments()]
         with LogWriter(out_path, devices=r.devices(), metadata=meta, attachments=atts) as w:
