@@ -271,7 +271,8 @@ def test_export_decodes_with_foxglove_parsers(bag, source, tmp_path):
 # A bag we did not write: rosbags' writer, 3 topics x 100 Hz x 10 min
 # ---------------------------------------------------------------------------
 
-N_ARW = np.array([0.2, 0.35, 0.5]) * math.pi / 180 / 60   # rad/s/sqrt(Hz) = rad/sqrt(s)
+N_DEG = np.array([0.2, 0.35, 0.5])                # ARW of the three IMUs, °/√h
+N_ARW = N_DEG * math.pi / 180 / 60                # rad/√s (σ per sample = N·√rate)
 IMPORT_RATE = 100.0
 IMPORT_SECONDS = 600
 
@@ -334,32 +335,28 @@ def test_info_reads_a_foreign_bag(foreign_bag, capsys):
 def test_report_recovers_arw_of_a_foreign_bag(foreign_bag, tmp_path, capsys):
     for k in range(3):
         out = tmp_path / f"rep{k}"
-        rc = run_cli(["report", foreign_bag["path"], "--topic", f"/imu{k}", "-o", out, "--json"])
+        rc = run_cli(["report", foreign_bag["path"], "--topic", f"/imu{k}", "-o", out, "--json", "--draws", "1"])
         assert rc == 0
         rep = json.loads(capsys.readouterr().out)
         ns = _arw_per_channel(rep)
         assert len(ns) == 3
         for name, value in ns.items():
-            assert value == pytest.approx(N_ARW[k], rel=0.10), (k, name, value, N_ARW[k])
+            assert value == pytest.approx(N_DEG[k], rel=0.10), (k, name, value, N_DEG[k])
 
 
 def _arw_per_channel(rep) -> dict:
-    """Channel -> N (rad/sqrt(s)) from report.json (docs/report-schema.md)."""
-    out = {}
-    for ch in rep["channels"]:
-        c = ch.get("coefficients", ch)
-        for axis_res in ([c] if "N" in c else c.values()):
-            if isinstance(axis_res, dict) and "N" in axis_res:
-                out[ch["name"]] = float(axis_res["N"])
-    return out
+    """Channel -> N (°/√h) of the fit, from report.json (docs/report-schema.md)."""
+    return {s["name"]: s["coefficients"]["fit"]["N_deg_per_sqrt_h"]
+            for s in rep["series"] if s["kind"] == "channel"}
 
 
 def test_export_and_fuse_of_a_foreign_bag(foreign_bag, tmp_path):
     csv = tmp_path / "imu2.csv"
     assert run_cli(["export", foreign_bag["path"], "--topic", "/imu2", "-o", csv]) == 0
-    vals = np.loadtxt(csv, delimiter=",", comments="#", skiprows=4)
-    assert np.array_equal(vals[:, 0].astype(np.int64), foreign_bag["stamps"])
-    assert np.array_equal(_bits(vals[:, 1:]), _bits(foreign_bag["data"][2]))
+    t = np.loadtxt(csv, delimiter=",", comments="#", skiprows=4, usecols=0, dtype=np.int64)
+    vals = np.loadtxt(csv, delimiter=",", comments="#", skiprows=4, usecols=(1, 2, 3))
+    assert np.array_equal(t, foreign_bag["stamps"])
+    assert np.array_equal(_bits(vals), _bits(foreign_bag["data"][2]))
     out = tmp_path / "fused.mcap"
     assert run_cli(["fuse", foreign_bag["path"], "--topic", "/imu0", "--method", "average", "-o", out]) == 0
     from replay.reader import LogReader

@@ -1,0 +1,117 @@
+"""`hil export --format ros2-imu` against the plain rosbags-writer way, side by side.
+
+A 16-gyro x 3-axis array at 1 kHz (realistic int16-count values) is logged,
+then exported as a rosbag2 of sensor_msgs/msg/Imu (one message per device
+sample) two ways in this process:
+
+* ours: replay.ros2_export.export_ros2_imu (block-wise numpy records);
+* rosbags: the way a converter is usually written, reading the log with
+  LogReader and, per sample, building the message objects, serialize_cdr and
+  Writer.write (rosbags 0.11, MCAP storage); run on the first ``--peer-seconds``.
+
+Prints messages (= device samples) per second for both and their ratio.
+
+    .venv/bin/python benchmarks/bench_export.py [--seconds 30] [--peer-seconds 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hil.log import LogWriter  # noqa: E402
+from replay.reader import LogReader  # noqa: E402
+from replay.ros2_export import export_ros2_imu  # noqa: E402
+
+DEVICES = 16
+RATE = 1000
+
+
+def make_log(path: Path, seconds: int) -> int:
+    rng = np.random.default_rng(0)
+    names = [f"g{i:02d}.{a}" for i in range(DEVICES) for a in "xyz"]
+    sens = np.deg2rad(250.0 / 32768.0)
+    n = RATE
+    with LogWriter(path, autoflush=False) as w:
+        for s in range(seconds):
+            t = 1_700_000_000_000_000_000 + (s * n + np.arange(n, dtype=np.int64)) * (1_000_000_000 // RATE)
+            raw = np.clip(rng.normal(0, 40, size=(n, len(names))), -32768, 32767).astype(np.int32)
+            w.write_samples("bench", names, t, raw * sens, raw=raw, seq=s * n + np.arange(n))
+    return seconds * n * DEVICES
+
+
+def rosbags_way(log: Path, out: Path, seconds: float) -> tuple[int, float]:
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    imu_t = "sensor_msgs/msg/Imu"
+    Imu, Header = ts.types[imu_t], ts.types["std_msgs/msg/Header"]
+    Time, V3, Q = ts.types["builtin_interfaces/msg/Time"], ts.types["geometry_msgs/msg/Vector3"], \
+        ts.types["geometry_msgs/msg/Quaternion"]
+    no = np.zeros(9)
+    no[0] = -1.0
+    unknown = np.zeros(9)
+    q, zero = Q(x=0.0, y=0.0, z=0.0, w=1.0), V3(x=0.0, y=0.0, z=0.0)
+    count = 0
+    t0 = time.perf_counter()
+    with LogReader(log) as r, Writer(out, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = [w.add_connection(f"/imu/bench/g{i:02d}", imu_t, typestore=ts) for i in range(DEVICES)]
+        t_end = None
+        for b in r.blocks("bench"):
+            t_end = int(b.t_ns[0]) + int(seconds * 1e9) if t_end is None else t_end
+            if b.t_ns[0] >= t_end:
+                break
+            for k in range(b.n):
+                s = int(b.t_ns[k])
+                hdr = Time(sec=s // 1_000_000_000, nanosec=s % 1_000_000_000)
+                row = b.values[k]
+                for d in range(DEVICES):
+                    m = Imu(header=Header(stamp=hdr, frame_id=f"g{d:02d}"), orientation=q,
+                            orientation_covariance=no, angular_velocity=V3(x=row[3 * d], y=row[3 * d + 1],
+                                                                          z=row[3 * d + 2]),
+                            angular_velocity_covariance=unknown, linear_acceleration=zero,
+                            linear_acceleration_covariance=no)
+                    w.write(conns[d], s, ts.serialize_cdr(m, imu_t))
+                    count += 1
+    return count, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=int, default=30, help="log length for our export (s)")
+    ap.add_argument("--peer-seconds", type=float, default=2.0, help="log time the rosbags way converts (s)")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_export_"))
+    try:
+        log = tmp / "run.mcap"
+        total = make_log(log, args.seconds)
+        export_ros2_imu(log, tmp / "warm", devices=["g00"])  # numba compile / cache load outside the timing
+        t0 = time.perf_counter()
+        res = export_ros2_imu(log, tmp / "ours")
+        ours_s = time.perf_counter() - t0
+        assert res["messages"] == total
+        ours = total / ours_s
+        n_peer, peer_s = rosbags_way(log, tmp / "peer", args.peer_seconds)
+        peer = n_peer / peer_s
+        size = sum(p.stat().st_size for p in (tmp / "ours").iterdir())
+        print(f"array: {DEVICES} gyros x 3 axes at {RATE} Hz, {args.seconds} s = {total} device samples")
+        print(f"ours    (export_ros2_imu):            {ours / 1e6:8.3f} M messages/s "
+              f"({total} in {ours_s:.2f} s, {size / 1e6:.1f} MB bag)")
+        print(f"rosbags (per-sample serialize+write): {peer / 1e6:8.3f} M messages/s "
+              f"({n_peer} in {peer_s:.2f} s)")
+        print(f"ratio ours/rosbags: {ours / peer:.1f}x")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
