@@ -26,7 +26,9 @@ def _print_json(obj) -> None:
 
 
 def _topic_option(f):
-    """``--topic T`` (repeatable) and ``--stamp``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
+    """``--topic T`` (repeatable), ``--stamp``, ``--as-array``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
+    f = click.option("--as-array", "as_array", default=None,
+                     help="ROS 2 bag input: read the topics as the devices of one array NAME, rows matched by stamp.")(f)
     f = click.option("--stamp", type=click.Choice(["header", "log"]), default="header", show_default=True,
                      help="ROS 2 bag input: sample time from header.stamp or the log time.")(f)
     return click.option("--topic", "topics", multiple=True,
@@ -129,11 +131,11 @@ def simulate(scenario: str, duration: float, gyros: int | None, seed: int, state
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/log-format.md).")
 @_topic_option
-def info(run: str, as_json: bool, topics, stamp) -> None:
+def info(run: str, as_json: bool, topics, stamp, as_array) -> None:
     """Duration, arrays, channels and devices, sample counts, gaps, events of a log (or a ROS 2 IMU bag)."""
     from replay.info import format_info, log_info
 
-    data = log_info(run, topics, stamp=stamp)
+    data = log_info(run, topics, stamp=stamp, as_array=as_array)
     if as_json:
         _print_json(data)
     else:
@@ -185,7 +187,7 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
 @click.option("--fused", "fused_method", default=None, help="ros2-imu: add the estimates of this fusion method.")
 @_topic_option
 def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average, fused_method, topics,
-               stamp) -> None:
+               stamp, as_array) -> None:
     """Write one array of a log as CSV (t_ns + one column per channel) or a ROS 2 IMU bag."""
     from hil.errors import BadInput
     from replay.ros2_import import open_log
@@ -196,7 +198,7 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
         if units or channels:
             raise BadInput("--units/--channels: not for --format ros2-imu (rad/s, whole devices; use --devices)")
         devs = [d.strip() for d in devices.split(",") if d.strip()] if devices else None
-        with open_log(run, topics, stamp=stamp) as r:
+        with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
             res = export_ros2_imu(run, out, array=array, devices=devs, average=average,
                                   fused=fused_method, reader=r)
         click.echo(f"{res['output']}: {res['messages']} sensor_msgs/msg/Imu messages on "
@@ -207,7 +209,7 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
     from replay.csvio import export_csv
 
     chans = [c.strip() for c in channels.split(",")] if channels else None
-    with open_log(run, topics, stamp=stamp) as r:
+    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
         res = export_csv(run, out, array=array, units=units, channels=chans, reader=r)
     click.echo(f"{res['output']}: {res['rows']} rows of array {res['array']} ({res['units']})")
 
@@ -225,7 +227,7 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 @_topic_option
 def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, fmt, as_json: bool,
-           topics, stamp) -> None:
+           topics, stamp, as_array) -> None:
     """Re-emit a log's SampleBlocks in log-time order, paced at --speed (or --max)."""
     import time
 
@@ -236,7 +238,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
         raise BadInput(f"--to {t_to:g} s must be after --from {t_from:g} s")
     if fmt and as_json:
         raise BadInput("--format streams samples to stdout; --json prints a summary: use one")
-    with open_log(run, topics, stamp=stamp) as r:
+    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
         first = next(iter(r.messages()), None)
         if first is None:
             raise BadInput(f"{run}: no messages")
@@ -293,7 +295,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
               help="Draw estimates against the truth (and EKF states against true states) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (docs/fusion.md).")
 @_topic_option
-def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp) -> None:
+def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array) -> None:
     """Fuse a log's arrays with one method; estimates and their variance go to OUT.mcap."""
     from fusion.online import FusionSink
     from replay.rewrite import rewrite
@@ -308,7 +310,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
         if method != "ekf":
             raise BadInput(f"--output {ekf_output}: only for --method ekf")
         settings["output"] = ekf_output
-    with open_log(run, topics, stamp=stamp) as r:
+    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
         present = r.arrays()
         sim = dict(r.metadata()).get("simulation", {})
     missing = [a for a in arrays if a not in present]
@@ -318,7 +320,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
         settings["scale_factor"] = float(sim["scale_factor"])
     sink = FusionSink(method, arrays=arrays or None, **settings)
     counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6"},
-                     topics=topics, stamp=stamp)
+                     topics=topics, stamp=stamp, as_array=as_array)
     summary = _fuse_summary(out, method, counts, sink, plot_dir)
     if as_json:
         _print_json(summary)
@@ -346,13 +348,14 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @click.option("--draws", type=int, default=3, show_default=True, help="Random subsets per k for the improvement.")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 @_topic_option
-def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json, topics, stamp) -> None:
+def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json, topics, stamp,
+           as_array) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec."""
     from fusion.report import summary_lines
     from hil.errors import SpecFailed
 
     rep, files, failures = _run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
-                                       topics=topics, stamp=stamp)
+                                       topics=topics, stamp=stamp, as_array=as_array)
     if as_json:
         from pathlib import Path
 
@@ -369,7 +372,7 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
 
 
 def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="fit", draws=3,
-                topics=(), stamp="header"):
+                topics=(), stamp="header", as_array=None):
     """Read the log (replay), build the report (fusion), check the spec, write the files."""
     from fusion.report import build_report, check_spec, load_spec, write_report
     from hil.config import load_toml
@@ -381,7 +384,7 @@ def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coe
     if draws < 1:
         raise BadInput(f"--draws: must be >= 1, got {draws}")
     spec = load_spec(load_toml(spec_path), spec_path) if spec_path else None
-    info = log_info(run, topics, stamp=stamp)
+    info = log_info(run, topics, stamp=stamp, as_array=as_array)
     from hil.block import STATES_SUFFIX
 
     arrays = {a["name"]: a for a in info["arrays"] if not a["name"].endswith(STATES_SUFFIX)}
@@ -400,7 +403,7 @@ def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coe
         raise BadInput(f"{run}: no fused estimates by {fused_method!r} for array {array!r} "
                        f"(run `hil fuse {run} --method {fused_method} -o OUT.mcap` first)")
     fused_axes = next((f["axes"] for f in fused if f["method"] == fused_method), None)
-    with open_log(run, topics, stamp=stamp) as r:
+    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
         sim = dict(r.metadata()).get("simulation", {})
         S = float(sim["scale_factor"]) if "scale_factor" in sim else None
         if a["units"] == "z" and S is None:

@@ -102,12 +102,12 @@ class _ArrayStats:
         }
 
 
-def log_info(path, topics=(), *, stamp: str = "header") -> dict:
-    """Describe a log as a dict (the ``hil info --json`` document); ``topics``/``stamp``:
-    for a ROS 2 IMU bag (replay.ros2_import.open_log)."""
+def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = None) -> dict:
+    """Describe a log as a dict (the ``hil info --json`` document); ``topics``/``stamp``/
+    ``as_array``: for a ROS 2 IMU bag (replay.ros2_import.open_log)."""
     from replay.ros2_import import open_log
 
-    with open_log(path, topics, stamp=stamp) as r:
+    with open_log(path, topics, stamp=stamp, as_array=as_array) as r:
         devices = r.devices()
         meta = r.metadata()
         atts = [{"name": a["name"], "media_type": a["media_type"], "bytes": len(a["data"])}

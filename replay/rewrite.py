@@ -12,18 +12,19 @@ from __future__ import annotations
 from hil.log import LogWriter
 
 
-def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header") -> dict:
+def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header",
+            as_array: str | None = None) -> dict:
     """Copy ``in_path`` to ``out_path`` through ``sinks``; returns counts.
 
     Estimates already in the log are kept, except those of ``drop_methods``
     (the methods the sinks compute again). ``in_path`` may be a ROS 2 IMU bag
-    (``topics``/``stamp``: replay.ros2_import.open_log)."""
+    (``topics``/``stamp``/``as_array``: replay.ros2_import.open_log)."""
     from hil.paths import distinct_output
     from replay.ros2_import import open_log
 
     distinct_output(in_path, out_path)
     counts = {"blocks": 0, "samples": 0, "truth": 0, "events": 0, "estimates": 0}
-    with open_log(in_path, topics, stamp=stamp) as r:
+    with open_log(in_path, topics, stamp=stamp, as_array=as_array) as r:
         meta = {name: md for name, md in r.metadata() if name not in ("device", "gyrobench")}
         atts = [(a["name"], a["data"], a["media_type"]) for a in r.attachments()]
         with LogWriter(out_path, devices=r.devices(), metadata=meta, attachments=atts) as w:

@@ -41,6 +41,7 @@ from replay._mcap import Channel, McapFile
 from replay.reader import LogReader, RawMessage, pace
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
+_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 AXES = ("x", "y", "z")
 STAMPS = ("header", "log")
 #: Messages looked at to decide which axes a topic measures.
@@ -118,10 +119,12 @@ def has_imu_topics(path) -> bool:
     return IMU_TYPE in kinds and SAMPLE_BLOCK_TYPE not in kinds
 
 
-def open_log(path, topics=(), *, stamp: str = "header"):
+def open_log(path, topics=(), *, stamp: str = "header", as_array: str | None = None):
     """Open a gyrobench log, or a ROS 2 IMU MCAP file / rosbag2 directory (see module doc).
 
-    ``topics`` (Imu input only) picks topics; on a gyrobench log it is an error.
+    ``topics`` (Imu input only) picks topics; ``as_array``: read them as the
+    devices of one array of that name, rows matched by stamp. On a gyrobench
+    log either is an error.
     """
     topics = tuple(topics or ())
     if stamp not in STAMPS:
@@ -130,13 +133,13 @@ def open_log(path, topics=(), *, stamp: str = "header"):
     if p.is_dir():
         if not is_ros2_bag(p):
             raise BadInput(f"{p}: a directory without metadata.yaml (not a rosbag2 bag)")
-        return ImuBagReader(bag_files(p), topics, stamp=stamp, path=p)
+        return ImuBagReader(bag_files(p), topics, stamp=stamp, path=p, as_array=as_array)
     if not p.exists():
         raise BadInput(f"{p}: no such file")
     if has_imu_topics(p):
-        return ImuBagReader([p], topics, stamp=stamp, path=p)
-    if topics:
-        raise BadInput(f"{p}: --topic is for ROS 2 IMU input; this is a gyrobench log (use --array)")
+        return ImuBagReader([p], topics, stamp=stamp, path=p, as_array=as_array)
+    if topics or as_array:
+        raise BadInput(f"{p}: --topic/--as-array are for ROS 2 IMU input; this is a gyrobench log (use --array)")
     return LogReader(p)
 
 
@@ -254,7 +257,10 @@ class ImuBagReader:
     finalized = True
     truncated_at = None
 
-    def __init__(self, files, topics=(), *, stamp: str = "header", path=None):
+    def __init__(self, files, topics=(), *, stamp: str = "header", path=None, as_array: str | None = None):
+        if as_array is not None and not _NAME.match(as_array):
+            raise BadInput(f"--as-array {as_array!r}: use letters, digits and '_' (starting with a letter)")
+        self.group = as_array
         self.files = [Path(f) for f in files]
         self.path = str(path if path is not None else self.files[0])
         self.stamp = stamp
@@ -268,7 +274,12 @@ class ImuBagReader:
         self._zero_stamps: dict[str, bool] = {}
         self._probe()
         self._channels = {}
-        for i, (topic, arr) in enumerate(self.topic_arrays.items(), start=1):
+        if self.group is not None:
+            chans = self.array_channels(self.group)
+            self._channels[1] = Channel(1, 0, sample_topic(self.group), "cdr",
+                                        {"array": self.group, "units": "rad/s", "channels": ",".join(chans),
+                                         "source_topic": ",".join(self.topic_arrays)})
+        for i, (topic, arr) in enumerate(self.topic_arrays.items() if self.group is None else (), start=1):
             chans = self.array_channels(arr)
             self._channels[i] = Channel(i, 0, sample_topic(arr), "cdr",
                                         {"array": arr, "units": "rad/s", "channels": ",".join(chans),
@@ -314,25 +325,34 @@ class ImuBagReader:
         return {c.topic: SAMPLE_BLOCK_TYPE for c in self._channels.values()}
 
     def arrays(self) -> list[str]:
-        return sorted(self.topic_arrays.values())
+        return [self.group] if self.group is not None else sorted(self.topic_arrays.values())
+
+    def _topic_channels(self, topic: str) -> tuple[str, ...]:
+        dev = self.topic_arrays[topic]
+        return tuple(f"{dev}.{AXES[k]}" for k in self._axes.get(topic, (0, 1, 2)))
 
     def array_channels(self, array: str) -> tuple[str, ...]:
-        topic = self._topic_of(array)
-        return tuple(f"{array}.{AXES[k]}" for k in self._axes.get(topic, (0, 1, 2)))
+        if self.group is not None:
+            if array != self.group:
+                self._topic_of(array)
+            return tuple(c for t in self.topic_arrays for c in self._topic_channels(t))
+        return self._topic_channels(self._topic_of(array))
 
     def _topic_of(self, array: str) -> str:
+        if self.group is not None and array != self.group:
+            raise BadInput(f"{self.path}: no array {array!r} (arrays: {self.group})")
         for t, a in self.topic_arrays.items():
             if a == array:
                 return t
         raise BadInput(f"{self.path}: no array {array!r} (arrays: {', '.join(self.arrays())})")
 
     def metadata(self) -> list[tuple[str, dict]]:
-        return [("ros2_imu_input", {"path": self.path, "stamp": self.stamp,
+        return [("ros2_imu_input", {"path": self.path, "stamp": self.stamp, "as_array": self.group or "",
                                     "topics": ",".join(self.topic_arrays),
                                     "files": ",".join(f.name for f in self.files)})]
 
     def devices(self) -> list[dict]:
-        return [{"name": a, "topic": t, "type": IMU_TYPE, "channels": ",".join(self.array_channels(a))}
+        return [{"name": a, "topic": t, "type": IMU_TYPE, "channels": ",".join(self._topic_channels(t))}
                 for t, a in self.topic_arrays.items()]
 
     def attachments(self) -> list[dict]:
@@ -405,27 +425,80 @@ class ImuBagReader:
             sel = cid == c
             yield cids[c], lt[sel], stamp[sel], rate[sel], cov0[sel]
 
+    def _topic_rows(self):
+        """(topic, t[k], values[k, axes] with NaN where missing, recv) per topic per chunk."""
+        for topic, lt, st, rate, cov0 in self._rows():
+            t = lt if (self.stamp == "log" or self._zero_stamps.get(topic)) else st
+            vals = np.ascontiguousarray(rate[:, list(self._axes[topic])])
+            vals[np.isnan(vals) | (cov0 == -1.0)[:, None]] = np.nan
+            yield topic, np.ascontiguousarray(t, np.int64), vals, int(lt[-1])
+
     def sample_blocks(self, array: str | None = None) -> Iterator[SampleBlock]:
         """SampleBlocks per topic per chunk, in file order (log-time order for
-        bags whose chunks do not overlap, as rosbag2 and our export write them)."""
+        bags whose chunks do not overlap, as rosbag2 and our export write them);
+        with ``as_array``, the topics' rows matched by stamp."""
+        if self.group is not None:
+            if array is not None and array != self.group:
+                raise BadInput(f"{self.path}: no array {array!r} (arrays: {self.group})")
+            yield from self._grouped()
+            return
         if array is not None:
             self._topic_of(array)
         seqs = {t: 0 for t in self.topic_arrays}
-        for topic, lt, st, rate, cov0 in self._rows():
+        for topic, t, vals, recv in self._topic_rows():
             arr = self.topic_arrays[topic]
             if array is not None and arr != array:
                 continue
-            t = lt if (self.stamp == "log" or self._zero_stamps.get(topic)) else st
-            axes = self._axes[topic]
-            vals = np.ascontiguousarray(rate[:, list(axes)])
-            missing = np.isnan(vals) | (cov0 == -1.0)[:, None]
             n = t.shape[0]
-            status = np.where(missing, np.uint8(Status.MISSING), np.uint8(0)).astype(np.uint8)
-            vals = np.where(missing, np.nan, vals)
             seq = np.arange(seqs[topic], seqs[topic] + n, dtype=np.int64)
             seqs[topic] += n
-            yield SampleBlock(arr, self.array_channels(arr), np.ascontiguousarray(t, np.int64), vals,
-                              np.zeros(vals.shape, np.int32), status, seq, int(lt[-1]), "rad/s")
+            yield _block(arr, self.array_channels(arr), t, vals, seq, recv)
+
+    def _grouped(self) -> Iterator[SampleBlock]:
+        """One array of all topics: a row per distinct stamp, NaN (MISSING) for a
+        topic with no message at that stamp; rows are emitted once every topic
+        has gone past them, so memory stays bounded by a chunk or so."""
+        topics = list(self.topic_arrays)
+        width = [len(self._axes[t]) for t in topics]
+        first = np.concatenate(([0], np.cumsum(width)))
+        chans = self.array_channels(self.group)
+        pend: dict[str, list] = {t: [] for t in topics}
+        last: dict[str, int | None] = {t: None for t in topics}
+        row = 0
+
+        def emit(upto):
+            nonlocal row
+            parts = {t: (np.concatenate([p[0] for p in pend[t]]), np.concatenate([p[1] for p in pend[t]]))
+                     for t in topics if pend[t]}
+            if not parts:
+                return None
+            allt = np.unique(np.concatenate([p[0] for p in parts.values()]))
+            if upto is not None:
+                allt = allt[allt <= upto]
+            if allt.size == 0:
+                return None
+            vals = np.full((allt.size, len(chans)), np.nan)
+            for i, t in enumerate(topics):
+                if t not in parts:
+                    continue
+                tt, vv = parts[t]
+                take = tt <= allt[-1]
+                vals[np.searchsorted(allt, tt[take]), first[i]:first[i + 1]] = vv[take]
+                pend[t] = [(tt[~take], vv[~take])] if (~take).any() else []
+            seq = np.arange(row, row + allt.size, dtype=np.int64)
+            row += allt.size
+            return _block(self.group, chans, allt, vals, seq, int(allt[-1]))
+
+        for topic, t, vals, _recv in self._topic_rows():
+            pend[topic].append((t, vals))
+            last[topic] = int(t[-1])
+            if all(v is not None for v in last.values()):
+                b = emit(min(last.values()))
+                if b is not None:
+                    yield b
+        b = emit(None)
+        if b is not None:
+            yield b
 
     def blocks(self, array: str | None = None, channels=None, t0: int | None = None,
                t1: int | None = None, speed: float | None = None) -> Iterator[SampleBlock]:
@@ -470,6 +543,12 @@ class ImuBagReader:
 
     def events(self, t0=None, t1=None):
         return iter(())
+
+
+def _block(array, channels, t, vals, seq, recv) -> SampleBlock:
+    missing = np.isnan(vals)
+    status = np.where(missing, np.uint8(Status.MISSING), np.uint8(0)).astype(np.uint8)
+    return SampleBlock(array, tuple(channels), t, vals, np.zeros(vals.shape, np.int32), status, seq, recv, "rad/s")
 
 
 def _cut(b: SampleBlock, t0, t1) -> SampleBlock | None:

@@ -330,18 +330,29 @@ def test_info_reads_a_foreign_bag(foreign_bag, capsys):
     info = json.loads(capsys.readouterr().out)
     assert [a["name"] for a in info["arrays"]] == ["imu1"]
     assert info["arrays"][0]["start_ns"] == int(foreign_bag["stamps"][0]) + 2_000_000
+    rc = run_cli(["info", foreign_bag["path"], "--json", "--as-array", "pair", "--topic", "/imu2",
+                  "--topic", "/imu0"])
+    info = json.loads(capsys.readouterr().out)
+    (a,) = info["arrays"]
+    assert a["name"] == "pair" and a["rows"] == n and a["drops"] == 0
+    assert [c["name"] for c in a["channels"]] == ["imu2.x", "imu2.y", "imu2.z", "imu0.x", "imu0.y", "imu0.z"]
+    assert all(c["samples"] == n and c["flagged"] == 0 for c in a["channels"])
+    assert [c["device"] for c in a["channels"]] == ["imu2"] * 3 + ["imu0"] * 3
 
 
 def test_report_recovers_arw_of_a_foreign_bag(foreign_bag, tmp_path, capsys):
-    for k in range(3):
-        out = tmp_path / f"rep{k}"
-        rc = run_cli(["report", foreign_bag["path"], "--topic", f"/imu{k}", "-o", out, "--json", "--draws", "1"])
-        assert rc == 0
-        rep = json.loads(capsys.readouterr().out)
-        ns = _arw_per_channel(rep)
-        assert len(ns) == 3
-        for name, value in ns.items():
-            assert value == pytest.approx(N_DEG[k], rel=0.10), (k, name, value, N_DEG[k])
+    """The three topics as the devices of one array: one report, N of every channel."""
+    out = tmp_path / "rep"
+    rc = run_cli(["report", foreign_bag["path"], "--as-array", "imus", "-o", out, "--json", "--draws", "1"])
+    assert rc == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["array"] == "imus" and rep["rate_hz"] == pytest.approx(IMPORT_RATE)
+    ns = _arw_per_channel(rep)
+    assert sorted(ns) == [f"imu{k}.{a}" for k in range(3) for a in "xyz"]
+    for name, value in ns.items():
+        k = int(name[3])
+        assert value == pytest.approx(N_DEG[k], rel=0.10), (name, value, N_DEG[k])
+    assert (out / "report.html").is_file()
 
 
 def _arw_per_channel(rep) -> dict:
