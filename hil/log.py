@@ -709,8 +709,8 @@ class McapFileWriter:
             pairs[:, 1] = np.asarray(offsets)[sel] + base
             self._cbulk.setdefault(cid, []).append(pairs)
             self._counts[cid] += pairs.shape[0]
-        buf = np.ascontiguousarray(records, np.uint8)
-        self._parts.append(buf.tobytes())
+        buf = np.ascontiguousarray(records, np.uint8).reshape(-1)
+        self._parts.append(memoryview(buf))  # joined (one copy) when the chunk is written
         self._csize += buf.size
         lo, hi = int(log_times.min()), int(log_times.max())
         if self._cstart is None or lo < self._cstart:

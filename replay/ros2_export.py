@@ -225,6 +225,13 @@ def merge_records(parts: list[tuple[ImuLayout, np.ndarray, np.ndarray]]):
     parts = [p for p in parts if p[1].shape[0]]
     if not parts:
         return None
+    t0, size = parts[0][1], parts[0][0].size
+    if all(p[0].size == size and (p[1] is t0 or np.array_equal(p[1], t0)) for p in parts):
+        # the usual case, devices of one array sampled together: interleave rows
+        k, n = len(parts), t0.shape[0]
+        buf = np.stack([p[2] for p in parts], axis=1).reshape(-1)
+        cids = np.tile(np.array([p[0].channel_id for p in parts], np.int64), n)
+        return buf, cids, np.repeat(t0, k), np.arange(n * k, dtype=np.int64) * size
     t = np.concatenate([p[1] for p in parts])
     rank = np.concatenate([np.full(p[1].shape[0], i, np.int64) for i, p in enumerate(parts)])
     order = np.lexsort((np.arange(t.size), rank, t))
