@@ -147,6 +147,7 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
                 if len(events["list"]) < MAX_LISTED:
                     events["list"].append({"t_ns": ev.t_ns, "kind": ev.kind, "level": ev.level,
                                            "source": ev.source, "text": ev.text})
+        messages = getattr(r, "source_messages", None) or messages  # a ROS 2 bag: its Imu messages
         finalized = r.finalized
         reason = "" if finalized else r._f.not_finalized_reason
         truncated = r.truncated_at

@@ -256,6 +256,8 @@ class ImuBagReader:
 
     finalized = True
     truncated_at = None
+    #: Imu messages decoded by the last pass over the samples.
+    source_messages = 0
 
     def __init__(self, files, topics=(), *, stamp: str = "header", path=None, as_array: str | None = None):
         if as_array is not None and not _NAME.match(as_array):
@@ -427,7 +429,9 @@ class ImuBagReader:
 
     def _topic_rows(self):
         """(topic, t[k], values[k, axes] with NaN where missing, recv) per topic per chunk."""
+        self.source_messages = 0
         for topic, lt, st, rate, cov0 in self._rows():
+            self.source_messages += int(lt.shape[0])
             t = lt if (self.stamp == "log" or self._zero_stamps.get(topic)) else st
             vals = np.ascontiguousarray(rate[:, list(self._axes[topic])])
             vals[np.isnan(vals) | (cov0 == -1.0)[:, None]] = np.nan

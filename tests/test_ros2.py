@@ -321,6 +321,7 @@ def test_info_reads_a_foreign_bag(foreign_bag, capsys):
     arrays = {a["name"]: a for a in info["arrays"]}
     assert sorted(arrays) == ["imu0", "imu1", "imu2"]
     n = int(IMPORT_RATE * IMPORT_SECONDS)
+    assert info["messages"] == 3 * n                           # the bag's Imu messages
     for a in arrays.values():
         assert a["rows"] == n and a["drops"] == 0 and a["time_gaps"] == 0
         assert a["start_ns"] == int(foreign_bag["stamps"][0])       # header.stamp, not log time
@@ -468,3 +469,25 @@ def test_compound_durations():
     for bad in ("30s1m", "1m1m", "1m30", "m30s", "1m-30s", "0m0s"):
         with pytest.raises(BadInput):
             parse_duration(bad)
+
+
+def test_export_memory_does_not_grow_with_the_log(tmp_path):
+    """The export streams: peak memory for a 3x longer log stays the same."""
+    import tracemalloc
+
+    from replay.ros2_export import export_ros2_imu
+
+    rng = np.random.default_rng(3)
+    peaks = []
+    for seconds in (60, 180):
+        path = tmp_path / f"r{seconds}.mcap"
+        with LogWriter(path, autoflush=False) as w:
+            for s in range(seconds):
+                t = (s * 1000 + np.arange(1000, dtype=np.int64)) * 1_000_000
+                w.write_samples("a", ["g00.x", "g00.y", "g00.z"], t, rng.standard_normal((1000, 3)))
+        tracemalloc.start()
+        res = export_ros2_imu(path, tmp_path / f"bag{seconds}")
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert res["messages"] == seconds * 1000
+    assert peaks[1] < 1.3 * peaks[0], peaks
