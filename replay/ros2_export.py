@@ -409,11 +409,13 @@ def present_rows(rate: np.ndarray) -> np.ndarray:
 
 
 def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None,
-                    average: bool = False, fused: str | None = None, reader=None) -> dict:
+                    average: bool = False, fused: str | None = None, reader=None,
+                    batch_messages: int = 0) -> dict:
     """Write one array of a log as a rosbag2 directory of ``sensor_msgs/msg/Imu``.
 
     ``devices``: a subset of device names (default: all); ``average``: add the
-    array average topic; ``fused``: add the estimates of this fusion method.
+    array average topic; ``fused``: add the estimates of this fusion method;
+    ``batch_messages``: messages encoded per step (default BATCH_MESSAGES).
     Returns a summary: output, array, topics with their message counts.
     """
     from replay.align import follow
@@ -455,7 +457,7 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
             a = len(axes)
             fol = follow(((b.t_ns, np.hstack([b.value, b.var])) for b in r.estimates(array, fused)), 2 * a)
         rows = 0
-        per_batch = max(256, BATCH_MESSAGES // max(1, len(bag.topics)))
+        per_batch = max(256, (batch_messages or BATCH_MESSAGES) // max(1, len(bag.topics)))
         for block in batched(r.blocks(array), per_batch):
             values = block.values
             if block.units == "z":

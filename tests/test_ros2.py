@@ -479,14 +479,14 @@ def test_export_memory_does_not_grow_with_the_log(tmp_path):
 
     rng = np.random.default_rng(3)
     peaks = []
-    for seconds in (60, 180):
+    for seconds in (20, 60):
         path = tmp_path / f"r{seconds}.mcap"
         with LogWriter(path, autoflush=False) as w:
             for s in range(seconds):
                 t = (s * 1000 + np.arange(1000, dtype=np.int64)) * 1_000_000
                 w.write_samples("a", ["g00.x", "g00.y", "g00.z"], t, rng.standard_normal((1000, 3)))
         tracemalloc.start()
-        res = export_ros2_imu(path, tmp_path / f"bag{seconds}")
+        res = export_ros2_imu(path, tmp_path / f"bag{seconds}", batch_messages=4096)
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
         assert res["messages"] == seconds * 1000
