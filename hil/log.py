@@ -727,7 +727,7 @@ class McapFileWriter:
         """Write the open chunk and its message indexes; flush the OS buffer."""
         if not self._parts:
             return
-        data = b"".join(self._parts)
+        data = self._parts[0] if len(self._parts) == 1 else b"".join(self._parts)
         ucrc = zlib.crc32(data)
         if self.compression == "zstd":
             comp = self._zstd.compress(data)
