@@ -200,11 +200,14 @@ class ImuLayout:
         self.template = np.frombuffer(bytes(t), np.uint8)
         self.seq = 0
 
-    def records(self, t_ns: np.ndarray, rate: np.ndarray, var: np.ndarray | None = None) -> np.ndarray:
+    def records(self, t_ns: np.ndarray, rate: np.ndarray, var: np.ndarray | None = None,
+                out: np.ndarray | None = None) -> np.ndarray:
+        """The records, in a new ``uint8[n, size]`` array or written into ``out``
+        (any ``[n, size]`` view whose rows are contiguous)."""
         n = int(t_ns.shape[0])
-        raw = np.empty((n, self.size), np.uint8)
+        raw = np.empty((n, self.size), np.uint8) if out is None else out
         raw[:] = self.template
-        rec = raw.reshape(-1).view(self.dtype)
+        rec = raw.view(self.dtype)[:, 0]
         rec["seq"] = (np.arange(self.seq, self.seq + n) & 0xFFFFFFFF).astype(np.uint32)
         self.seq += n
         t = np.asarray(t_ns, np.int64)
@@ -304,6 +307,23 @@ class Ros2ImuBag:
         lay = ImuLayout(cid, frame_id, accel=accel)
         self.topics[name] = _Topic(name, lay)
         return lay
+
+    def write_rows(self, lays: list[ImuLayout], t: np.ndarray, rates: list[np.ndarray]) -> int:
+        """Write one message per row for each topic in ``lays`` (all sampled at
+        ``t``, records of one size), encoded straight into interleaved order."""
+        n, k, size = int(t.shape[0]), len(lays), lays[0].size
+        buf = np.empty((n, k, size), np.uint8)
+        for j, (lay, rate) in enumerate(zip(lays, rates)):
+            lay.records(t, rate, out=buf[:, j, :])
+        cids = np.tile(np.array([lay.channel_id for lay in lays], np.int64), n)
+        self._w.add_message_records(buf.reshape(-1), cids, np.repeat(t, k),
+                                    np.arange(n * k, dtype=np.int64) * size)
+        for lay in lays:
+            self.topics[_name_of(self.topics, lay)].count += n
+        lo, hi = int(t[0]), int(t[-1])
+        self.t_min = lo if self.t_min is None else min(self.t_min, lo)
+        self.t_max = max(self.t_max, hi)
+        return n * k
 
     def write(self, parts: list[tuple[ImuLayout, np.ndarray, np.ndarray]]) -> int:
         """Write the records of one time slice (several topics), merged by time."""
@@ -457,6 +477,7 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
             a = len(axes)
             fol = follow(((b.t_ns, np.hstack([b.value, b.var])) for b in r.estimates(array, fused)), 2 * a)
         rows = 0
+        sizes = {lay.size for lay in lays.values()}
         per_batch = max(256, (batch_messages or BATCH_MESSAGES) // max(1, len(bag.topics)))
         for block in batched(r.blocks(array), per_batch):
             values = block.values
@@ -465,11 +486,14 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
                     from hil.model import scale_factor
                     scale = scale_factor()
                 values = values / scale
+            rates = [device_rates(values, block.status, devs[d]) for d in lays]
+            if avg is None and fol is None and len(sizes) == 1 and all(present_rows(r).all() for r in rates):
+                bag.write_rows(list(lays.values()), block.t_ns, rates)  # every device has every row
+                rows += block.n
+                continue
             parts = []
-            rates = []
-            for d, lay in lays.items():
-                rate = device_rates(values, block.status, devs[d])
-                rates.append(rate)
+            for d, rate in zip(lays, rates):
+                lay = lays[d]
                 keep = present_rows(rate)
                 if keep.all():
                     parts.append((lay, block.t_ns, lay.records(block.t_ns, rate)))

@@ -481,13 +481,22 @@ def test_export_memory_does_not_grow_with_the_log(tmp_path):
     peaks = []
     for seconds in (20, 60):
         path = tmp_path / f"r{seconds}.mcap"
+        data = rng.standard_normal((seconds * 1000, 6))
         with LogWriter(path, autoflush=False) as w:
             for s in range(seconds):
                 t = (s * 1000 + np.arange(1000, dtype=np.int64)) * 1_000_000
-                w.write_samples("a", ["g00.x", "g00.y", "g00.z"], t, rng.standard_normal((1000, 3)))
+                w.write_samples("a", ["g00.x", "g00.y", "g00.z", "g01.x", "g01.y", "g01.z"], t,
+                                data[s * 1000:(s + 1) * 1000])
+        if seconds == 20:
+            data_20 = data
         tracemalloc.start()
         res = export_ros2_imu(path, tmp_path / f"bag{seconds}", batch_messages=4096)
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
-        assert res["messages"] == seconds * 1000
+        assert res["messages"] == 2 * seconds * 1000
     assert peaks[1] < 1.3 * peaks[0], peaks
+    msgs = _read_all(tmp_path / "bag20")      # every device has every row: the interleaved path
+    for d in range(2):
+        lt, st, av, *_ = msgs[f"/imu/a/g{d:02d}"]
+        assert np.array_equal(st, np.arange(20_000, dtype=np.int64) * 1_000_000) and np.array_equal(lt, st)
+        assert np.array_equal(_bits(av), _bits(data_20[:, 3 * d:3 * d + 3]))
