@@ -26,7 +26,6 @@ block; no Python runs per sample.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -568,12 +567,3 @@ def _xyz(est: np.ndarray, axes) -> np.ndarray:
 def _scale(r) -> float | None:
     sim = dict(r.metadata()).get("simulation", {})
     return float(sim["scale_factor"]) if "scale_factor" in sim else None
-
-
-def bag_mcap_path(bag_dir) -> Path:
-    """The storage file of a rosbag2 directory written here (first relative path)."""
-    d = Path(bag_dir)
-    names = sorted(p for p in os.listdir(d) if p.endswith(".mcap"))
-    if not names:
-        raise BadInput(f"{d}: no .mcap file in the bag directory")
-    return d / names[0]
