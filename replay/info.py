@@ -102,9 +102,12 @@ class _ArrayStats:
         }
 
 
-def log_info(path) -> dict:
-    """Describe a log as a dict (the ``hil info --json`` document)."""
-    with LogReader(path) as r:
+def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = None) -> dict:
+    """Describe a log as a dict (the ``hil info --json`` document); ``topics``/``stamp``/
+    ``as_array``: for a ROS 2 IMU bag (replay.ros2_import.open_log)."""
+    from replay.ros2_import import open_log
+
+    with open_log(path, topics, stamp=stamp, as_array=as_array) as r:
         devices = r.devices()
         meta = r.metadata()
         atts = [{"name": a["name"], "media_type": a["media_type"], "bytes": len(a["data"])}
@@ -144,6 +147,7 @@ def log_info(path) -> dict:
                 if len(events["list"]) < MAX_LISTED:
                     events["list"].append({"t_ns": ev.t_ns, "kind": ev.kind, "level": ev.level,
                                            "source": ev.source, "text": ev.text})
+        messages = getattr(r, "source_messages", None) or messages  # a ROS 2 bag: its Imu messages
         finalized = r.finalized
         reason = "" if finalized else r._f.not_finalized_reason
         truncated = r.truncated_at
