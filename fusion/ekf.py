@@ -253,7 +253,8 @@ def check_times(t_ns: np.ndarray, t_state_ns: int, where: str = "EKF") -> None:
 
 
 @functools.cache
-def _kernel():
+def _kernel_dense():
+    """The dense form of the filter (9×9 tangent recursion, dense M P Mᵀ): the slow exact reference."""
     import numba
 
     @numba.njit(cache=True, inline="always")
@@ -485,6 +486,355 @@ def _kernel():
     return ekf_run
 
 
+# ---------------------------------------------------------------------------
+# The fast kernel: the same filter with the block structure of M written out.
+#
+# In the u-variables (module doc) the Jacobian M = Φ of the RK4 map over one
+# segment has this pattern (1-based states):
+#
+#   rows 1–4, 8, 9: columns 1, 2, 3, 4, 6, 7, 8, 9 (rows 1–4: zero in 8, 9)  -> the block B[6, 8]
+#   row 5 (x5' = x6):  e5 + seg·e6 + (seg²/2)·e7     (RK4 is exact on this chain)
+#   row 6 (x6' = u):   e6 + seg·e7
+#   row 7 (u' = 0):    e7
+#
+# Column 5 of M is e5 (x5 feeds no state), so only B takes the tangent
+# recursion; it runs on B's 8 columns at once (vector lanes), fused with the
+# four RK4 stages of x (each stage state sets the five state-dependent entries
+# of F) and one accumulator: B ← B + h/6·K1 + h/3·K2 + h/3·K3 + h/6·K4.
+# The covariance propagation is written
+#
+#   P⁻ = M (P + (seg/2) W) Mᵀ + (seg/2) W,
+#
+# algebraically the same as M P Mᵀ + (seg/2)(M W Mᵀ + W), with M applied from
+# the left twice (Y = M·X, then M·Yᵀ) by one sparse routine. The carrier
+# sin(w0·t) at the 2m + 1 half-sub-step times comes from one sin/cos per segment
+# and a rotation by w0·h/2. Nothing is allocated per sample. The results agree
+# with the dense kernel above to rounding (tests/test_ekf.py asserts 1e-9).
+
+#: Rows of M held in the block B (0-based: x1, x2, x3, x4, x8, x9) and its columns.
+_BLOCK_ROWS = (0, 1, 2, 3, 7, 8)
+_BLOCK_COLS = (0, 1, 2, 3, 5, 6, 7, 8)
+
+
+@functools.cache
+def _kernels():
+    """(ekf_run, ekf_run_many): the fast kernel for one filter, and a prange over independent filters."""
+    import numba
+
+    rows_b = np.array(_BLOCK_ROWS, np.int64)
+    cols_b = np.array(_BLOCK_COLS, np.int64)
+    # row 6 of M at a stage, over the block's columns: e6 + m56·e7
+    e6 = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    e7 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+
+    @numba.njit(cache=True, inline="always")
+    def stage(Bi, B, N, O, mode, m56, xs, s, cf, wacc, wout):
+        """One RK4 stage of the tangent recursion on the block: K = F(xs, s)·Bi, then
+        mode 0: N = B + wacc·K, O = B + wout·K   (Bi is B)
+        mode 1: N += wacc·K,    O = B + wout·K
+        mode 2: O = N + wacc·K                   (O is B: the sub-step's result)
+        """
+        a0 = cf[0]
+        a1 = cf[1]
+        c1 = cf[4]
+        c0 = cf[5]
+        A = cf[6]
+        f24 = -A * xs[5]
+        f26 = -A * xs[3]
+        f42 = A * xs[5]
+        f46 = A * xs[1]
+        f94 = c0 * s
+        for j in range(8):
+            r6 = e6[j] + m56 * e7[j]
+            i0 = Bi[0, j]
+            i1 = Bi[1, j]
+            i2 = Bi[2, j]
+            i3 = Bi[3, j]
+            i4 = Bi[4, j]
+            i5 = Bi[5, j]
+            k0 = i1
+            k1 = -a0 * i0 - a1 * i1 + f24 * i3 + f26 * r6
+            k2 = i3
+            k3 = f42 * i1 - a0 * i2 - a1 * i3 + f46 * r6
+            k4 = i5
+            k5 = f94 * i3 - c0 * i4 - c1 * i5
+            if mode == 2:
+                O[0, j] = N[0, j] + wacc * k0
+                O[1, j] = N[1, j] + wacc * k1
+                O[2, j] = N[2, j] + wacc * k2
+                O[3, j] = N[3, j] + wacc * k3
+                O[4, j] = N[4, j] + wacc * k4
+                O[5, j] = N[5, j] + wacc * k5
+            else:
+                b0_ = B[0, j]
+                b1_ = B[1, j]
+                b2_ = B[2, j]
+                b3_ = B[3, j]
+                b4_ = B[4, j]
+                b5_ = B[5, j]
+                if mode == 0:
+                    N[0, j] = b0_ + wacc * k0
+                    N[1, j] = b1_ + wacc * k1
+                    N[2, j] = b2_ + wacc * k2
+                    N[3, j] = b3_ + wacc * k3
+                    N[4, j] = b4_ + wacc * k4
+                    N[5, j] = b5_ + wacc * k5
+                else:
+                    N[0, j] += wacc * k0
+                    N[1, j] += wacc * k1
+                    N[2, j] += wacc * k2
+                    N[3, j] += wacc * k3
+                    N[4, j] += wacc * k4
+                    N[5, j] += wacc * k5
+                O[0, j] = b0_ + wout * k0
+                O[1, j] = b1_ + wout * k1
+                O[2, j] = b2_ + wout * k2
+                O[3, j] = b3_ + wout * k3
+                O[4, j] = b4_ + wout * k4
+                O[5, j] = b5_ + wout * k5
+
+    @numba.njit(cache=True, inline="always")
+    def fx_stage(x, s, cf, dx):
+        """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
+        a0 = cf[0]
+        a1 = cf[1]
+        c1 = cf[4]
+        c0 = cf[5]
+        A = cf[6]
+        T0 = cf[8]
+        dx[0] = x[1]
+        dx[1] = -a0 * x[0] - a1 * x[1] - A * x[3] * x[5] + T0 * s
+        dx[2] = x[3]
+        dx[3] = -a0 * x[2] - a1 * x[3] + A * x[1] * x[5]
+        dx[4] = x[5]
+        dx[5] = x[6]
+        dx[6] = 0.0
+        dx[7] = x[8]
+        dx[8] = -c0 * x[7] - c1 * x[8] + c0 * x[3] * s
+
+    @numba.njit(cache=True, inline="always")
+    def apply_m(B, seg, seg2h, X, Y):
+        """Y = M·X for the sparse M of one segment (block B plus the rows 5, 6, 7 above)."""
+        for r in range(6):
+            ri = rows_b[r]
+            for col in range(9):
+                Y[ri, col] = 0.0
+            nc = 6 if r < 4 else 8
+            for c in range(nc):
+                bv = B[r, c]
+                xr = cols_b[c]
+                for col in range(9):
+                    Y[ri, col] += bv * X[xr, col]
+        for col in range(9):
+            Y[4, col] = X[4, col] + seg * X[5, col] + seg2h * X[6, col]
+            Y[5, col] = X[5, col] + seg * X[6, col]
+            Y[6, col] = X[6, col]
+
+    @numba.njit(cache=True, inline="always")
+    def spd(P, L):
+        """True if P is positive definite (Cholesky succeeds)."""
+        n = P.shape[0]
+        for j in range(n):
+            d = P[j, j]
+            for k in range(j):
+                d -= L[j, k] * L[j, k]
+            if not d > 0.0:
+                return False
+            d = math.sqrt(d)
+            L[j, j] = d
+            for i in range(j + 1, n):
+                v = P[i, j]
+                for k in range(j):
+                    v -= L[i, k] * L[j, k]
+                L[i, j] = v / d
+        return True
+
+    @numba.njit(cache=True)
+    def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
+                inv_S, out, states_out, store_states, check_spd):
+        """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
+
+        Same arguments and results as the dense kernel: out[k] = (x̂8/S, P88/S²,
+        x̂6, P66, NIS, flag); returns the number of non-SPD covariances seen
+        (only when check_spd).
+        """
+        w0 = cf[7]
+        b1 = cf[2]
+        b0 = cf[3]
+        q2 = cf[9]
+        q4 = cf[10]
+        q6 = cf[11]
+        q8 = cf[12]
+        n = t_ns.shape[0]
+        xs = np.empty(9)
+        xa = np.empty(9)
+        dx = np.empty(9)
+        B = np.empty((6, 8))
+        Sb = np.empty((6, 8))
+        Nb = np.empty((6, 8))
+        Y = np.empty((9, 9))
+        X = np.empty((9, 9))
+        Ps = np.empty((9, 9))
+        L = np.zeros((9, 9))
+        p = np.empty(9)
+        K = np.empty(9)
+        bad_spd = 0
+        hh_last = -1.0
+        sd = 0.0
+        cd = 1.0
+        for k in range(n):
+            flag = 0
+            dt_ns = t_ns[k] - tstate[0]
+            nseg = 1
+            if dt_ns > gap_factor * period_ns:
+                flag |= 2
+                nseg = int(round(dt_ns / period_ns))
+                counts[2] += 1
+                counts[3] += nseg - 1
+            seg = dt_ns * 1e-9 / nseg
+            m = int(round(dt_ns / nseg / h_nom_ns))
+            if m < 1:
+                m = 1
+            h = seg / m
+            hh = 0.5 * h
+            h6 = h / 6.0
+            h3 = h / 3.0
+            if hh != hh_last:
+                sd = math.sin(w0 * hh)
+                cd = math.cos(w0 * hh)
+                hh_last = hh
+            hs = 0.5 * seg
+            for g in range(nseg):
+                tau0 = (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg
+                ph = w0 * tau0
+                sn = math.sin(ph)
+                cs = math.cos(ph)
+                # B = identity restricted to the block
+                for r in range(6):
+                    for c in range(8):
+                        B[r, c] = 0.0
+                B[0, 0] = 1.0
+                B[1, 1] = 1.0
+                B[2, 2] = 1.0
+                B[3, 3] = 1.0
+                B[4, 6] = 1.0
+                B[5, 7] = 1.0
+                for j in range(m):
+                    m56 = j * h
+                    s0 = sn
+                    # carrier at the mid and the end of the sub-step (rotation by w0·h/2)
+                    t_ = sn * cd + cs * sd
+                    cs = cs * cd - sn * sd
+                    sn = t_
+                    sm = sn
+                    t_ = sn * cd + cs * sd
+                    cs = cs * cd - sn * sd
+                    sn = t_
+                    s1 = sn
+                    # stage 1 (at x)
+                    fx_stage(x, s0, cf, dx)
+                    stage(B, B, Nb, Sb, 0, m56, x, s0, cf, h6, hh)
+                    for i in range(9):
+                        xa[i] = dx[i]
+                        xs[i] = x[i] + hh * dx[i]
+                    # stage 2
+                    fx_stage(xs, sm, cf, dx)
+                    stage(Sb, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, hh)
+                    for i in range(9):
+                        xa[i] += 2.0 * dx[i]
+                        xs[i] = x[i] + hh * dx[i]
+                    # stage 3
+                    fx_stage(xs, sm, cf, dx)
+                    stage(Sb, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
+                    for i in range(9):
+                        xa[i] += 2.0 * dx[i]
+                        xs[i] = x[i] + h * dx[i]
+                    # stage 4
+                    fx_stage(xs, s1, cf, dx)
+                    stage(Sb, B, Nb, B, 2, m56 + h, xs, s1, cf, h6, 0.0)
+                    for i in range(9):
+                        x[i] += h6 * (xa[i] + dx[i])
+                # P <- M (P + hs W) Mᵀ + hs W,  W = G Q Gᵀ (rows 2, 4, 6, 7, 9)
+                P[1, 1] += hs * q2
+                P[3, 3] += hs * q4
+                P[5, 5] += hs * b1 * b1 * q6
+                P[5, 6] += hs * b1 * b0 * q6
+                P[6, 5] += hs * b1 * b0 * q6
+                P[6, 6] += hs * b0 * b0 * q6
+                P[8, 8] += hs * q8
+                apply_m(B, seg, 0.5 * seg * seg, P, Y)
+                for i in range(9):
+                    for jj in range(9):
+                        X[i, jj] = Y[jj, i]
+                apply_m(B, seg, 0.5 * seg * seg, X, Y)
+                for i in range(9):
+                    for jj in range(i, 9):
+                        v = Y[i, jj]
+                        P[i, jj] = v
+                        P[jj, i] = v
+                P[1, 1] += hs * q2
+                P[3, 3] += hs * q4
+                P[5, 5] += hs * b1 * b1 * q6
+                P[5, 6] += hs * b1 * b0 * q6
+                P[6, 5] += hs * b1 * b0 * q6
+                P[6, 6] += hs * b0 * b0 * q6
+                P[8, 8] += hs * q8
+            tstate[0] = t_ns[k]
+            # measurement update, z = x8 + v (Joseph form, as the dense kernel)
+            zk = z[k]
+            Rk = R[k]
+            nis = np.nan
+            if zk == zk and Rk > 0.0 and Rk < np.inf:
+                for i in range(9):
+                    p[i] = P[i, 7]
+                Sv = p[7] + Rk
+                innov = zk - x[7]
+                nis = innov * innov / Sv
+                for i in range(9):
+                    K[i] = p[i] / Sv
+                    x[i] += K[i] * innov
+                for i in range(9):
+                    for jj in range(9):
+                        Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
+                for i in range(9):
+                    ki = Ps[i, 7]
+                    kr = K[i] * Rk
+                    for jj in range(i, 9):
+                        v = 0.5 * ((Ps[i, jj] - ki * K[jj] + kr * K[jj]) + (Ps[jj, i] - Ps[jj, 7] * K[i] + K[jj] * Rk * K[i]))
+                        P[i, jj] = v
+                        P[jj, i] = v
+                counts[0] += 1
+            else:
+                flag |= 1
+                counts[1] += 1
+            if check_spd:
+                if not spd(P, L):
+                    bad_spd += 1
+            out[k, 0] = x[7] * inv_S
+            out[k, 1] = P[7, 7] * inv_S * inv_S
+            out[k, 2] = x[5]
+            out[k, 3] = P[5, 5]
+            out[k, 4] = nis
+            out[k, 5] = flag
+            if store_states:
+                for i in range(9):
+                    states_out[k, i] = x[i]
+                states_out[k, 6] = x[6] + b0 * x[4]
+        return bad_spd
+
+    @numba.njit(cache=True, parallel=True)
+    def ekf_run_many(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
+                     inv_S, out):
+        """Independent filters f = 0..F-1 (rows of every argument), spread over the threads."""
+        nf = z.shape[0]
+        states = np.empty((0, 9))
+        for f in numba.prange(nf):
+            ekf_run(t_ns[f], z[f], R[f], x[f], P[f], tstate[f], counts[f], cf, h_nom_ns, period_ns,
+                    gap_factor, carrier_t0_ns, inv_S, out[f], states, False, False)
+
+    return ekf_run, ekf_run_many
+
+
 class _Timing:
     """Settings, sub-step and scale factor shared by both EKF engines."""
 
@@ -518,9 +868,11 @@ class SeedEKF(_Timing):
     engine = "numba"
 
     def __init__(self, sample_rate: float, settings: EKFSettings | None = None, *, t0_ns: int | None = None,
-                 store_states: bool = False, check_spd: bool = False, **overrides) -> None:
+                 store_states: bool = False, check_spd: bool = False, dense: bool = False, **overrides) -> None:
         self._setup(sample_rate, settings, overrides)
         settings = self.settings
+        #: dense=True runs the dense kernel (the slow exact reference of the fast one)
+        self.dense = bool(dense)
         self.store_states = store_states
         self.check_spd = check_spd
         self.state: EKFState | None = None if t0_ns is None else initial_state(settings, t0_ns)
@@ -549,7 +901,8 @@ class SeedEKF(_Timing):
         states = np.empty((n if self.store_states else 0, 9))
         tstate = np.array([st.t_ns], np.int64)
         before = st.counts.copy()
-        bad = _kernel()(t_ns, z, R, st.x, st.P, tstate, st.counts, self._coef, self.h_nom_ns, self.period_ns,
+        kernel = _kernel_dense() if self.dense else _kernels()[0]
+        bad = kernel(t_ns, z, R, st.x, st.P, tstate, st.counts, self._coef, self.h_nom_ns, self.period_ns,
                         float(self.settings.gap_factor), int(self.settings.carrier_t0_ns), 1.0 / self.S,
                         out, states, self.store_states, self.check_spd)
         st.t_ns = int(tstate[0])
@@ -583,13 +936,72 @@ def _log_counts(name: str, before: np.ndarray, after: np.ndarray) -> None:
 def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
             settings: EKFSettings | None = None, *, engine: str = "numba", t0_ns: int | None = None,
             store_states: bool = False, **overrides) -> EKFOutput:
-    """Filter a whole series with the seed EKF; ``engine`` "numba" (fast) or "filterpy" (reference)."""
-    if engine == "numba":
-        f = SeedEKF(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, **overrides)
+    """Filter a whole series with the seed EKF.
+
+    ``engine``: "numba" (the fast kernel), "numba-dense" (the dense kernel, its
+    exact reference) or "filterpy" (the filterpy reference, slow).
+    """
+    if engine in ("numba", "numba-dense"):
+        f = SeedEKF(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, dense=engine == "numba-dense",
+                    **overrides)
     elif engine == "filterpy":
         from fusion.ekf_filterpy import SeedEKFReference
 
         f = SeedEKFReference(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, **overrides)
     else:
-        raise BadInput(f"EKF engine {engine!r}: expected 'numba' or 'filterpy'")
+        raise BadInput(f"EKF engine {engine!r}: expected 'numba', 'numba-dense' or 'filterpy'")
     return f.process(t_ns, z, R)
+
+
+def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
+                 settings: EKFSettings | None = None, *, threads: int | None = None,
+                 **overrides) -> list[EKFOutput]:
+    """Filter F independent series at once, spread over ``threads`` cores (numba prange).
+
+    t_ns: int64[n] shared by every series, or [F, n]; z: float64[F, n]; R: scalar,
+    [F] or [F, n]. Each series gets its own SeedEKF started as :func:`run_ekf`
+    starts one (the drive's steady state one period before its first sample);
+    the results are the same bits as F calls of :func:`run_ekf`. ``threads``
+    defaults to numba's (all cores).
+    """
+    import numba
+
+    z = np.ascontiguousarray(np.atleast_2d(np.asarray(z, np.float64)))
+    nf, n = z.shape
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    if t_ns.shape not in ((n,), (nf, n)):
+        raise BadInput(f"EKF: expected t_ns of shape ({n},) or ({nf}, {n}), got {t_ns.shape}")
+    t_ns = np.ascontiguousarray(np.broadcast_to(t_ns, (nf, n)))
+    R = np.asarray(R, np.float64)
+    R = np.ascontiguousarray(np.broadcast_to(R[:, None] if R.ndim == 1 else R, (nf, n)))
+    filters = [SeedEKF(sample_rate, settings, **overrides) for _ in range(nf)]
+    if n == 0:
+        return [_empty_output(False) for _ in range(nf)]
+    for f, t in zip(filters, t_ns):
+        f._start(int(t[0]))
+        check_times(t, f.state.t_ns)
+    x = np.stack([f.state.x for f in filters])
+    P = np.stack([f.state.P for f in filters])
+    tstate = np.array([[f.state.t_ns] for f in filters], np.int64)
+    counts = np.zeros((nf, 4), np.int64)
+    out = np.empty((nf, n, 6))
+    f0 = filters[0]
+    kernel = _kernels()[1]
+    args = (t_ns, z, R, x, P, tstate, counts, f0._coef, f0.h_nom_ns, f0.period_ns, float(f0.settings.gap_factor),
+            int(f0.settings.carrier_t0_ns), 1.0 / f0.S, out)
+    if threads is None:
+        kernel(*args)
+    else:
+        before = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+        try:
+            kernel(*args)
+        finally:
+            numba.set_num_threads(before)
+    res = []
+    for k in range(nf):
+        _log_counts("EKF", np.zeros(4, np.int64), counts[k])
+        o = out[k]
+        res.append(EKFOutput(t_ns[k].copy(), o[:, 0].copy(), o[:, 1].copy(), o[:, 2].copy(), o[:, 3].copy(),
+                             o[:, 4].copy(), o[:, 5].astype(np.uint8)))
+    return res

@@ -2,6 +2,8 @@
 
 - the Jacobian against a sympy derivation of f and central finite differences;
 - the numba engine against the filterpy reference (fusion/ekf_filterpy.py);
+- the fast kernel against the dense one (the algorithm before its block form);
+- independent filters over threads (run_ekf_many) == one by one, bit for bit;
 - block-by-block == one call, bit for bit;
 - consistency: NIS over 1e5 updates on data drawn from the filter's own model;
 - P symmetric positive definite over 1e7 updates;
@@ -19,7 +21,7 @@ import sympy as sp
 from scipy import stats
 
 from fusion_seed_data import FS, SIGMA, truth
-from fusion.ekf import EKFSettings, SeedEKF, initial_state, run_ekf, transform_matrix
+from fusion.ekf import EKFSettings, SeedEKF, initial_state, run_ekf, run_ekf_many, transform_matrix
 from fusion.ekf_filterpy import f_seed, jacobian_seed, noise_input
 from hil.errors import BadInput
 from hil.model import GyroParams
@@ -144,6 +146,57 @@ def test_numba_engine_matches_filterpy_reference():
     assert state_err < 1e-9
     assert np.array_equal(a.flags, b.flags)
     assert a.flags[100] == 1 and a.flags[700] == 2
+
+
+def test_fast_kernel_matches_the_dense_kernel():
+    """The block-structured kernel against the dense one (full 9×9 tangent recursion and M P Mᵀ),
+    over 1 s of the seed scenario with a NaN, a gap and sample-time jitter: 1e-9 relative."""
+    t_ns, z = _noisy_seed(20_000, seed=7)
+    z[5000:5003] = np.nan
+    keep = np.ones(z.size, bool)
+    keep[9000:9010] = False  # a gap of ten samples
+    jitter = np.random.default_rng(8).integers(-2000, 2000, z.size)  # ±2 µs on 50 µs periods
+    t_ns = (t_ns + jitter)[keep]
+    z = z[keep]
+    R = np.full(z.size, SIGMA**2)
+    R[12000] = 0.0  # a bad variance: no update
+    fast = run_ekf(t_ns, z, R, FS, store_states=True)
+    dense = run_ekf(t_ns, z, R, FS, engine="numba-dense", store_states=True)
+    errs = {k: _rel(getattr(fast, k), getattr(dense, k)) for k in ("omega_x8", "var_x8", "omega_x6", "var_x6", "nis")}
+    state_err = np.max(np.abs(fast.states - dense.states) / np.max(np.abs(dense.states), axis=0))
+    print("fast vs dense kernel, max relative difference:", {k: f"{v:.1e}" for k, v in errs.items()},
+          f"states {state_err:.1e}")
+    assert max(errs.values()) < 1e-9
+    assert state_err < 1e-9
+    assert np.array_equal(fast.flags, dense.flags)
+    assert np.count_nonzero(fast.flags == 1) == 4 and np.count_nonzero(fast.flags == 2) == 1
+    # and the covariance it carries: the same to rounding, symmetric
+    f, g = SeedEKF(FS), SeedEKF(FS, dense=True)
+    f.process(t_ns, z, R)
+    g.process(t_ns, z, R)
+    d = np.sqrt(np.diag(g.state.P))
+    assert np.max(np.abs(f.state.P - g.state.P) / np.outer(d, d)) < 1e-9
+    assert np.array_equal(f.state.P, f.state.P.T)
+
+
+def test_many_filters_over_threads_equal_one_by_one():
+    """run_ekf_many (numba prange over independent filters) gives the bits of run_ekf per series."""
+    t_ns, _ = _noisy_seed(3000)
+    rng = np.random.default_rng(9)
+    _, z0, _ = truth(1.0)
+    scale = np.array([1.0, -0.5, 2.0, 0.0, 1.0])[:, None]  # rates of other sizes and signs
+    z = scale * z0[None, :3000] + SIGMA * rng.standard_normal((5, 3000)) / np.array([1, 2, 4, 1, 8])[:, None]
+    z[2, 100] = np.nan
+    R = SIGMA**2 / np.array([1.0, 4.0, 16.0, 1.0, 64.0])
+    many = run_ekf_many(t_ns, z, R, FS, threads=2)
+    single = [run_ekf(t_ns, z[k], R[k], FS) for k in range(5)]
+    for a, b in zip(many, single):
+        for k in ("omega_x8", "var_x8", "omega_x6", "var_x6", "nis", "flags"):
+            assert np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True), k
+    assert many[2].flags[100] == 1
+    assert not np.array_equal(many[0].omega_x6, many[3].omega_x6)
+    with pytest.raises(BadInput, match="t_ns of shape"):
+        run_ekf_many(t_ns[:10], z, R, FS)
 
 
 def test_block_by_block_is_bit_identical():
