@@ -1,0 +1,569 @@
+"""numba kernels of the seed EKF (fusion/ekf.py has the model, the settings and the API).
+
+Imported on first use by fusion.ekf; every kernel is a module-level function
+with ``cache=True`` (closures over other kernels are not cached by numba: their
+cache key pickles the closure, which differs from one process to the next).
+
+- ``ekf_run_dense``: the filter as first written: the 9×9 tangent recursion of
+  the RK4 map and a dense M P Mᵀ; kept as the exact reference of the fast one;
+- ``ekf_run``: the same filter in block form (below), the one SeedEKF runs;
+- ``ekf_run_many``: ``ekf_run`` over independent filters, spread over the
+  threads by ``numba.prange``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, inline="always")
+def dense_fx(x, s, cf, dx):
+    """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
+    a0 = cf[0]
+    a1 = cf[1]
+    c1 = cf[4]
+    c0 = cf[5]
+    A = cf[6]
+    T0 = cf[8]
+    dx[0] = x[1]
+    dx[1] = -a0 * x[0] - a1 * x[1] - A * x[3] * x[5] + T0 * s
+    dx[2] = x[3]
+    dx[3] = -a0 * x[2] - a1 * x[3] + A * x[1] * x[5]
+    dx[4] = x[5]
+    dx[5] = x[6]  # x6' = x7 - b0 x5 = u
+    dx[6] = 0.0  # u' = x7' - b0 x5' = 0 (noise only)
+    dx[7] = x[8]
+    dx[8] = -c0 * x[7] - c1 * x[8] + c0 * x[3] * s
+
+@numba.njit(cache=True, inline="always")
+def dense_fm(x, s, cf, M, out):
+    """out = F(t, x) · M with the sparse Jacobian (DESIGN.md §3, u-variables)."""
+    a0 = cf[0]
+    a1 = cf[1]
+    c1 = cf[4]
+    c0 = cf[5]
+    A = cf[6]
+    f24 = -A * x[5]
+    f26 = -A * x[3]
+    f42 = A * x[5]
+    f46 = A * x[1]
+    f94 = c0 * s
+    for j in range(9):
+        out[0, j] = M[1, j]
+        out[1, j] = -a0 * M[0, j] - a1 * M[1, j] + f24 * M[3, j] + f26 * M[5, j]
+        out[2, j] = M[3, j]
+        out[3, j] = f42 * M[1, j] - a0 * M[2, j] - a1 * M[3, j] + f46 * M[5, j]
+        out[4, j] = M[5, j]
+        out[5, j] = M[6, j]
+        out[6, j] = 0.0
+        out[7, j] = M[8, j]
+        out[8, j] = f94 * M[3, j] - c0 * M[7, j] - c1 * M[8, j]
+
+@numba.njit(cache=True, inline="always")
+def spd(P, L):
+    """True if P is positive definite (Cholesky succeeds)."""
+    n = P.shape[0]
+    for j in range(n):
+        d = P[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            v = P[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / d
+    return True
+
+@numba.njit(cache=True)
+def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
+            inv_S, out, states_out, store_states, check_spd):
+    """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
+
+    out[k] = (x̂8/S, P88/S², x̂6, P66, NIS, flag); returns the number of
+    non-SPD covariances seen (only when check_spd).
+    """
+    w0 = cf[7]
+    b1 = cf[2]
+    b0 = cf[3]
+    q2 = cf[9]
+    q4 = cf[10]
+    q6 = cf[11]
+    q8 = cf[12]
+    n = t_ns.shape[0]
+    xs = np.empty(9)
+    xa = np.empty(9)
+    dx = np.empty(9)
+    M = np.empty((9, 9))
+    Ms = np.empty((9, 9))
+    Ma = np.empty((9, 9))
+    Km = np.empty((9, 9))
+    Ps = np.empty((9, 9))
+    Pa = np.empty((9, 9))
+    L = np.zeros((9, 9))
+    p = np.empty(9)
+    K = np.empty(9)
+    g6 = np.empty(9)
+    bad_spd = 0
+    for k in range(n):
+        flag = 0
+        dt_ns = t_ns[k] - tstate[0]
+        nseg = 1
+        if dt_ns > gap_factor * period_ns:
+            flag |= 2
+            nseg = int(round(dt_ns / period_ns))
+            counts[2] += 1
+            counts[3] += nseg - 1
+        seg = dt_ns * 1e-9 / nseg
+        m = int(round(dt_ns / nseg / h_nom_ns))
+        if m < 1:
+            m = 1
+        h = seg / m
+        hh = 0.5 * h
+        h6 = h / 6.0
+        for g in range(nseg):
+            tau0 = (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg
+            # M: Jacobian of the RK4 map over this segment (tangent recursion)
+            for i in range(9):
+                for jj in range(9):
+                    M[i, jj] = 0.0
+                M[i, i] = 1.0
+            s0 = math.sin(w0 * tau0)
+            for j in range(m):
+                sm = math.sin(w0 * (tau0 + (j + 0.5) * h))
+                s1 = math.sin(w0 * (tau0 + (j + 1) * h))
+                # stage 1
+                dense_fx(x, s0, cf, dx)
+                dense_fm(x, s0, cf, M, Km)
+                for i in range(9):
+                    xa[i] = dx[i]
+                    xs[i] = x[i] + hh * dx[i]
+                    for jj in range(9):
+                        Ma[i, jj] = Km[i, jj]
+                        Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
+                # stage 2
+                dense_fx(xs, sm, cf, dx)
+                dense_fm(xs, sm, cf, Ms, Km)
+                for i in range(9):
+                    xa[i] += 2.0 * dx[i]
+                    xs[i] = x[i] + hh * dx[i]
+                    for jj in range(9):
+                        Ma[i, jj] += 2.0 * Km[i, jj]
+                        Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
+                # stage 3
+                dense_fx(xs, sm, cf, dx)
+                dense_fm(xs, sm, cf, Ms, Km)
+                for i in range(9):
+                    xa[i] += 2.0 * dx[i]
+                    xs[i] = x[i] + h * dx[i]
+                    for jj in range(9):
+                        Ma[i, jj] += 2.0 * Km[i, jj]
+                        Ms[i, jj] = M[i, jj] + h * Km[i, jj]
+                # stage 4
+                dense_fx(xs, s1, cf, dx)
+                dense_fm(xs, s1, cf, Ms, Km)
+                for i in range(9):
+                    x[i] += h6 * (xa[i] + dx[i])
+                    for jj in range(9):
+                        M[i, jj] += h6 * (Ma[i, jj] + Km[i, jj])
+                s0 = s1
+            # P <- M P Mᵀ + (seg/2)(M W Mᵀ + W), W = G Q Gᵀ
+            for i in range(9):
+                for jj in range(9):
+                    v = 0.0
+                    for l in range(9):
+                        v += M[i, l] * P[l, jj]
+                    Ps[i, jj] = v
+            for i in range(9):
+                g6[i] = -(b1 * M[i, 5] + b0 * M[i, 6])
+            hs = 0.5 * seg
+            for i in range(9):
+                for jj in range(i, 9):
+                    v = 0.0
+                    for l in range(9):
+                        v += Ps[i, l] * M[jj, l]
+                    w = q2 * M[i, 1] * M[jj, 1] + q4 * M[i, 3] * M[jj, 3] + q6 * g6[i] * g6[jj] \
+                        + q8 * M[i, 8] * M[jj, 8]
+                    v += hs * w
+                    P[i, jj] = v
+                    P[jj, i] = v
+            P[1, 1] += hs * q2
+            P[3, 3] += hs * q4
+            P[5, 5] += hs * b1 * b1 * q6
+            P[5, 6] += hs * b1 * b0 * q6
+            P[6, 5] += hs * b1 * b0 * q6
+            P[6, 6] += hs * b0 * b0 * q6
+            P[8, 8] += hs * q8
+        tstate[0] = t_ns[k]
+        # measurement update, z = x8 + v (Joseph form)
+        zk = z[k]
+        Rk = R[k]
+        nis = np.nan
+        if zk == zk and Rk > 0.0 and Rk < np.inf:
+            for i in range(9):
+                p[i] = P[i, 7]
+            Sv = p[7] + Rk
+            innov = zk - x[7]
+            nis = innov * innov / Sv
+            for i in range(9):
+                K[i] = p[i] / Sv
+                x[i] += K[i] * innov
+            # A = (I - K hᵀ) P  (into Ps), B = A (I - K hᵀ)ᵀ + K R Kᵀ (into Pa)
+            for i in range(9):
+                for jj in range(9):
+                    Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
+            for i in range(9):
+                for jj in range(9):
+                    Pa[i, jj] = Ps[i, jj] - Ps[i, 7] * K[jj] + K[i] * Rk * K[jj]
+            for i in range(9):
+                for jj in range(i, 9):
+                    v = 0.5 * (Pa[i, jj] + Pa[jj, i])
+                    P[i, jj] = v
+                    P[jj, i] = v
+            counts[0] += 1
+        else:
+            flag |= 1
+            counts[1] += 1
+        if check_spd:
+            if not spd(P, L):
+                bad_spd += 1
+        out[k, 0] = x[7] * inv_S
+        out[k, 1] = P[7, 7] * inv_S * inv_S
+        out[k, 2] = x[5]
+        out[k, 3] = P[5, 5]
+        out[k, 4] = nis
+        out[k, 5] = flag
+        if store_states:
+            for i in range(9):
+                states_out[k, i] = x[i]
+            states_out[k, 6] = x[6] + b0 * x[4]
+    return bad_spd
+
+
+# ---------------------------------------------------------------------------
+# The fast kernel: the same filter with the block structure of M written out.
+#
+# In the u-variables (module doc) the Jacobian M = Φ of the RK4 map over one
+# segment has this pattern (1-based states):
+#
+#   rows 1–4, 8, 9: columns 1, 2, 3, 4, 6, 7, 8, 9 (rows 1–4: zero in 8, 9)  -> the block B[6, 8]
+#   row 5 (x5' = x6):  e5 + seg·e6 + (seg²/2)·e7     (RK4 is exact on this chain)
+#   row 6 (x6' = u):   e6 + seg·e7
+#   row 7 (u' = 0):    e7
+#
+# Column 5 of M is e5 (x5 feeds no state), so only B takes the tangent
+# recursion; it runs on B's 8 columns at once (vector lanes), fused with the
+# four RK4 stages of x (each stage state sets the five state-dependent entries
+# of F) and one accumulator: B ← B + h/6·K1 + h/3·K2 + h/3·K3 + h/6·K4.
+# The covariance propagation is written
+#
+#   P⁻ = M (P + (seg/2) W) Mᵀ + (seg/2) W,
+#
+# algebraically the same as M P Mᵀ + (seg/2)(M W Mᵀ + W), with M applied from
+# the left twice (Y = M·X, then M·Yᵀ) by one sparse routine. The carrier
+# sin(w0·t) at the 2m + 1 half-sub-step times comes from one sin/cos per segment
+# and a rotation by w0·h/2. Nothing is allocated per sample. The results agree
+# with the dense kernel above to rounding (tests/test_ekf.py asserts 1e-9).
+
+#: Rows of M held in the block B (0-based: x1, x2, x3, x4, x8, x9) and its columns.
+BLOCK_ROWS = (0, 1, 2, 3, 7, 8)
+BLOCK_COLS = (0, 1, 2, 3, 5, 6, 7, 8)
+
+
+ROWS_B = np.array(BLOCK_ROWS, np.int64)
+COLS_B = np.array(BLOCK_COLS, np.int64)
+#: Row 6 of M at a stage over the block's columns is E6 + m56·E7.
+E6 = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+E7 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+
+@numba.njit(cache=True, inline="always")
+def stage(Bi, B, N, O, mode, m56, xs, s, cf, wacc, wout):
+    """One RK4 stage of the tangent recursion on the block: K = F(xs, s)·Bi, then
+    mode 0: N = B + wacc·K, O = B + wout·K   (Bi is B)
+    mode 1: N += wacc·K,    O = B + wout·K
+    mode 2: O = N + wacc·K                   (O is B: the sub-step's result)
+    """
+    a0 = cf[0]
+    a1 = cf[1]
+    c1 = cf[4]
+    c0 = cf[5]
+    A = cf[6]
+    f24 = -A * xs[5]
+    f26 = -A * xs[3]
+    f42 = A * xs[5]
+    f46 = A * xs[1]
+    f94 = c0 * s
+    for j in range(8):
+        r6 = E6[j] + m56 * E7[j]
+        i0 = Bi[0, j]
+        i1 = Bi[1, j]
+        i2 = Bi[2, j]
+        i3 = Bi[3, j]
+        i4 = Bi[4, j]
+        i5 = Bi[5, j]
+        k0 = i1
+        k1 = -a0 * i0 - a1 * i1 + f24 * i3 + f26 * r6
+        k2 = i3
+        k3 = f42 * i1 - a0 * i2 - a1 * i3 + f46 * r6
+        k4 = i5
+        k5 = f94 * i3 - c0 * i4 - c1 * i5
+        if mode == 2:
+            O[0, j] = N[0, j] + wacc * k0
+            O[1, j] = N[1, j] + wacc * k1
+            O[2, j] = N[2, j] + wacc * k2
+            O[3, j] = N[3, j] + wacc * k3
+            O[4, j] = N[4, j] + wacc * k4
+            O[5, j] = N[5, j] + wacc * k5
+        else:
+            b0_ = B[0, j]
+            b1_ = B[1, j]
+            b2_ = B[2, j]
+            b3_ = B[3, j]
+            b4_ = B[4, j]
+            b5_ = B[5, j]
+            if mode == 0:
+                N[0, j] = b0_ + wacc * k0
+                N[1, j] = b1_ + wacc * k1
+                N[2, j] = b2_ + wacc * k2
+                N[3, j] = b3_ + wacc * k3
+                N[4, j] = b4_ + wacc * k4
+                N[5, j] = b5_ + wacc * k5
+            else:
+                N[0, j] += wacc * k0
+                N[1, j] += wacc * k1
+                N[2, j] += wacc * k2
+                N[3, j] += wacc * k3
+                N[4, j] += wacc * k4
+                N[5, j] += wacc * k5
+            O[0, j] = b0_ + wout * k0
+            O[1, j] = b1_ + wout * k1
+            O[2, j] = b2_ + wout * k2
+            O[3, j] = b3_ + wout * k3
+            O[4, j] = b4_ + wout * k4
+            O[5, j] = b5_ + wout * k5
+
+@numba.njit(cache=True, inline="always")
+def fx_stage(x, s, cf, dx):
+    """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
+    a0 = cf[0]
+    a1 = cf[1]
+    c1 = cf[4]
+    c0 = cf[5]
+    A = cf[6]
+    T0 = cf[8]
+    dx[0] = x[1]
+    dx[1] = -a0 * x[0] - a1 * x[1] - A * x[3] * x[5] + T0 * s
+    dx[2] = x[3]
+    dx[3] = -a0 * x[2] - a1 * x[3] + A * x[1] * x[5]
+    dx[4] = x[5]
+    dx[5] = x[6]
+    dx[6] = 0.0
+    dx[7] = x[8]
+    dx[8] = -c0 * x[7] - c1 * x[8] + c0 * x[3] * s
+
+@numba.njit(cache=True, inline="always")
+def apply_m(B, seg, seg2h, X, Y):
+    """Y = M·X for the sparse M of one segment (block B plus the rows 5, 6, 7 above)."""
+    for r in range(6):
+        ri = ROWS_B[r]
+        for col in range(9):
+            Y[ri, col] = 0.0
+        nc = 6 if r < 4 else 8
+        for c in range(nc):
+            bv = B[r, c]
+            xr = COLS_B[c]
+            for col in range(9):
+                Y[ri, col] += bv * X[xr, col]
+    for col in range(9):
+        Y[4, col] = X[4, col] + seg * X[5, col] + seg2h * X[6, col]
+        Y[5, col] = X[5, col] + seg * X[6, col]
+        Y[6, col] = X[6, col]
+
+@numba.njit(cache=True)
+def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
+            inv_S, out, states_out, store_states, check_spd):
+    """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
+
+    Same arguments and results as the dense kernel: out[k] = (x̂8/S, P88/S²,
+    x̂6, P66, NIS, flag); returns the number of non-SPD covariances seen
+    (only when check_spd).
+    """
+    w0 = cf[7]
+    b1 = cf[2]
+    b0 = cf[3]
+    q2 = cf[9]
+    q4 = cf[10]
+    q6 = cf[11]
+    q8 = cf[12]
+    n = t_ns.shape[0]
+    xs = np.empty(9)
+    xa = np.empty(9)
+    dx = np.empty(9)
+    B = np.empty((6, 8))
+    Sb = np.empty((6, 8))
+    Nb = np.empty((6, 8))
+    Y = np.empty((9, 9))
+    X = np.empty((9, 9))
+    Ps = np.empty((9, 9))
+    L = np.zeros((9, 9))
+    p = np.empty(9)
+    K = np.empty(9)
+    bad_spd = 0
+    hh_last = -1.0
+    sd = 0.0
+    cd = 1.0
+    for k in range(n):
+        flag = 0
+        dt_ns = t_ns[k] - tstate[0]
+        nseg = 1
+        if dt_ns > gap_factor * period_ns:
+            flag |= 2
+            nseg = int(round(dt_ns / period_ns))
+            counts[2] += 1
+            counts[3] += nseg - 1
+        seg = dt_ns * 1e-9 / nseg
+        m = int(round(dt_ns / nseg / h_nom_ns))
+        if m < 1:
+            m = 1
+        h = seg / m
+        hh = 0.5 * h
+        h6 = h / 6.0
+        h3 = h / 3.0
+        if hh != hh_last:
+            sd = math.sin(w0 * hh)
+            cd = math.cos(w0 * hh)
+            hh_last = hh
+        hs = 0.5 * seg
+        for g in range(nseg):
+            tau0 = (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg
+            ph = w0 * tau0
+            sn = math.sin(ph)
+            cs = math.cos(ph)
+            # B = identity restricted to the block
+            for r in range(6):
+                for c in range(8):
+                    B[r, c] = 0.0
+            B[0, 0] = 1.0
+            B[1, 1] = 1.0
+            B[2, 2] = 1.0
+            B[3, 3] = 1.0
+            B[4, 6] = 1.0
+            B[5, 7] = 1.0
+            for j in range(m):
+                m56 = j * h
+                s0 = sn
+                # carrier at the mid and the end of the sub-step (rotation by w0·h/2)
+                t_ = sn * cd + cs * sd
+                cs = cs * cd - sn * sd
+                sn = t_
+                sm = sn
+                t_ = sn * cd + cs * sd
+                cs = cs * cd - sn * sd
+                sn = t_
+                s1 = sn
+                # stage 1 (at x)
+                fx_stage(x, s0, cf, dx)
+                stage(B, B, Nb, Sb, 0, m56, x, s0, cf, h6, hh)
+                for i in range(9):
+                    xa[i] = dx[i]
+                    xs[i] = x[i] + hh * dx[i]
+                # stage 2
+                fx_stage(xs, sm, cf, dx)
+                stage(Sb, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, hh)
+                for i in range(9):
+                    xa[i] += 2.0 * dx[i]
+                    xs[i] = x[i] + hh * dx[i]
+                # stage 3
+                fx_stage(xs, sm, cf, dx)
+                stage(Sb, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
+                for i in range(9):
+                    xa[i] += 2.0 * dx[i]
+                    xs[i] = x[i] + h * dx[i]
+                # stage 4
+                fx_stage(xs, s1, cf, dx)
+                stage(Sb, B, Nb, B, 2, m56 + h, xs, s1, cf, h6, 0.0)
+                for i in range(9):
+                    x[i] += h6 * (xa[i] + dx[i])
+            # P <- M (P + hs W) Mᵀ + hs W,  W = G Q Gᵀ (rows 2, 4, 6, 7, 9)
+            P[1, 1] += hs * q2
+            P[3, 3] += hs * q4
+            P[5, 5] += hs * b1 * b1 * q6
+            P[5, 6] += hs * b1 * b0 * q6
+            P[6, 5] += hs * b1 * b0 * q6
+            P[6, 6] += hs * b0 * b0 * q6
+            P[8, 8] += hs * q8
+            apply_m(B, seg, 0.5 * seg * seg, P, Y)
+            for i in range(9):
+                for jj in range(9):
+                    X[i, jj] = Y[jj, i]
+            apply_m(B, seg, 0.5 * seg * seg, X, Y)
+            for i in range(9):
+                for jj in range(i, 9):
+                    v = Y[i, jj]
+                    P[i, jj] = v
+                    P[jj, i] = v
+            P[1, 1] += hs * q2
+            P[3, 3] += hs * q4
+            P[5, 5] += hs * b1 * b1 * q6
+            P[5, 6] += hs * b1 * b0 * q6
+            P[6, 5] += hs * b1 * b0 * q6
+            P[6, 6] += hs * b0 * b0 * q6
+            P[8, 8] += hs * q8
+        tstate[0] = t_ns[k]
+        # measurement update, z = x8 + v (Joseph form, as the dense kernel)
+        zk = z[k]
+        Rk = R[k]
+        nis = np.nan
+        if zk == zk and Rk > 0.0 and Rk < np.inf:
+            for i in range(9):
+                p[i] = P[i, 7]
+            Sv = p[7] + Rk
+            innov = zk - x[7]
+            nis = innov * innov / Sv
+            for i in range(9):
+                K[i] = p[i] / Sv
+                x[i] += K[i] * innov
+            for i in range(9):
+                for jj in range(9):
+                    Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
+            for i in range(9):
+                ki = Ps[i, 7]
+                kr = K[i] * Rk
+                for jj in range(i, 9):
+                    v = 0.5 * ((Ps[i, jj] - ki * K[jj] + kr * K[jj]) + (Ps[jj, i] - Ps[jj, 7] * K[i] + K[jj] * Rk * K[i]))
+                    P[i, jj] = v
+                    P[jj, i] = v
+            counts[0] += 1
+        else:
+            flag |= 1
+            counts[1] += 1
+        if check_spd:
+            if not spd(P, L):
+                bad_spd += 1
+        out[k, 0] = x[7] * inv_S
+        out[k, 1] = P[7, 7] * inv_S * inv_S
+        out[k, 2] = x[5]
+        out[k, 3] = P[5, 5]
+        out[k, 4] = nis
+        out[k, 5] = flag
+        if store_states:
+            for i in range(9):
+                states_out[k, i] = x[i]
+            states_out[k, 6] = x[6] + b0 * x[4]
+    return bad_spd
+
+@numba.njit(cache=True, parallel=True)
+def ekf_run_many(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
+                 inv_S, out):
+    """Independent filters f = 0..F-1 (rows of every argument), spread over the threads."""
+    nf = z.shape[0]
+    states = np.empty((0, 9))
+    for f in numba.prange(nf):
+        ekf_run(t_ns[f], z[f], R[f], x[f], P[f], tstate[f], counts[f], cf, h_nom_ns, period_ns,
+                gap_factor, carrier_t0_ns, inv_S, out[f], states, False, False)
