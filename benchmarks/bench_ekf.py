@@ -1,14 +1,25 @@
-"""The seed EKF: numba engine vs the filterpy reference, and real-time factor at 20 kHz.
+"""The seed EKF against two filterpy anchors, its real-time factor at 20 kHz, and two cores.
 
-Same model, data (seed scenario, N = 1), settings and sub-steps for both engines;
-the ratio is measured in this one process. Run:
+Anchors, both ``filterpy.kalman.ExtendedKalmanFilter`` on the same 9-state
+model, data (seed scenario, N = 1) and sub-steps, timed in this one process:
 
-    .venv/bin/python benchmarks/bench_ekf.py [--seconds 2] [--ref-samples 2000]
+- plain: the EKF a user would write with filterpy: x by 4 RK4 sub-steps per
+  sample, P by Φ = ∏ (I + F h + (F h)²/2) over the sub-steps (F at the sub-step's
+  start), Q_d = W·Δt; written below, in the seed's variables;
+- exact tangent: fusion/ekf_filterpy.py, P by the exact Jacobian of the RK4 map
+  (the same algorithm as fusion.ekf, dense numpy).
+
+Every time is the median of 3 runs. Then 6 independent 20 kHz streams (3 axes ×
+2 arrays) through ``fusion.ekf.run_ekf_many`` on 1 thread and on 2: the scaling.
+The machine's load average is printed beside the numbers. Run:
+
+    .venv/bin/python benchmarks/bench_ekf.py [--seconds 2] [--ref-samples 1000] [--streams 6]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -17,44 +28,120 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
+from filterpy.kalman import ExtendedKalmanFilter  # noqa: E402
+
 from fusion_seed_data import FS, SIGMA, truth  # noqa: E402
-from fusion.ekf import SeedEKF  # noqa: E402
-from fusion.ekf_filterpy import SeedEKFReference  # noqa: E402
+from fusion.ekf import EKFSettings, SeedEKF, initial_state, run_ekf_many  # noqa: E402
+from fusion.ekf_filterpy import SeedEKFReference, f_seed, jacobian_seed, noise_input  # noqa: E402
+
+RUNS = 3
+
+
+def median_time(fn) -> float:
+    ts = []
+    for _ in range(RUNS):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+class PlainEKF:
+    """The seed EKF as a filterpy user writes it (seed variables, DESIGN.md §3)."""
+
+    def __init__(self, settings: EKFSettings, t0_ns: int, substeps: int = 4) -> None:
+        p = self.p = settings.params
+        self.m = substeps
+        self.dt = 1.0 / FS
+        self.kf = ExtendedKalmanFilter(dim_x=9, dim_z=1)
+        st = initial_state(settings, t0_ns)
+        Ti = np.linalg.inv(np.eye(9) - p.b0 * np.outer(np.eye(9)[6], np.eye(9)[4]))
+        self.kf.x = (Ti @ st.x)[:, None]
+        self.kf.P = Ti @ st.P @ Ti.T
+        G = noise_input(p)
+        self.kf.Q = G @ np.diag([settings.q2, settings.q4, settings.q6, settings.q8]) @ G.T * self.dt
+        self.kf.predict_x = lambda u=0: None  # x is advanced by RK4 below
+        self.t = t0_ns * 1e-9
+        self.H = np.zeros((1, 9))
+        self.H[0, 7] = 1.0
+
+    def step(self, z: float, R: float) -> float:
+        kf, p, h = self.kf, self.p, self.dt / self.m
+        x = kf.x[:, 0]
+        Phi = np.eye(9)
+        for j in range(self.m):
+            t = self.t + j * h
+            Fh = jacobian_seed(t, x, p) * h
+            Phi = (np.eye(9) + Fh + Fh @ Fh / 2.0) @ Phi
+            k1 = f_seed(t, x, p)
+            k2 = f_seed(t + h / 2, x + h / 2 * k1, p)
+            k3 = f_seed(t + h / 2, x + h / 2 * k2, p)
+            k4 = f_seed(t + h, x + h * k3, p)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        self.t += self.dt
+        kf.x = x[:, None]
+        kf.F = Phi
+        kf.predict()
+        kf.update(np.array([z]), lambda _: self.H, lambda s: s[7:8], R=np.array([[R]]))
+        return float(kf.x[5, 0])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds for the real-time factor")
-    ap.add_argument("--ref-samples", type=int, default=2000, help="samples for the filterpy reference")
+    ap.add_argument("--ref-samples", type=int, default=1000, help="samples for the filterpy anchors")
+    ap.add_argument("--streams", type=int, default=6, help="independent 20 kHz streams for the two-core run")
     a = ap.parse_args()
-    t1, z1, _ = truth(1.0)
+    print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
+    t1, z1, om1 = truth(1.0)
     reps = max(1, int(round(a.seconds)))
     t_ns = np.concatenate([t1 + r * 1_000_000_000 for r in range(reps)])
     rng = np.random.default_rng(0)
     z = np.tile(z1, reps) + SIGMA * rng.standard_normal(t_ns.size)
     R = SIGMA**2
-    SeedEKF(FS).process(t_ns[:10], z[:10], R)  # compile / load the cache
+    SeedEKF(FS).process(t_ns[:10], z[:10], R)  # compile / load the caches
+    SeedEKF(FS, dense=True).process(t_ns[:10], z[:10], R)
+    n = a.ref_samples
+    tn, zn = t_ns[:n], z[:n]
 
-    n_ref = a.ref_samples
-    f = SeedEKF(FS)
-    t0 = time.perf_counter()
-    fast = f.process(t_ns[:n_ref], z[:n_ref], R)
-    t_fast = time.perf_counter() - t0
-    g = SeedEKFReference(FS)
-    t0 = time.perf_counter()
-    ref = g.process(t_ns[:n_ref], z[:n_ref], R)
-    t_ref = time.perf_counter() - t0
-    agree = np.max(np.abs(fast.omega_x6 - ref.omega_x6)) / np.max(np.abs(ref.omega_x6))
-    print(f"{n_ref} samples, {f.nsub} sub-steps/sample: numba {t_fast * 1e6 / n_ref:.2f} µs/sample, "
-          f"filterpy {t_ref * 1e6 / n_ref:.0f} µs/sample  ->  ratio {t_ref / t_fast:.0f}x "
-          f"(max rel. difference of Ω̂6 {agree:.1e})")
+    t_fast = median_time(lambda: SeedEKF(FS).process(tn, zn, R)) / n
+    t_dense = median_time(lambda: SeedEKF(FS, dense=True).process(tn, zn, R)) / n
+    t_exact = median_time(lambda: SeedEKFReference(FS).process(tn, zn, R)) / n
 
-    f = SeedEKF(FS)
-    t0 = time.perf_counter()
-    f.process(t_ns, z, R)
-    el = time.perf_counter() - t0
+    def plain():
+        f = PlainEKF(EKFSettings(), int(tn[0]) - int(round(1e9 / FS)))
+        return np.array([f.step(float(v), R) for v in zn])
+
+    t_plain = median_time(plain) / n
+    fast = SeedEKF(FS).process(tn, zn, R).omega_x6
+    ref = SeedEKFReference(FS).process(tn, zn, R).omega_x6
+    pl = plain()
+    sel = tn >= 0.05e9
+    mse = lambda e: float(np.mean((e[sel] - om1[:n][sel]) ** 2))  # noqa: E731
+    print(f"{n} samples, 4 sub-steps/sample, µs per update (median of {RUNS}):")
+    print(f"  SeedEKF (numba, block form)       {t_fast * 1e6:8.2f}")
+    print(f"  SeedEKF dense kernel (before)     {t_dense * 1e6:8.2f}   -> block form {t_dense / t_fast:.2f}x faster")
+    print(f"  filterpy, exact RK4 tangent       {t_exact * 1e6:8.1f}   -> ratio {t_exact / t_fast:6.0f}x  "
+          f"(max rel. difference of Ω̂6 {np.max(np.abs(fast - ref)) / np.max(np.abs(ref)):.1e})")
+    print(f"  filterpy, plain (I+Fh+(Fh)²/2)    {t_plain * 1e6:8.1f}   -> ratio {t_plain / t_fast:6.0f}x  "
+          f"(MSE after 50 ms: plain {mse(pl):.3e}, SeedEKF {mse(fast):.3e})")
+
+    el = median_time(lambda: SeedEKF(FS).process(t_ns, z, R))
     sim = t_ns.size / FS
-    print(f"real time: {sim:.1f} s of 20 kHz data filtered in {el:.3f} s on one core  ->  {sim / el:.1f}x real time")
+    print(f"real time: {sim:.1f} s of 20 kHz data filtered in {el:.3f} s on one core (median of {RUNS})  ->  "
+          f"{sim / el:.1f}x real time")
+
+    k = a.streams
+    zs = np.stack([z1 * (1 + 0.1 * i) + SIGMA * rng.standard_normal(z1.size) for i in range(k)])
+    run_ekf_many(t1[:10], zs[:, :10], R, FS, threads=2)  # compile / load the cache
+    t_one = median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=1))
+    t_two = median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=2))
+    print(f"{k} independent 20 kHz streams of 1 s (median of {RUNS}): 1 thread {t_one:.3f} s, "
+          f"2 threads {t_two:.3f} s  ->  scaling {t_one / t_two:.2f}x on 2 cores "
+          f"({k / t_two:.1f}x real time for the {k} streams together)")
+    print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    if not math.isfinite(t_fast):
+        sys.exit(1)
 
 
 if __name__ == "__main__":
