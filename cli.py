@@ -43,40 +43,28 @@ def cli() -> None:
     """
 
 
-#: Emulated time recorded by ``hil demo``.
-DEMO_SECONDS = 300.0
-
-
 @cli.command()
 @click.option("--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False),
               help="Folder for the outputs.")
 def demo(out_dir: str) -> None:
-    """The main job on emulated devices: record an emulated 16-gyro array, fuse, report."""
+    """The main job on emulated devices: record an emulated 16-gyro array, fuse, report; then the seed scenario."""
     from pathlib import Path
 
-    from fusion.online import FusionSink
-    from fusion.report import summary_lines
-    from hil.emulator import ArraySource, EmulatedArray
+    from fusion.demo import DEMO_GYROS, add_to_report, record_static, seed_comparison, summary_lines
     from hil.model_report import model_report
-    from hil.recorder import VirtualClock, record
-    from hil.scenario import load_scenario
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rep = model_report(out / "model")
     click.echo(f"model: S = {rep['scale_factor']:.6f}; seed §13 plots in {out / 'model'}")
-    scenario = load_scenario("static")
-    duration = DEMO_SECONDS
-    run = out / "demo.mcap"
-    src = ArraySource(EmulatedArray(scenario, gyros=16, seed=1))
-    res = record([src], run, duration, clock=VirtualClock(1_000_000_000), sinks=[FusionSink("ratekf")],
-                 config_text=scenario.text, config_name="scenario.toml",
-                 metadata={"simulation": {"scenario": scenario.name, "seed": "1", "settle_s": "0"}})
-    click.echo(f"recorded {res.duration_s:g} s of 16 emulated gyros ({scenario.name} scenario, "
+    res, run, scenario = record_static(out)
+    click.echo(f"recorded {res.duration_s:g} s of {DEMO_GYROS} emulated gyros ({scenario.name} scenario, "
                f"{scenario.sample_rate:g} Hz) with online fusion (ratekf) -> {run}")
     report_dir = out / "report"
     rep, files, _ = _run_report(str(run), report_dir)
-    for line in summary_lines(rep):
+    seed = seed_comparison(out / "seed")
+    add_to_report(files["html"], seed)
+    for line in summary_lines(rep, seed):
         click.echo(line)
     click.echo(f"report: {files['html']}")
 
