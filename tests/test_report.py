@@ -167,8 +167,27 @@ def test_demo_runs_end_to_end_within_a_minute(tmp_path):
     lines = r.stdout.splitlines()
     assert any(line.startswith("report: ") for line in lines)
     for head in ("best single channel ARW", "array average ARW", "fused ARW", "improvement of the average",
-                 "improvement of the fused output"):
+                 "improvement of the fused output", "why the fused ARW is the average's",
+                 "dynamic gain of the EKF (seed scenario, N = 16)"):
         assert any(line.startswith(head) for line in lines), head
+    # The seed part: a three-row table (N, average, EKF, floor, gain) and the dynamic gain.
+    i = next(k for k, line in enumerate(lines) if line.startswith("seed scenario, MSE"))
+    table = {int(c[0]): [float(v) for v in c[1:4]] + [float(c[4].lstrip("×"))]
+             for c in (line.split() for line in lines[i + 2:i + 5])}
+    assert sorted(table) == [1, 4, 16]
+    S = 0.9745  # scale factor of the seed model (README, hil model)
+    for n, (avg_mse, ekf_mse, floor, gain) in table.items():
+        # The average's MSE: the floor plus the white noise (σ/S)²/N (DESIGN.md §3), within 15 %.
+        assert avg_mse == pytest.approx(floor + (0.02 / S) ** 2 / n, rel=0.15), n
+        assert gain == pytest.approx(avg_mse / ekf_mse, rel=0.02)
+        assert 2e-5 < floor < 3.5e-5  # ≈ 2.7e-5 (DESIGN.md §3)
+    assert table[16][3] >= 10.0
+    dyn = next(line for line in lines if line.startswith("dynamic gain"))
+    assert float(dyn.split("×")[1].split()[0]) == pytest.approx(table[16][3], rel=0.01)
+    page = (tmp_path / "demo" / "report" / "report.html").read_text()
+    for png in ("seed-estimate.png", "seed-mse-vs-n.png"):
+        assert f'src="{png}"' in page
+        assert (tmp_path / "demo" / "report" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rep = json.loads((tmp_path / "demo" / "report" / "report.json").read_text())
     jsonschema.validate(rep, SCHEMA)
     avg = next(s for s in rep["series"] if s["kind"] == "average")
