@@ -276,13 +276,16 @@ BLOCK_ROWS = (0, 1, 2, 3, 7, 8)
 BLOCK_COLS = (0, 1, 2, 3, 5, 6, 7, 8)
 
 
+#: Floating-point flags of the fast kernel: fused multiply-add only (no reassociation,
+#: NaN and infinity keep their meaning: the NaN-sample test relies on it).
+FMA = {"contract"}
 ROWS_B = np.array(BLOCK_ROWS, np.int64)
 COLS_B = np.array(BLOCK_COLS, np.int64)
 #: Row 6 of M at a stage over the block's columns is E6 + m56·E7.
 E6 = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
 E7 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=FMA)
 def stage(Bi, B, N, O, mode, m56, xs, s, cf, wacc, wout):
     """One RK4 stage of the tangent recursion on the block: K = F(xs, s)·Bi, then
     mode 0: N = B + wacc·K, O = B + wout·K   (Bi is B)
@@ -348,7 +351,7 @@ def stage(Bi, B, N, O, mode, m56, xs, s, cf, wacc, wout):
             O[4, j] = b4_ + wout * k4
             O[5, j] = b5_ + wout * k5
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=FMA)
 def fx_stage(x, s, cf, dx):
     """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
     a0 = cf[0]
@@ -367,7 +370,7 @@ def fx_stage(x, s, cf, dx):
     dx[7] = x[8]
     dx[8] = -c0 * x[7] - c1 * x[8] + c0 * x[3] * s
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=FMA)
 def apply_m(B, seg, seg2h, X, Y):
     """Y = M·X for the sparse M of one segment (block B plus the rows 5, 6, 7 above)."""
     for r in range(6):
@@ -385,7 +388,7 @@ def apply_m(B, seg, seg2h, X, Y):
         Y[5, col] = X[5, col] + seg * X[6, col]
         Y[6, col] = X[6, col]
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=FMA)
 def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
             inv_S, out, states_out, store_states, check_spd):
     """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
@@ -407,6 +410,7 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
     dx = np.empty(9)
     B = np.empty((6, 8))
     Sb = np.empty((6, 8))
+    Sc = np.empty((6, 8))  # two stage buffers: no call reads and writes the same array
     Nb = np.empty((6, 8))
     Y = np.empty((9, 9))
     X = np.empty((9, 9))
@@ -475,13 +479,13 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
                     xs[i] = x[i] + hh * dx[i]
                 # stage 2
                 fx_stage(xs, sm, cf, dx)
-                stage(Sb, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, hh)
+                stage(Sb, B, Nb, Sc, 1, m56 + hh, xs, sm, cf, h3, hh)
                 for i in range(9):
                     xa[i] += 2.0 * dx[i]
                     xs[i] = x[i] + hh * dx[i]
                 # stage 3
                 fx_stage(xs, sm, cf, dx)
-                stage(Sb, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
+                stage(Sc, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
                 for i in range(9):
                     xa[i] += 2.0 * dx[i]
                     xs[i] = x[i] + h * dx[i]
