@@ -20,7 +20,7 @@ import numpy as np
 
 
 @numba.njit(cache=True, inline="always")
-def dense_fx(x, s, cf, dx):
+def fx(x, s, cf, dx):
     """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
     a0 = cf[0]
     a1 = cf[1]
@@ -139,7 +139,7 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
                 sm = math.sin(w0 * (tau0 + (j + 0.5) * h))
                 s1 = math.sin(w0 * (tau0 + (j + 1) * h))
                 # stage 1
-                dense_fx(x, s0, cf, dx)
+                fx(x, s0, cf, dx)
                 dense_fm(x, s0, cf, M, Km)
                 for i in range(9):
                     xa[i] = dx[i]
@@ -148,7 +148,7 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
                         Ma[i, jj] = Km[i, jj]
                         Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
                 # stage 2
-                dense_fx(xs, sm, cf, dx)
+                fx(xs, sm, cf, dx)
                 dense_fm(xs, sm, cf, Ms, Km)
                 for i in range(9):
                     xa[i] += 2.0 * dx[i]
@@ -157,7 +157,7 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
                         Ma[i, jj] += 2.0 * Km[i, jj]
                         Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
                 # stage 3
-                dense_fx(xs, sm, cf, dx)
+                fx(xs, sm, cf, dx)
                 dense_fm(xs, sm, cf, Ms, Km)
                 for i in range(9):
                     xa[i] += 2.0 * dx[i]
@@ -166,7 +166,7 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
                         Ma[i, jj] += 2.0 * Km[i, jj]
                         Ms[i, jj] = M[i, jj] + h * Km[i, jj]
                 # stage 4
-                dense_fx(xs, s1, cf, dx)
+                fx(xs, s1, cf, dx)
                 dense_fm(xs, s1, cf, Ms, Km)
                 for i in range(9):
                     x[i] += h6 * (xa[i] + dx[i])
@@ -352,25 +352,6 @@ def stage(Bi, B, N, O, mode, m56, xs, s, cf, wacc, wout):
             O[5, j] = b5_ + wout * k5
 
 @numba.njit(cache=True, inline="always", fastmath=FMA)
-def fx_stage(x, s, cf, dx):
-    """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
-    a0 = cf[0]
-    a1 = cf[1]
-    c1 = cf[4]
-    c0 = cf[5]
-    A = cf[6]
-    T0 = cf[8]
-    dx[0] = x[1]
-    dx[1] = -a0 * x[0] - a1 * x[1] - A * x[3] * x[5] + T0 * s
-    dx[2] = x[3]
-    dx[3] = -a0 * x[2] - a1 * x[3] + A * x[1] * x[5]
-    dx[4] = x[5]
-    dx[5] = x[6]
-    dx[6] = 0.0
-    dx[7] = x[8]
-    dx[8] = -c0 * x[7] - c1 * x[8] + c0 * x[3] * s
-
-@numba.njit(cache=True, inline="always", fastmath=FMA)
 def apply_m(B, seg, seg2h, X, Y):
     """Y = M·X for the sparse M of one segment (block B plus the rows 5, 6, 7 above)."""
     for r in range(6):
@@ -472,25 +453,25 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
                 sn = t_
                 s1 = sn
                 # stage 1 (at x)
-                fx_stage(x, s0, cf, dx)
+                fx(x, s0, cf, dx)
                 stage(B, B, Nb, Sb, 0, m56, x, s0, cf, h6, hh)
                 for i in range(9):
                     xa[i] = dx[i]
                     xs[i] = x[i] + hh * dx[i]
                 # stage 2
-                fx_stage(xs, sm, cf, dx)
+                fx(xs, sm, cf, dx)
                 stage(Sb, B, Nb, Sc, 1, m56 + hh, xs, sm, cf, h3, hh)
                 for i in range(9):
                     xa[i] += 2.0 * dx[i]
                     xs[i] = x[i] + hh * dx[i]
                 # stage 3
-                fx_stage(xs, sm, cf, dx)
+                fx(xs, sm, cf, dx)
                 stage(Sc, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
                 for i in range(9):
                     xa[i] += 2.0 * dx[i]
                     xs[i] = x[i] + h * dx[i]
                 # stage 4
-                fx_stage(xs, s1, cf, dx)
+                fx(xs, s1, cf, dx)
                 stage(Sb, B, Nb, B, 2, m56 + h, xs, s1, cf, h6, 0.0)
                 for i in range(9):
                     x[i] += h6 * (xa[i] + dx[i])
