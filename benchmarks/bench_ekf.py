@@ -38,12 +38,23 @@ RUNS = 3
 
 
 def median_time(fn) -> float:
-    ts = []
+    """Median wall time of RUNS calls."""
+    return median_times(fn)[0]
+
+
+def median_times(fn) -> tuple[float, float]:
+    """Median wall time and median CPU time of this thread over RUNS calls.
+
+    On a shared machine the CPU time leaves out the time the process waited for
+    a core; for the single-threaded filters it is the better measure of their cost.
+    """
+    wall, cpu = [], []
     for _ in range(RUNS):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 class PlainEKF:
@@ -104,32 +115,35 @@ def main() -> None:
     n = a.ref_samples
     tn, zn = t_ns[:n], z[:n]
 
-    t_fast = median_time(lambda: SeedEKF(FS).process(tn, zn, R)) / n
-    t_dense = median_time(lambda: SeedEKF(FS, dense=True).process(tn, zn, R)) / n
-    t_exact = median_time(lambda: SeedEKFReference(FS).process(tn, zn, R)) / n
+    t_fast, c_fast = np.array(median_times(lambda: SeedEKF(FS).process(tn, zn, R))) / n
+    t_dense, c_dense = np.array(median_times(lambda: SeedEKF(FS, dense=True).process(tn, zn, R))) / n
+    t_exact, c_exact = np.array(median_times(lambda: SeedEKFReference(FS).process(tn, zn, R))) / n
 
     def plain():
         f = PlainEKF(EKFSettings(), int(tn[0]) - int(round(1e9 / FS)))
         return np.array([f.step(float(v), R) for v in zn])
 
-    t_plain = median_time(plain) / n
+    t_plain, c_plain = np.array(median_times(plain)) / n
     fast = SeedEKF(FS).process(tn, zn, R).omega_x6
     ref = SeedEKFReference(FS).process(tn, zn, R).omega_x6
     pl = plain()
     sel = tn >= 0.05e9
     mse = lambda e: float(np.mean((e[sel] - om1[:n][sel]) ** 2))  # noqa: E731
-    print(f"{n} samples, 4 sub-steps/sample, µs per update (median of {RUNS}):")
-    print(f"  SeedEKF (numba, block form)       {t_fast * 1e6:8.2f}")
-    print(f"  SeedEKF dense kernel (before)     {t_dense * 1e6:8.2f}   -> block form {t_dense / t_fast:.2f}x faster")
-    print(f"  filterpy, exact RK4 tangent       {t_exact * 1e6:8.1f}   -> ratio {t_exact / t_fast:6.0f}x  "
+    print(f"{n} samples, 4 sub-steps/sample, µs per update (median of {RUNS}), wall / CPU time of the thread:")
+    print(f"  SeedEKF (numba, block form)       {t_fast * 1e6:8.2f} / {c_fast * 1e6:8.2f}")
+    print(f"  SeedEKF dense kernel (before)     {t_dense * 1e6:8.2f} / {c_dense * 1e6:8.2f}   -> block form "
+          f"{t_dense / t_fast:.2f}x / {c_dense / c_fast:.2f}x faster")
+    print(f"  filterpy, exact RK4 tangent       {t_exact * 1e6:8.1f} / {c_exact * 1e6:8.1f}   -> ratio "
+          f"{t_exact / t_fast:5.0f}x / {c_exact / c_fast:5.0f}x  "
           f"(max rel. difference of Ω̂6 {np.max(np.abs(fast - ref)) / np.max(np.abs(ref)):.1e})")
-    print(f"  filterpy, plain (I+Fh+(Fh)²/2)    {t_plain * 1e6:8.1f}   -> ratio {t_plain / t_fast:6.0f}x  "
+    print(f"  filterpy, plain (I+Fh+(Fh)²/2)    {t_plain * 1e6:8.1f} / {c_plain * 1e6:8.1f}   -> ratio "
+          f"{t_plain / t_fast:5.0f}x / {c_plain / c_fast:5.0f}x  "
           f"(MSE after 50 ms: plain {mse(pl):.3e}, SeedEKF {mse(fast):.3e})")
 
-    el = median_time(lambda: SeedEKF(FS).process(t_ns, z, R))
+    el, cpu = median_times(lambda: SeedEKF(FS).process(t_ns, z, R))
     sim = t_ns.size / FS
-    print(f"real time: {sim:.1f} s of 20 kHz data filtered in {el:.3f} s on one core (median of {RUNS})  ->  "
-          f"{sim / el:.1f}x real time")
+    print(f"real time: {sim:.1f} s of 20 kHz data filtered in {el:.3f} s wall / {cpu:.3f} s CPU on one core "
+          f"(median of {RUNS})  ->  {sim / el:.1f}x / {sim / cpu:.1f}x real time")
 
     k = a.streams
     zs = np.stack([z1 * (1 + 0.1 * i) + SIGMA * rng.standard_normal(z1.size) for i in range(k)])
