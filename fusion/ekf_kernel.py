@@ -81,6 +81,51 @@ def spd(P, L):
             L[i, j] = v / d
     return True
 
+@numba.njit(cache=True, inline="always")
+def joseph_update(x, P, zk, Rk, p, K, Ps, Pa):
+    """Update x, P with z = x8 + v, E[v²] = Rk, in Joseph form, then symmetrise P; returns the NIS.
+
+    A NaN zk or an Rk outside (0, ∞) leaves x and P as they are and returns NaN.
+    """
+    if not (zk == zk and Rk > 0.0 and Rk < np.inf):
+        return np.nan
+    for i in range(9):
+        p[i] = P[i, 7]
+    Sv = p[7] + Rk
+    innov = zk - x[7]
+    for i in range(9):
+        K[i] = p[i] / Sv
+        x[i] += K[i] * innov
+    # A = (I - K hᵀ) P  (into Ps), B = A (I - K hᵀ)ᵀ + K R Kᵀ (into Pa)
+    for i in range(9):
+        for jj in range(9):
+            Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
+    for i in range(9):
+        for jj in range(9):
+            Pa[i, jj] = Ps[i, jj] - Ps[i, 7] * K[jj] + K[i] * Rk * K[jj]
+    for i in range(9):
+        for jj in range(i, 9):
+            v = 0.5 * (Pa[i, jj] + Pa[jj, i])
+            P[i, jj] = v
+            P[jj, i] = v
+    return innov * innov / Sv
+
+
+@numba.njit(cache=True, inline="always")
+def store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states):
+    """out[k] = (x̂8/S, P88/S², x̂6, P66, NIS, flag); the states in seed variables if asked."""
+    out[k, 0] = x[7] * inv_S
+    out[k, 1] = P[7, 7] * inv_S * inv_S
+    out[k, 2] = x[5]
+    out[k, 3] = P[5, 5]
+    out[k, 4] = nis
+    out[k, 5] = flag
+    if store_states:
+        for i in range(9):
+            states_out[k, i] = x[i]
+        states_out[k, 6] = x[6] + b0 * x[4]
+
+
 @numba.njit(cache=True)
 def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
             inv_S, out, states_out, store_states, check_spd):
@@ -202,30 +247,8 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
             P[8, 8] += hs * q8
         tstate[0] = t_ns[k]
         # measurement update, z = x8 + v (Joseph form)
-        zk = z[k]
-        Rk = R[k]
-        nis = np.nan
-        if zk == zk and Rk > 0.0 and Rk < np.inf:
-            for i in range(9):
-                p[i] = P[i, 7]
-            Sv = p[7] + Rk
-            innov = zk - x[7]
-            nis = innov * innov / Sv
-            for i in range(9):
-                K[i] = p[i] / Sv
-                x[i] += K[i] * innov
-            # A = (I - K hᵀ) P  (into Ps), B = A (I - K hᵀ)ᵀ + K R Kᵀ (into Pa)
-            for i in range(9):
-                for jj in range(9):
-                    Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
-            for i in range(9):
-                for jj in range(9):
-                    Pa[i, jj] = Ps[i, jj] - Ps[i, 7] * K[jj] + K[i] * Rk * K[jj]
-            for i in range(9):
-                for jj in range(i, 9):
-                    v = 0.5 * (Pa[i, jj] + Pa[jj, i])
-                    P[i, jj] = v
-                    P[jj, i] = v
+        nis = joseph_update(x, P, z[k], R[k], p, K, Ps, Pa)
+        if nis == nis:
             counts[0] += 1
         else:
             flag |= 1
@@ -233,16 +256,7 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
         if check_spd:
             if not spd(P, L):
                 bad_spd += 1
-        out[k, 0] = x[7] * inv_S
-        out[k, 1] = P[7, 7] * inv_S * inv_S
-        out[k, 2] = x[5]
-        out[k, 3] = P[5, 5]
-        out[k, 4] = nis
-        out[k, 5] = flag
-        if store_states:
-            for i in range(9):
-                states_out[k, i] = x[i]
-            states_out[k, 6] = x[6] + b0 * x[4]
+        store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states)
     return bad_spd
 
 
@@ -396,6 +410,7 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
     Y = np.empty((9, 9))
     X = np.empty((9, 9))
     Ps = np.empty((9, 9))
+    Pa = np.empty((9, 9))
     L = np.zeros((9, 9))
     p = np.empty(9)
     K = np.empty(9)
@@ -501,29 +516,9 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
             P[6, 6] += hs * b0 * b0 * q6
             P[8, 8] += hs * q8
         tstate[0] = t_ns[k]
-        # measurement update, z = x8 + v (Joseph form, as the dense kernel)
-        zk = z[k]
-        Rk = R[k]
-        nis = np.nan
-        if zk == zk and Rk > 0.0 and Rk < np.inf:
-            for i in range(9):
-                p[i] = P[i, 7]
-            Sv = p[7] + Rk
-            innov = zk - x[7]
-            nis = innov * innov / Sv
-            for i in range(9):
-                K[i] = p[i] / Sv
-                x[i] += K[i] * innov
-            for i in range(9):
-                for jj in range(9):
-                    Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
-            for i in range(9):
-                ki = Ps[i, 7]
-                kr = K[i] * Rk
-                for jj in range(i, 9):
-                    v = 0.5 * ((Ps[i, jj] - ki * K[jj] + kr * K[jj]) + (Ps[jj, i] - Ps[jj, 7] * K[i] + K[jj] * Rk * K[i]))
-                    P[i, jj] = v
-                    P[jj, i] = v
+        # measurement update, z = x8 + v (Joseph form)
+        nis = joseph_update(x, P, z[k], R[k], p, K, Ps, Pa)
+        if nis == nis:
             counts[0] += 1
         else:
             flag |= 1
@@ -531,16 +526,7 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
         if check_spd:
             if not spd(P, L):
                 bad_spd += 1
-        out[k, 0] = x[7] * inv_S
-        out[k, 1] = P[7, 7] * inv_S * inv_S
-        out[k, 2] = x[5]
-        out[k, 3] = P[5, 5]
-        out[k, 4] = nis
-        out[k, 5] = flag
-        if store_states:
-            for i in range(9):
-                states_out[k, i] = x[i]
-            states_out[k, 6] = x[6] + b0 * x[4]
+        store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states)
     return bad_spd
 
 @numba.njit(cache=True, parallel=True)
