@@ -75,7 +75,6 @@ lag) and ``Ω̂ = x̂6`` (the platform rate state; no lag).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -249,240 +248,24 @@ def check_times(t_ns: np.ndarray, t_state_ns: int, where: str = "EKF") -> None:
 
 
 # ---------------------------------------------------------------------------
-# numba kernel (compiled on first use; `import fusion` stays light)
+# numba kernels: fusion/ekf_kernel.py (imported, and compiled or loaded from the
+# cache, on first use: `import fusion` stays light)
 
 
-@functools.cache
-def _kernel():
-    import numba
+def _kernel_dense():
+    """The dense kernel: the slow exact reference of the fast one."""
+    from fusion import ekf_kernel
 
-    @numba.njit(cache=True, inline="always")
-    def fx(x, s, cf, dx):
-        """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
-        a0 = cf[0]
-        a1 = cf[1]
-        c1 = cf[4]
-        c0 = cf[5]
-        A = cf[6]
-        T0 = cf[8]
-        dx[0] = x[1]
-        dx[1] = -a0 * x[0] - a1 * x[1] - A * x[3] * x[5] + T0 * s
-        dx[2] = x[3]
-        dx[3] = -a0 * x[2] - a1 * x[3] + A * x[1] * x[5]
-        dx[4] = x[5]
-        dx[5] = x[6]  # x6' = x7 - b0 x5 = u
-        dx[6] = 0.0  # u' = x7' - b0 x5' = 0 (noise only)
-        dx[7] = x[8]
-        dx[8] = -c0 * x[7] - c1 * x[8] + c0 * x[3] * s
+    return ekf_kernel.ekf_run_dense
 
-    @numba.njit(cache=True, inline="always")
-    def fm(x, s, cf, M, out):
-        """out = F(t, x) · M with the sparse Jacobian (DESIGN.md §3, u-variables)."""
-        a0 = cf[0]
-        a1 = cf[1]
-        c1 = cf[4]
-        c0 = cf[5]
-        A = cf[6]
-        f24 = -A * x[5]
-        f26 = -A * x[3]
-        f42 = A * x[5]
-        f46 = A * x[1]
-        f94 = c0 * s
-        for j in range(9):
-            out[0, j] = M[1, j]
-            out[1, j] = -a0 * M[0, j] - a1 * M[1, j] + f24 * M[3, j] + f26 * M[5, j]
-            out[2, j] = M[3, j]
-            out[3, j] = f42 * M[1, j] - a0 * M[2, j] - a1 * M[3, j] + f46 * M[5, j]
-            out[4, j] = M[5, j]
-            out[5, j] = M[6, j]
-            out[6, j] = 0.0
-            out[7, j] = M[8, j]
-            out[8, j] = f94 * M[3, j] - c0 * M[7, j] - c1 * M[8, j]
 
-    @numba.njit(cache=True, inline="always")
-    def spd(P, L):
-        """True if P is positive definite (Cholesky succeeds)."""
-        n = P.shape[0]
-        for j in range(n):
-            d = P[j, j]
-            for k in range(j):
-                d -= L[j, k] * L[j, k]
-            if not d > 0.0:
-                return False
-            d = math.sqrt(d)
-            L[j, j] = d
-            for i in range(j + 1, n):
-                v = P[i, j]
-                for k in range(j):
-                    v -= L[i, k] * L[j, k]
-                L[i, j] = v / d
-        return True
+def _kernels():
+    """(ekf_run, ekf_run_many): the fast kernel and its prange over independent filters."""
+    from fusion import ekf_kernel
 
-    @numba.njit(cache=True)
-    def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
-                inv_S, out, states_out, store_states, check_spd):
-        """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
+    return ekf_kernel.ekf_run, ekf_kernel.ekf_run_many
 
-        out[k] = (x̂8/S, P88/S², x̂6, P66, NIS, flag); returns the number of
-        non-SPD covariances seen (only when check_spd).
-        """
-        w0 = cf[7]
-        b1 = cf[2]
-        b0 = cf[3]
-        q2 = cf[9]
-        q4 = cf[10]
-        q6 = cf[11]
-        q8 = cf[12]
-        n = t_ns.shape[0]
-        xs = np.empty(9)
-        xa = np.empty(9)
-        dx = np.empty(9)
-        M = np.empty((9, 9))
-        Ms = np.empty((9, 9))
-        Ma = np.empty((9, 9))
-        Km = np.empty((9, 9))
-        Ps = np.empty((9, 9))
-        Pa = np.empty((9, 9))
-        L = np.zeros((9, 9))
-        p = np.empty(9)
-        K = np.empty(9)
-        g6 = np.empty(9)
-        bad_spd = 0
-        for k in range(n):
-            flag = 0
-            dt_ns = t_ns[k] - tstate[0]
-            nseg = 1
-            if dt_ns > gap_factor * period_ns:
-                flag |= 2
-                nseg = int(round(dt_ns / period_ns))
-                counts[2] += 1
-                counts[3] += nseg - 1
-            seg = dt_ns * 1e-9 / nseg
-            m = int(round(dt_ns / nseg / h_nom_ns))
-            if m < 1:
-                m = 1
-            h = seg / m
-            hh = 0.5 * h
-            h6 = h / 6.0
-            for g in range(nseg):
-                tau0 = (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg
-                # M: Jacobian of the RK4 map over this segment (tangent recursion)
-                for i in range(9):
-                    for jj in range(9):
-                        M[i, jj] = 0.0
-                    M[i, i] = 1.0
-                s0 = math.sin(w0 * tau0)
-                for j in range(m):
-                    sm = math.sin(w0 * (tau0 + (j + 0.5) * h))
-                    s1 = math.sin(w0 * (tau0 + (j + 1) * h))
-                    # stage 1
-                    fx(x, s0, cf, dx)
-                    fm(x, s0, cf, M, Km)
-                    for i in range(9):
-                        xa[i] = dx[i]
-                        xs[i] = x[i] + hh * dx[i]
-                        for jj in range(9):
-                            Ma[i, jj] = Km[i, jj]
-                            Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
-                    # stage 2
-                    fx(xs, sm, cf, dx)
-                    fm(xs, sm, cf, Ms, Km)
-                    for i in range(9):
-                        xa[i] += 2.0 * dx[i]
-                        xs[i] = x[i] + hh * dx[i]
-                        for jj in range(9):
-                            Ma[i, jj] += 2.0 * Km[i, jj]
-                            Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
-                    # stage 3
-                    fx(xs, sm, cf, dx)
-                    fm(xs, sm, cf, Ms, Km)
-                    for i in range(9):
-                        xa[i] += 2.0 * dx[i]
-                        xs[i] = x[i] + h * dx[i]
-                        for jj in range(9):
-                            Ma[i, jj] += 2.0 * Km[i, jj]
-                            Ms[i, jj] = M[i, jj] + h * Km[i, jj]
-                    # stage 4
-                    fx(xs, s1, cf, dx)
-                    fm(xs, s1, cf, Ms, Km)
-                    for i in range(9):
-                        x[i] += h6 * (xa[i] + dx[i])
-                        for jj in range(9):
-                            M[i, jj] += h6 * (Ma[i, jj] + Km[i, jj])
-                    s0 = s1
-                # P <- M P Mᵀ + (seg/2)(M W Mᵀ + W), W = G Q Gᵀ
-                for i in range(9):
-                    for jj in range(9):
-                        v = 0.0
-                        for l in range(9):
-                            v += M[i, l] * P[l, jj]
-                        Ps[i, jj] = v
-                for i in range(9):
-                    g6[i] = -(b1 * M[i, 5] + b0 * M[i, 6])
-                hs = 0.5 * seg
-                for i in range(9):
-                    for jj in range(i, 9):
-                        v = 0.0
-                        for l in range(9):
-                            v += Ps[i, l] * M[jj, l]
-                        w = q2 * M[i, 1] * M[jj, 1] + q4 * M[i, 3] * M[jj, 3] + q6 * g6[i] * g6[jj] \
-                            + q8 * M[i, 8] * M[jj, 8]
-                        v += hs * w
-                        P[i, jj] = v
-                        P[jj, i] = v
-                P[1, 1] += hs * q2
-                P[3, 3] += hs * q4
-                P[5, 5] += hs * b1 * b1 * q6
-                P[5, 6] += hs * b1 * b0 * q6
-                P[6, 5] += hs * b1 * b0 * q6
-                P[6, 6] += hs * b0 * b0 * q6
-                P[8, 8] += hs * q8
-            tstate[0] = t_ns[k]
-            # measurement update, z = x8 + v (Joseph form)
-            zk = z[k]
-            Rk = R[k]
-            nis = np.nan
-            if zk == zk and Rk > 0.0 and Rk < np.inf:
-                for i in range(9):
-                    p[i] = P[i, 7]
-                Sv = p[7] + Rk
-                innov = zk - x[7]
-                nis = innov * innov / Sv
-                for i in range(9):
-                    K[i] = p[i] / Sv
-                    x[i] += K[i] * innov
-                # A = (I - K hᵀ) P  (into Ps), B = A (I - K hᵀ)ᵀ + K R Kᵀ (into Pa)
-                for i in range(9):
-                    for jj in range(9):
-                        Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
-                for i in range(9):
-                    for jj in range(9):
-                        Pa[i, jj] = Ps[i, jj] - Ps[i, 7] * K[jj] + K[i] * Rk * K[jj]
-                for i in range(9):
-                    for jj in range(i, 9):
-                        v = 0.5 * (Pa[i, jj] + Pa[jj, i])
-                        P[i, jj] = v
-                        P[jj, i] = v
-                counts[0] += 1
-            else:
-                flag |= 1
-                counts[1] += 1
-            if check_spd:
-                if not spd(P, L):
-                    bad_spd += 1
-            out[k, 0] = x[7] * inv_S
-            out[k, 1] = P[7, 7] * inv_S * inv_S
-            out[k, 2] = x[5]
-            out[k, 3] = P[5, 5]
-            out[k, 4] = nis
-            out[k, 5] = flag
-            if store_states:
-                for i in range(9):
-                    states_out[k, i] = x[i]
-                states_out[k, 6] = x[6] + b0 * x[4]
-        return bad_spd
 
-    return ekf_run
 
 
 class _Timing:
@@ -518,9 +301,11 @@ class SeedEKF(_Timing):
     engine = "numba"
 
     def __init__(self, sample_rate: float, settings: EKFSettings | None = None, *, t0_ns: int | None = None,
-                 store_states: bool = False, check_spd: bool = False, **overrides) -> None:
+                 store_states: bool = False, check_spd: bool = False, dense: bool = False, **overrides) -> None:
         self._setup(sample_rate, settings, overrides)
         settings = self.settings
+        #: dense=True runs the dense kernel (the slow exact reference of the fast one)
+        self.dense = bool(dense)
         self.store_states = store_states
         self.check_spd = check_spd
         self.state: EKFState | None = None if t0_ns is None else initial_state(settings, t0_ns)
@@ -549,7 +334,8 @@ class SeedEKF(_Timing):
         states = np.empty((n if self.store_states else 0, 9))
         tstate = np.array([st.t_ns], np.int64)
         before = st.counts.copy()
-        bad = _kernel()(t_ns, z, R, st.x, st.P, tstate, st.counts, self._coef, self.h_nom_ns, self.period_ns,
+        kernel = _kernel_dense() if self.dense else _kernels()[0]
+        bad = kernel(t_ns, z, R, st.x, st.P, tstate, st.counts, self._coef, self.h_nom_ns, self.period_ns,
                         float(self.settings.gap_factor), int(self.settings.carrier_t0_ns), 1.0 / self.S,
                         out, states, self.store_states, self.check_spd)
         st.t_ns = int(tstate[0])
@@ -583,13 +369,72 @@ def _log_counts(name: str, before: np.ndarray, after: np.ndarray) -> None:
 def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
             settings: EKFSettings | None = None, *, engine: str = "numba", t0_ns: int | None = None,
             store_states: bool = False, **overrides) -> EKFOutput:
-    """Filter a whole series with the seed EKF; ``engine`` "numba" (fast) or "filterpy" (reference)."""
-    if engine == "numba":
-        f = SeedEKF(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, **overrides)
+    """Filter a whole series with the seed EKF.
+
+    ``engine``: "numba" (the fast kernel), "numba-dense" (the dense kernel, its
+    exact reference) or "filterpy" (the filterpy reference, slow).
+    """
+    if engine in ("numba", "numba-dense"):
+        f = SeedEKF(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, dense=engine == "numba-dense",
+                    **overrides)
     elif engine == "filterpy":
         from fusion.ekf_filterpy import SeedEKFReference
 
         f = SeedEKFReference(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, **overrides)
     else:
-        raise BadInput(f"EKF engine {engine!r}: expected 'numba' or 'filterpy'")
+        raise BadInput(f"EKF engine {engine!r}: expected 'numba', 'numba-dense' or 'filterpy'")
     return f.process(t_ns, z, R)
+
+
+def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
+                 settings: EKFSettings | None = None, *, threads: int | None = None,
+                 **overrides) -> list[EKFOutput]:
+    """Filter F independent series at once, spread over ``threads`` cores (numba prange).
+
+    t_ns: int64[n] shared by every series, or [F, n]; z: float64[F, n]; R: scalar,
+    [F] or [F, n]. Each series gets its own SeedEKF started as :func:`run_ekf`
+    starts one (the drive's steady state one period before its first sample);
+    the results are the same bits as F calls of :func:`run_ekf`. ``threads``
+    defaults to numba's (all cores).
+    """
+    import numba
+
+    z = np.ascontiguousarray(np.atleast_2d(np.asarray(z, np.float64)))
+    nf, n = z.shape
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    if t_ns.shape not in ((n,), (nf, n)):
+        raise BadInput(f"EKF: expected t_ns of shape ({n},) or ({nf}, {n}), got {t_ns.shape}")
+    t_ns = np.ascontiguousarray(np.broadcast_to(t_ns, (nf, n)))
+    R = np.asarray(R, np.float64)
+    R = np.ascontiguousarray(np.broadcast_to(R[:, None] if R.ndim == 1 else R, (nf, n)))
+    filters = [SeedEKF(sample_rate, settings, **overrides) for _ in range(nf)]
+    if n == 0:
+        return [_empty_output(False) for _ in range(nf)]
+    for f, t in zip(filters, t_ns):
+        f._start(int(t[0]))
+        check_times(t, f.state.t_ns)
+    x = np.stack([f.state.x for f in filters])
+    P = np.stack([f.state.P for f in filters])
+    tstate = np.array([[f.state.t_ns] for f in filters], np.int64)
+    counts = np.zeros((nf, 4), np.int64)
+    out = np.empty((nf, n, 6))
+    f0 = filters[0]
+    kernel = _kernels()[1]
+    args = (t_ns, z, R, x, P, tstate, counts, f0._coef, f0.h_nom_ns, f0.period_ns, float(f0.settings.gap_factor),
+            int(f0.settings.carrier_t0_ns), 1.0 / f0.S, out)
+    if threads is None:
+        kernel(*args)
+    else:
+        before = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+        try:
+            kernel(*args)
+        finally:
+            numba.set_num_threads(before)
+    res = []
+    for k in range(nf):
+        _log_counts("EKF", np.zeros(4, np.int64), counts[k])
+        o = out[k]
+        res.append(EKFOutput(t_ns[k].copy(), o[:, 0].copy(), o[:, 1].copy(), o[:, 2].copy(), o[:, 3].copy(),
+                             o[:, 4].copy(), o[:, 5].astype(np.uint8)))
+    return res
