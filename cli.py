@@ -544,7 +544,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         if fuse_method not in METHODS:
             raise BadInput(f"--fuse: unknown fusion method {fuse_method!r} (methods: {', '.join(METHODS)})")
     bench = load_bench(config, port=port, reconnect=recon)
-    kind = _record_clock(clock_kind, bench, check_i2c(bench))
+    i2c_checked = check_i2c(bench)
+    kind = _record_clock(clock_kind, bench, i2c_checked)
+    _warm_for_record(bench, i2c_checked, fuse_method)  # before any port or bus is opened
     bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
                                    duration_s=duration)
     sinks: list = []
@@ -572,9 +574,31 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         if base in i2c:
             st = i2c[base]
             extra = f", {st['missing']} chip-samples missing, {st['gaps']} gaps, {st['faulty']} chips faulty"
+        lost = res.losses.get(base, {})
+        if "rows_lost" in lost:
+            extra += (f", {lost['rows_lost']} rows lost"
+                      + (f" (+{lost['rows_lost_at_end']} at the end)" if lost["rows_lost_at_end"] else ""))
         click.echo(f"{res.path}: {name}: {n} samples × {res.channels[name]} channels{extra}")
     if res.interrupted:
         click.echo(f"{res.path}: interrupted after {res.duration_s:.3f} s; the log is finalized", err=True)
+
+
+def _warm_for_record(bench, i2c, fuse_method: str | None) -> None:
+    """Compile the recording's kernels now, saying so when they are not cached yet."""
+    from drivers.warm import bench_kernel_files, warm_bench
+    from hil.numbacache import announce
+
+    files = bench_kernel_files(bench, i2c)
+    if fuse_method:
+        from fusion.warm import kernel_files
+
+        files += kernel_files((fuse_method,))
+    announce(files)
+    warm_bench(bench, i2c)
+    if fuse_method:
+        from fusion.warm import warm as warm_fusion
+
+        warm_fusion((fuse_method,), allan=False)
 
 
 def _record_clock(option: str | None, bench, i2c) -> str:
@@ -648,6 +672,36 @@ def init(bus: int | None, emulate: str | None, out: str, force: bool) -> None:
     gyros = sum(1 for r in results for d in r.devices if d.part)
     muxes = sum(len(r.muxes) for r in results)
     click.echo(f"{out}: {gyros} gyro(s), {muxes} mux(es)")
+
+
+@cli.command()
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+def warm(as_json: bool) -> None:
+    """Compile every numba kernel now (do it once after install, or in a CI image)."""
+    import time
+
+    import drivers.serial_protocol
+    import hil.errormodel
+    import hil.model
+    from drivers.warm import warm_decoders, warm_models
+    from fusion.warm import kernel_files
+    from fusion.warm import warm as warm_fusion
+    from hil.numbacache import announce, cache_dir_of
+
+    files = [drivers.serial_protocol.__file__, hil.model.__file__, hil.errormodel.__file__,
+             *kernel_files()]
+    compiled = announce(files)
+    t0 = time.monotonic()
+    warm_decoders()
+    warm_models()
+    warm_fusion()
+    took = time.monotonic() - t0
+    dirs = sorted({str(cache_dir_of(f)) for f in files})
+    if as_json:
+        _print_json({"version": 1, "compiled": compiled, "seconds": round(took, 3), "cache_dirs": dirs})
+        return
+    click.echo(f"kernels {'compiled' if compiled else 'loaded from the cache'} in {took:.1f} s "
+               f"({', '.join(dirs)})")
 
 
 def main(argv: list[str] | None = None) -> None:

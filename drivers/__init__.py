@@ -1,0 +1,1 @@
+import hil.numbacache  # noqa: F401  (sets the numba cache before numba loads)

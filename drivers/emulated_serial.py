@@ -25,7 +25,10 @@ Faults (``[[emulation.faults]]`` in the bench config, :class:`SerialFault`):
 random bytes before a frame), ``truncate`` (cut a frame short and end it),
 ``hangup`` (close the pty for ``duration`` s and open a new one). Each kind
 hits ``rate`` frames per second from ``start`` for ``duration`` s (at most
-``count`` times). A fault may land on a frame's delimiter, and garbage may or
+``count`` times); fault times count from the moment the first host opened
+the port (streaming starts then, as with firmware waiting for DTR), so a
+fault lands at the same point of a recording however long the host took to
+start. A fault may land on a frame's delimiter, and garbage may or
 may not end in 0x00, so one fault can cost the next frame too; the
 :class:`Ledger` records for every frame made whether it went out intact and
 if not why, so tests know exactly which frames a receiver can recover.
@@ -338,6 +341,7 @@ class EmulatedSerialDevice:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = 0.0
+        self._fault_t0: float | None = None  # device s when the first host connected
         self._lock = threading.Lock()
         self.error: BaseException | None = None
 
@@ -471,8 +475,8 @@ class EmulatedSerialDevice:
             if self._down_until is not None:
                 wait = min(wait, max(0.0, self._down_until - now))
             h = self._next_hangup()
-            if h is not None:
-                wait = min(wait, max(0.0, h.start - now))
+            if h is not None and self._fault_t0 is not None:
+                wait = min(wait, max(0.0, self._fault_t0 + h.start - now))
             if self._tx and self._connected:
                 self._poll.poll(int(math.ceil(wait * 1000)))
             elif wait > 0:
@@ -487,11 +491,11 @@ class EmulatedSerialDevice:
             self._down_until = None
             self._open_pty()
         h = self._next_hangup()
-        if h is not None and now >= h.start:
+        if h is not None and self._fault_t0 is not None and now >= self._fault_t0 + h.start:
             self._hangups.pop(0)
             self.counters["hangup"] += 1
             self._close_pty("hangup")
-            self._down_until = h.start + h.duration
+            self._down_until = self._fault_t0 + h.start + h.duration
 
     # -- host connection -------------------------------------------------------
     def _check_host(self) -> None:
@@ -504,6 +508,8 @@ class EmulatedSerialDevice:
             self._drop_tx("no_host")
         elif not hup and not self._connected:
             self._connected = True
+            if self._fault_t0 is None:
+                self._fault_t0 = time.monotonic() - self._t0 if self._t0 else 0.0
             self.counters["connects"] += 1
             self._last_byte = self._delim
             self._tx.insert(0, _TxItem(b"\x00" if self._delim == 0 else b"\n", np.zeros(0, np.uint8), np.zeros(0, np.int64),
@@ -620,8 +626,9 @@ class EmulatedSerialDevice:
         garbage: dict[int, bytes] = {}
         edits: dict[int, list] = {}
         prev_due = (k[0] * R - 1) / self.rate_true if k[0] > 0 else -1.0
+        f0 = self._fault_t0 or 0.0  # fault times count from the first connection
         for f in self._byte_faults:
-            for t in f.hit_times(prev_due, float(due[-1])).tolist():
+            for t in (f.hit_times(prev_due - f0, float(due[-1]) - f0) + f0).tolist():
                 j = int(np.searchsorted(due, t, side="left"))
                 if f.kind == "garbage":
                     garbage[j] = garbage.get(j, b"") + self._rng.integers(

@@ -834,6 +834,12 @@ class I2CSource:
         faulty = sum(1 for m in self.array.members if m.state != "ok")
         return {"rows": self.rows, "missing": self.missing, "gaps": self.gaps, "faulty": faulty}
 
+    def loss_counters(self) -> dict[str, int]:
+        """What the recording lost, for the log's ``losses`` record: rows handed
+        out, chip-samples with no data (rows × chips, logged as MISSING), gaps
+        (GAP_BEFORE flags) and chips faulty at the end."""
+        return {"rows_out": self.rows, **{k: v for k, v in self.stats().items() if k != "rows"}}
+
     def close(self) -> None:
         close = getattr(self.bus, "close", None)
         if close is not None:

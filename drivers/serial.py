@@ -229,10 +229,16 @@ class ClockMapper:
     what it cannot see is the smallest transport latency, which stays in the
     timestamps as a constant offset.
 
-    Output times (:meth:`to_host`) are continuous and strictly increasing:
-    each call continues where the previous one ended and steers towards the
-    fit with a slope at most ``max_slew`` off the fitted one (2 %: a start-up
-    error of 5 ms is gone in 0.25 s); an error over ``step_ns`` is stepped.
+    Output times (:meth:`to_host`) only move forward: each call continues
+    where the previous one ended and steers towards the fit with a slope at
+    most ``max_slew`` off the fitted one (2 %: a start-up error of 5 ms is
+    gone in 0.25 s). An output *ahead* of the fit (the fit moved back: a
+    lower envelope found under load, an old bin leaving the window) is always
+    slewed, never stepped back; an output *behind* the fit by more than
+    ``step_ns`` jumps forward to it, and the jump is recorded in :attr:`jumps`
+    (device µs of the jump, size in ns) for the caller to log. Across a
+    :meth:`reset` (a device restart) the output still never goes back: times
+    are at least one ns after the last one handed out.
     """
 
     def __init__(self, *, bin_s: float = 0.25, window_s: float = 30.0, max_skew: float = 1e-3,
@@ -242,7 +248,8 @@ class ClockMapper:
         self.max_skew = float(max_skew)
         self.max_slew = float(max_slew)
         self.step_ns = float(step_ns)
-        self.steps = 0
+        self.jumps: list[tuple[float, int]] = []  # forward jumps: (device µs, size ns)
+        self.last_ns: int | None = None  # the last time handed out (survives reset)
         self.reset()
 
     def reset(self) -> None:
@@ -326,31 +333,50 @@ class ClockMapper:
         return self._h0 + a + x * (1000.0 + b)
 
     def to_host(self, dev_us: np.ndarray, dev_next_us: float) -> np.ndarray:
-        """Host ns (int64) of rows at ``dev_us``; the next call continues at ``dev_next_us``."""
+        """Host ns (int64, strictly increasing, after every earlier output) of rows at
+        ``dev_us`` (increasing); the next call continues at ``dev_next_us``."""
         if not self.ready:
             raise RuntimeError("ClockMapper.to_host before any observation")
         a, b = self.line()
         x = np.asarray(dev_us, np.float64) - self._x0
         xe = float(dev_next_us) - self._x0
         slope = 1000.0 + b
-        if self._anchor is not None:
-            xa, ta = self._anchor
-            err = (self._h0 + a + xa * slope) - ta
-            if abs(err) > self.step_ns or xe <= xa:
-                self._anchor = None
-                self.steps += 1
+        fit_e = self._h0 + a + xe * slope
+        if self._anchor is None and self.last_ns is not None and x.shape[0] \
+                and self._h0 + a + x[0] * slope <= self.last_ns:
+            # a new epoch whose fit starts before what was handed out: continue from there
+            self._anchor = (float(x[0]) - 1e-3, float(self.last_ns))
         if self._anchor is None:
             t = self._h0 + a + x * slope
-            te = self._h0 + a + xe * slope
+            te = fit_e
         else:
             xa, ta = self._anchor
-            target = self._h0 + a + xe * slope
-            s = (target - ta) / (xe - xa)
+            lag = (self._h0 + a + xa * slope) - ta  # > 0: the output is behind the fit
+            if lag > self.step_ns:
+                self.jumps.append((xa + self._x0, int(round(lag))))
+                ta += lag
+            span = max(xe - xa, 1e-9)
+            s = (fit_e - ta) / span
             s = min(max(s, slope * (1.0 - self.max_slew)), slope * (1.0 + self.max_slew))
             t = ta + (x - xa) * s
-            te = ta + (xe - xa) * s
+            te = ta + span * s
         self._anchor = (xe, te)
-        return np.round(t).astype(np.int64)
+        out = np.round(t).astype(np.int64)
+        return self._forward(out)
+
+    def _forward(self, t: np.ndarray) -> np.ndarray:
+        """``t`` made strictly increasing and after :attr:`last_ns` (a no-op on
+        well-formed input: rows of increasing device time map to increasing times)."""
+        if t.shape[0] == 0:
+            return t
+        k = np.arange(t.shape[0], dtype=np.int64)
+        u = t - k
+        floor = -(1 << 62) if self.last_ns is None else self.last_ns + 1
+        u[0] = max(int(u[0]), floor)
+        np.maximum.accumulate(u, out=u)
+        out = u + k
+        self.last_ns = int(out[-1])
+        return out
 
 
 # =========================================================================== stream
@@ -367,6 +393,9 @@ class StreamCounters:
     frames_lost: int = 0  # frames missing by sequence number
     rows_lost: int = 0  # rows missing (from device time; nominal rows per frame if inconsistent)
     seq_resets: int = 0  # the device restarted (sequence repeated or went back)
+    rows_after_end: int = 0  # rows sampled after the recording's end (not logged, not lost)
+    rows_lost_at_end: int = 0  # rows due before the end that had not arrived when it stopped waiting
+    clock_jumps: int = 0  # forward jumps of the output clock (ClockMapper.jumps)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -397,6 +426,8 @@ class SerialStream:
         self._next_index = 0  # sample index of the row after the last one
         self._index0: int | None = None  # index of the first row handed out
         self.first_frame: tuple[int, int] | None = None  # (seq, t_us) of the first accepted frame
+        #: rows the recording holds (device time: duration × rate); None: no end
+        self.end_rows: int | None = None
         self.last_gap: tuple[int, int] | None = None  # (frames, rows) of the latest gap
         if config.fmt in _INT_RANGE:
             self._lo, self._hi = _INT_RANGE[config.fmt]
@@ -406,6 +437,23 @@ class SerialStream:
     def resync(self) -> None:
         """The port was reopened: drop a partial frame, keep sequence and clock state."""
         self.decoder.reset(synced=False)
+
+    @property
+    def rows_due(self) -> int | None:
+        """Rows of the recording not yet handed out or counted lost (None: no end set,
+        or nothing received yet)."""
+        if self.end_rows is None or self._index0 is None:
+            return None
+        return max(0, self.end_rows - (self._next_index - self._index0))
+
+    def finish(self) -> int:
+        """Stop waiting: rows still due are counted lost (``rows_lost_at_end``)."""
+        due = self.rows_due
+        if due is None:
+            due = self.end_rows or 0
+        self.counters.rows_lost_at_end += due
+        self.end_rows = None if self.end_rows is None else self.end_rows - due
+        return due
 
     def decoder_counters(self) -> dict[str, int]:
         return self.decoder.counters.as_dict()
@@ -469,6 +517,15 @@ class SerialStream:
                                                     rif[sel], fidx[sel])
         if self._index0 is None:
             self._index0 = int(row_index[0])
+        if self.end_rows is not None:
+            late = row_index - self._index0 >= self.end_rows
+            if late.any():
+                self.counters.rows_after_end += int(late.sum())
+                if late.all():
+                    return None
+                sel = np.flatnonzero(~late)
+                samples, t_ns, row_index, rif, fidx = (samples[sel], t_ns[sel], row_index[sel],
+                                                        rif[sel], fidx[sel])
         cfg = self.config
         if cfg.fmt is SampleFormat.FLOAT32:
             values = samples.astype(np.float64) * cfg.scale
@@ -624,10 +681,11 @@ class SerialSource:
         self.hangups = 0
         self.reconnects = 0
         self.bytes_before_start = 0
-        self._ser = open_port(config.port, config.baud)
-        # Compile the decoder now, not on the first bytes; what arrives meanwhile
-        # is discarded with the rest of the stale input.
+        self._jumps_reported = 0
+        # Compile the decoder before the port is opened: a device that starts
+        # streaming when the host connects is then read from its first bytes.
         config.warm_up()
+        self._ser = open_port(config.port, config.baud)
         self._discard_input()
         # the decoder starts unsynchronised: that first discard is not damage
         self._reported["resyncs"] = self.stream.decoder_counters()["resyncs"]
@@ -694,6 +752,52 @@ class SerialSource:
                  "rate_hz": repr(c.rate), "rows": c.rows, "units": c.units, "scale": repr(c.scale),
                  "channels": list(c.names)}]
 
+    def limit(self, duration_ns: int) -> None:
+        """The recording lasts ``duration_ns``: it holds that much device time,
+        ``duration × rate`` rows (lost rows counted), and nothing after it."""
+        self.stream.end_rows = int(round(duration_ns * 1e-9 * self.config.rate))
+
+    def drain(self, end_ns: int, timeout_s: float = 5.0, idle_s: float = 1.0):
+        """After the end: wait for the rows sampled before it that are still in
+        transit (at most ``timeout_s``, or until nothing arrives for ``idle_s``);
+        the rows still missing then are counted lost. Returns (blocks, events)."""
+        blocks: list[SampleBlock] = []
+        events: list[Event] = []
+        t_stop = time.monotonic() + timeout_s
+        last_data = time.monotonic()
+        while self._failed is None:
+            had = len(self._queue)
+            b, ev = self.poll(end_ns)
+            blocks += b
+            events += ev
+            due = self.stream.rows_due
+            if due == 0 or self.stream.end_rows is None:
+                break
+            now = time.monotonic()
+            if had:
+                last_data = now
+            if now >= t_stop or now - last_data >= idle_s:
+                break
+            time.sleep(0.01)
+        lost = self.stream.finish()
+        if lost:
+            events.append(Event(int(end_ns), "rows_lost_at_end",
+                                f"{lost} rows sampled before the end had not arrived after "
+                                f"waiting; counted lost", "warn", self.name))
+        events.extend(self._summaries(int(end_ns), force=True))
+        return blocks, events
+
+    def loss_counters(self) -> dict[str, int]:
+        """What the recording lost or left out, by cause (logged by the recorder)."""
+        c = self.counters
+        keys = ("rows_lost", "frames_lost", "seq_gaps", "seq_resets", "rows_lost_at_end",
+                "rows_after_end", "rows_early", "crc_errors", "resyncs", "bytes_skipped",
+                "hangups", "reconnects", "clock_jumps")
+        out = {k: int(c.get(k, 0)) for k in keys}
+        out["bytes_before_start"] = int(self.bytes_before_start)
+        out["rows_out"] = int(c.get("rows_out", 0))
+        return out
+
     def poll(self, now_ns: int):
         if self._failed is not None:
             raise DeviceError(self._failed)
@@ -735,6 +839,14 @@ class SerialSource:
                                     f"{self.config.port}: reopened after {down_s:.3f} s "
                                     f"({attempts} attempts)", "info", self.name))
         block = self.stream.block(int(now_ns))
+        jumps = self.stream.clock.jumps
+        for x_us, size in jumps[self._jumps_reported:]:
+            self.stream.counters.clock_jumps += 1
+            events.append(Event(int(now_ns), "clock_jump",
+                                f"output clock jumped forward by {size / 1e6:.3f} ms "
+                                f"(device time {x_us / 1e6:.6f} s) to follow the device clock",
+                                "warn", self.name))
+        self._jumps_reported = len(jumps)
         if not self._synced_reported and self.stream.first_frame is not None:
             seq0, t0 = self.stream.first_frame
             self._synced_reported = True

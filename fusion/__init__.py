@@ -4,6 +4,8 @@
 first use. See docs/fusion.md.
 """
 
+import hil.numbacache  # noqa: F401  (sets the numba cache before numba loads)
+
 _API = ("fuse", "Fuser", "FusionResult", "METHODS", "concat_results")
 
 

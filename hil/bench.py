@@ -560,6 +560,12 @@ class MeteredSource:
     def close(self) -> None:
         self.source.close()
 
+    def __getattr__(self, name: str):
+        # the optional recorder-source methods, when the wrapped source has them
+        if name in ("limit", "drain", "loss_counters"):
+            return getattr(self.source, name)
+        raise AttributeError(name)
+
 
 class BenchMeter:
     """Progress of a recording: time done, samples/s, missing, gaps and faults."""

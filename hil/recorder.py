@@ -18,6 +18,17 @@ CPU allows (deterministic); :class:`RealClock` follows ``time.monotonic_ns`` and
 sleeps between polls. Ctrl-C (SIGINT) and SIGTERM stop the recording with the
 log finalized. A transport failure (``DeviceError`` from a source) is logged as
 an event, the log is finalized, and the error is raised again (exit 3).
+
+Real-time streams may also have
+
+    limit(duration_ns) -> None                  the recording holds this much device time
+    drain(end_ns) -> (list[SampleBlock], list[Event])   after the end: rows still in transit
+    loss_counters() -> dict[str, int]           what was lost, by cause
+
+so a recording of D seconds holds D × rate rows of device time (rows sampled
+before the start and after the end left out; every lost row counted), and the
+counters are written to the log as a ``losses`` metadata record per source
+(docs/log-format.md), which ``hil info`` reports beside its own count.
 """
 
 from __future__ import annotations
@@ -84,11 +95,12 @@ class RecordResult:
     estimates: int = 0
     interrupted: bool = False
     error: str | None = None
+    losses: dict = field(default_factory=dict)  # source name -> loss counters
 
     def summary(self) -> dict:
         return {"path": self.path, "duration_s": self.duration_s, "samples": self.samples,
                 "channels": self.channels, "events": self.events, "estimates": self.estimates,
-                "interrupted": self.interrupted, "error": self.error}
+                "interrupted": self.interrupted, "error": self.error, "losses": self.losses}
 
 
 def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text: str | None = None,
@@ -104,6 +116,9 @@ def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text
                     metadata=meta, **(log_kwargs or {}))
     bar = Progress(duration_s, f"record -> {out}", " s", enabled=progress)
     stop: list[int] = []
+    for src in sources:
+        if hasattr(src, "limit"):
+            src.limit(end_ns)
     try:
         with _stop_on_signals(stop, log):
             now = 0
@@ -122,6 +137,10 @@ def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text
                     for truth in getattr(src, "take_truth", lambda: [])():
                         log.write_truth(truth.t_ns, truth.omega, axes=("x", "y", "z"))
                 bar.update(clock.tick_ns / 1e9, _drops(result))
+            if result.error is None and not stop and now >= end_ns:
+                for src in sources:
+                    if hasattr(src, "drain"):
+                        _write(log, result, *src.drain(end_ns), sinks)
             _flush_sinks(log, result, sinks)
             result.duration_s = now / 1e9
             result.interrupted = bool(stop)
@@ -134,6 +153,7 @@ def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text
         for src in sources:
             src.close()
         if not log.closed:
+            _log_losses(log, result, sources)
             log.close()
     if result.error is not None:
         raise DeviceError(f"{result.error} (log finalized: {out})")
@@ -182,6 +202,18 @@ def _flush_sinks(log: LogWriter, result: RecordResult, sinks) -> None:
         for est in getattr(sink, "flush", lambda: [])():
             log.write_estimate_block(est)
             result.estimates += est.n
+
+
+def _log_losses(log: LogWriter, result: RecordResult, sources) -> None:
+    """The sources' loss counters, in the summary and as ``losses`` metadata."""
+    for src in sources:
+        counters = getattr(src, "loss_counters", None)
+        if counters is None:
+            continue
+        c = {k: int(v) for k, v in counters().items()}
+        name = getattr(src, "name", "")
+        result.losses[name] = c
+        log.add_metadata("losses", {"array": name, **{k: str(v) for k, v in c.items()}})
 
 
 def _drops(result: RecordResult) -> str:

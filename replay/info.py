@@ -4,6 +4,13 @@ One streaming pass over the samples (bounded memory): per array its channels
 and their devices, sample counts per channel, sequence gaps (drops) and time
 gaps; the truth and fused topics; events; metadata and attachments; whether
 the file is finalized.
+
+Gaps are counted in row order — the order the recorder wrote the blocks
+(their MCAP message sequence numbers), not the order of their timestamps — so
+a timestamp that went backwards shows as ``non_monotonic``, never as fake
+drops. Beside the count made from the rows, each array carries the
+recorder's own loss counters (the log's ``losses`` metadata) as
+``recorder_losses``: for a serial array ``drops`` equals its ``rows_lost``.
 """
 
 from __future__ import annotations
@@ -21,6 +28,36 @@ from replay.reader import LogReader
 #: Version of the ``hil info --json`` schema.
 INFO_VERSION = 1
 MAX_LISTED = 100  # gaps / events listed individually (all are counted)
+REORDER = 256  # sample blocks held back at most to put them in row order
+
+
+class _RowOrder:
+    """Blocks of one topic back in write order (message sequence numbers) from a
+    log-time-ordered stream; holds at most ``REORDER`` blocks (a damaged file
+    with missing messages is then passed through in the order it comes)."""
+
+    def __init__(self, sink) -> None:
+        self.sink = sink
+        self.next: int | None = None
+        self.held: dict[int, object] = {}
+
+    def add(self, seq: int, block) -> None:
+        if self.next is None:
+            self.next = seq
+        self.held[seq] = block
+        self._release()
+        while len(self.held) > REORDER:
+            self.next = min(self.held)
+            self._release()
+
+    def _release(self) -> None:
+        while self.next in self.held:
+            self.sink(self.held.pop(self.next))
+            self.next += 1
+
+    def close(self) -> None:
+        for k in sorted(self.held):
+            self.sink(self.held.pop(k))
 
 
 def _device_for(channel: str, devices: list[dict]) -> str | None:
@@ -53,6 +90,7 @@ class _ArrayStats:
         self.time_gaps = 0
         self.backwards = 0
         self.t_first = None
+        self.recorder: dict | None = None
 
     def add(self, s) -> None:
         n = s.t_ns.shape[0]
@@ -99,6 +137,7 @@ class _ArrayStats:
             "channels": chans,
             "drops": self.drops, "gap_count": self.n_gaps, "gaps": self.gaps,
             "time_gaps": self.time_gaps, "non_monotonic": self.backwards,
+            "recorder_losses": self.recorder,
         }
 
 
@@ -110,6 +149,7 @@ def log_info(path) -> dict:
         atts = [{"name": a["name"], "media_type": a["media_type"], "bytes": len(a["data"])}
                 for a in r.attachments()]
         arrays = {a: _ArrayStats(a, f"/gyro/{a}") for a in r.arrays()}
+        order: dict[int, _RowOrder] = {}
         truth = {"blocks": 0, "samples": 0, "axes": []}
         fused: dict[str, dict] = {}
         events = {"count": 0, "by_kind": {}, "list": []}
@@ -123,7 +163,10 @@ def log_info(path) -> dict:
             if kind == SAMPLE_BLOCK_TYPE:
                 s = r._decode(decode_sample_block, m)
                 st = arrays.get(s.array) or arrays.setdefault(s.array, _ArrayStats(s.array, m.channel.topic))
-                st.add(s)
+                ro = order.get(m.channel.id)
+                if ro is None:
+                    ro = order[m.channel.id] = _RowOrder(st.add)
+                ro.add(m.sequence, s)
                 t_max = max(t_max, int(s.t_ns[-1])) if s.t_ns.size else t_max
             elif kind == RATE_BLOCK_TYPE:
                 b = r._decode(decode_rate_block, m)
@@ -144,6 +187,12 @@ def log_info(path) -> dict:
                 if len(events["list"]) < MAX_LISTED:
                     events["list"].append({"t_ns": ev.t_ns, "kind": ev.kind, "level": ev.level,
                                            "source": ev.source, "text": ev.text})
+        for ro in order.values():
+            ro.close()
+        for name, d in meta:
+            if name == "losses" and d.get("array") in arrays:
+                arrays[d["array"]].recorder = {k: int(v) for k, v in d.items()
+                                               if k != "array" and v.lstrip("-").isdigit()}
         finalized = r.finalized
         reason = "" if finalized else r._f.not_finalized_reason
         truncated = r.truncated_at
@@ -165,7 +214,7 @@ def log_info(path) -> dict:
         "truth": truth if truth["blocks"] else None,
         "fused": list(fused.values()),
         "events": events,
-        "metadata": [{"name": n, "data": d} for n, d in meta if n not in ("device",)],
+        "metadata": [{"name": n, "data": d} for n, d in meta if n not in ("device", "losses")],
         "attachments": atts,
     }
 
@@ -178,7 +227,10 @@ def format_info(info: dict) -> str:
         rate = f"{a['rate_hz']:.1f} Hz" if a["rate_hz"] else "? Hz"
         lines.append(f"  array {a['name']} ({a['topic']}): {len(a['channels'])} channels, {a['rows']} rows, "
                      f"{rate}, {a['units']}; drops {a['drops']} in {a['gap_count']} gaps, "
-                     f"time gaps {a['time_gaps']}")
+                     f"time gaps {a['time_gaps']}, non-monotonic {a['non_monotonic']}")
+        if a.get("recorder_losses"):
+            c = a["recorder_losses"]
+            lines.append("    recorder losses: " + ", ".join(f"{k} {v}" for k, v in c.items()))
         for c in a["channels"]:
             dev = f" [{c['device']}]" if c["device"] else ""
             lines.append(f"    {c['name']}{dev}: {c['samples']} samples, {c['flagged']} flagged")

@@ -356,18 +356,22 @@ def test_hangup_finalizes_the_log_and_exits_3(tmp_path):
 
     dev = _device(tmp_path, [{"kind": "hangup", "start": 1.5, "duration": 0.5}])
     out = tmp_path / "run.mcap"
+    # However long the recorder takes to start (a cold numba cache in a fresh clone
+    # compiles for seconds), it compiles before it opens the port and the device's
+    # faults count from the moment a host connects: the hang-up lands 1.5 s in.
     with dev:
-        t0 = time.monotonic()
         r = subprocess.run([*HIL, "record", str(_write_bench(tmp_path)), "--port", dev.path,
                             "--duration", "20s", "-o", str(out)], capture_output=True,
-                           text=True, timeout=60)
-        took = time.monotonic() - t0
+                           text=True, timeout=180)
     assert r.returncode == 3, r.stderr
-    assert "hang-up" in r.stderr and "Traceback" not in r.stderr and took < 10
+    assert "hang-up" in r.stderr and "Traceback" not in r.stderr
     with LogReader(out) as lr:
         assert lr.finalized
-    kinds = [e.kind for e in _events(out)]
+    ev = _events(out)
+    kinds = [e.kind for e in ev]
     assert "hangup" in kinds and "transport" in kinds
+    # the recording stopped at the hang-up (1.5 s in), not at the requested 20 s
+    assert next(e.t_ns for e in ev if e.kind == "transport") < 5e9
     b = read_blocks(out)
     assert b.n > 0.3 * 5000  # what came before the hang-up is kept
     assert np.array_equal(b.seq, np.arange(b.n))

@@ -1,0 +1,69 @@
+"""Compile the kernels a recording needs before any device is opened.
+
+A real-time stream cannot wait for numba: the first run after an install
+compiles for seconds (hil/numbacache.py), so ``hil record`` compiles what the
+bench will use first — the serial decoders of its ``[[serial]]`` arrays, the
+truth and error models behind emulated I2C buses — and only then opens ports
+and buses. ``hil warm`` compiles every kernel of the package.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import drivers.serial_protocol as _protocol_module
+import hil.errormodel as _errormodel_module
+import hil.model as _model_module
+
+__all__ = ["bench_kernel_files", "warm_bench", "warm_decoders", "warm_models"]
+
+
+def _file(module) -> str:
+    return str(Path(module.__file__))
+
+
+def bench_kernel_files(bench, i2c=None) -> list[str]:
+    """Source files whose kernels a recording of ``bench`` runs (``i2c``: the
+    checked I2C part, :func:`drivers.bench.check_i2c`)."""
+    files = []
+    if bench.serial:
+        files.append(_file(_protocol_module))
+    if i2c is not None and _emulated(i2c):
+        files += [_file(_model_module), _file(_errormodel_module)]
+    return files
+
+
+def _emulated(i2c) -> bool:
+    return bool(getattr(i2c, "emulated_buses", ()))
+
+
+def warm_decoders(configs=None) -> None:
+    """The serial decoders: of ``configs`` (SerialConfig), or of every format and mode."""
+    from drivers.serial import SerialConfig
+
+    if configs is None:
+        base = {"name": "w", "port": "-", "channels": 2, "rate": 1000.0, "scale": 1.0}
+        configs = [SerialConfig.from_dict({**base, "format": f}, "warm")
+                   for f in ("int16", "int24", "int32", "float32")]
+        configs.append(SerialConfig.from_dict({**base, "format": "int32", "mode": "csv"}, "warm"))
+    for cfg in configs:
+        cfg.warm_up()
+
+
+def warm_models() -> None:
+    """The truth model (vector and scalar RK4) and the error model's processes."""
+    from hil.emulator import EmulatedArray
+    from hil.scenario import load_scenario
+
+    for name in ("seed", "static"):
+        sc = load_scenario(name)
+        for gyros in (1, 16):
+            EmulatedArray(sc, gyros=gyros, seed=1).read(64)
+
+
+def warm_bench(bench, i2c=None) -> None:
+    """Compile what :func:`bench_kernel_files` names."""
+    if bench.serial:
+        warm_decoders(bench.serial)
+    if i2c is not None and _emulated(i2c):
+        warm_models()
