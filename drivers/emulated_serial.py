@@ -467,6 +467,9 @@ class EmulatedSerialDevice:
             pending = due - self._made
             if pending >= self.block_frames:
                 self._make(min(pending, self.max_block_frames), now)
+                # behind real time (a busy host): keep sending while catching up
+                self._check_host()
+                self._write()
                 continue
             self._check_host()
             self._write()

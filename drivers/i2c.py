@@ -757,6 +757,8 @@ class I2CSource:
         self.rows = 0
         self.missing = 0  # chip-samples (rows x chips) with no data
         self.gaps = 0  # GAP_BEFORE flags (samples lost before them)
+        self.rows_after_end = 0  # rows sampled after until_ns (not logged, not lost)
+        self._t_first: dict[str, int] = {}  # array -> time of its first row
 
     def start(self, stream_at_ns: int | None = 0) -> None:
         """Bring every chip up; the recording starts now (or at ``stream_at_ns``)."""
@@ -805,6 +807,19 @@ class I2CSource:
             arr.poll()
             self.finished = True
         blocks = arr.emit(final=final)
+        if self.until_ns is not None:
+            # rows follow device time: the recording holds until_ns of it, no more
+            # (a late last poll finds samples past the end in the FIFOs)
+            kept = []
+            for b in blocks:
+                if b.n and b.array not in self._t_first:
+                    self._t_first[b.array] = int(b.t_ns[0])
+                cut = self._t_first.get(b.array, 0) + int(self.until_ns)
+                k = int(np.searchsorted(b.t_ns, cut))
+                self.rows_after_end += b.n - k
+                if k:
+                    kept.append(b if k == b.n else b.slice(0, k))
+            blocks = kept
         for b in blocks:
             self.rows += b.n
             st = b.status[:, ::3]
@@ -838,7 +853,8 @@ class I2CSource:
         """What the recording lost, for the log's ``losses`` record: rows handed
         out, chip-samples with no data (rows × chips, logged as MISSING), gaps
         (GAP_BEFORE flags) and chips faulty at the end."""
-        return {"rows_out": self.rows, **{k: v for k, v in self.stats().items() if k != "rows"}}
+        return {"rows_out": self.rows, **{k: v for k, v in self.stats().items() if k != "rows"},
+                "rows_after_end": self.rows_after_end}
 
     def close(self) -> None:
         close = getattr(self.bus, "close", None)

@@ -318,6 +318,12 @@ def _kernel():
                 L[i, j] = v / d
         return True
 
+    # Module globals, not closure cells: numba keys a cached kernel on the pickled
+    # closure, and a dispatcher pickles with a fresh uuid per process, so a closure
+    # over these helpers would be compiled again by every process.
+    global _ekf_fx, _ekf_fm, _ekf_spd
+    _ekf_fx, _ekf_fm, _ekf_spd = fx, fm, spd
+
     @numba.njit(cache=True)
     def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
                 inv_S, out, states_out, store_states, check_spd):
@@ -376,8 +382,8 @@ def _kernel():
                     sm = math.sin(w0 * (tau0 + (j + 0.5) * h))
                     s1 = math.sin(w0 * (tau0 + (j + 1) * h))
                     # stage 1
-                    fx(x, s0, cf, dx)
-                    fm(x, s0, cf, M, Km)
+                    _ekf_fx(x, s0, cf, dx)
+                    _ekf_fm(x, s0, cf, M, Km)
                     for i in range(9):
                         xa[i] = dx[i]
                         xs[i] = x[i] + hh * dx[i]
@@ -385,8 +391,8 @@ def _kernel():
                             Ma[i, jj] = Km[i, jj]
                             Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
                     # stage 2
-                    fx(xs, sm, cf, dx)
-                    fm(xs, sm, cf, Ms, Km)
+                    _ekf_fx(xs, sm, cf, dx)
+                    _ekf_fm(xs, sm, cf, Ms, Km)
                     for i in range(9):
                         xa[i] += 2.0 * dx[i]
                         xs[i] = x[i] + hh * dx[i]
@@ -394,8 +400,8 @@ def _kernel():
                             Ma[i, jj] += 2.0 * Km[i, jj]
                             Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
                     # stage 3
-                    fx(xs, sm, cf, dx)
-                    fm(xs, sm, cf, Ms, Km)
+                    _ekf_fx(xs, sm, cf, dx)
+                    _ekf_fm(xs, sm, cf, Ms, Km)
                     for i in range(9):
                         xa[i] += 2.0 * dx[i]
                         xs[i] = x[i] + h * dx[i]
@@ -403,8 +409,8 @@ def _kernel():
                             Ma[i, jj] += 2.0 * Km[i, jj]
                             Ms[i, jj] = M[i, jj] + h * Km[i, jj]
                     # stage 4
-                    fx(xs, s1, cf, dx)
-                    fm(xs, s1, cf, Ms, Km)
+                    _ekf_fx(xs, s1, cf, dx)
+                    _ekf_fm(xs, s1, cf, Ms, Km)
                     for i in range(9):
                         x[i] += h6 * (xa[i] + dx[i])
                         for jj in range(9):
@@ -468,7 +474,7 @@ def _kernel():
                 flag |= 1
                 counts[1] += 1
             if check_spd:
-                if not spd(P, L):
+                if not _ekf_spd(P, L):
                     bad_spd += 1
             out[k, 0] = x[7] * inv_S
             out[k, 1] = P[7, 7] * inv_S * inv_S

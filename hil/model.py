@@ -139,15 +139,15 @@ def _kernels():
     def step(x1, x2, x3, x4, x5, x6, u, x8, x9, s0, sm, s1, o0, om, o1, h, a1, a0, b1, b0, c1, c0, A, T0):
         """One classic RK4 step of size h (Ω and sin(w0 t) at t, t + h/2, t + h)."""
         hh = 0.5 * h
-        k1, k2, k3, k4, k5, k6, k7, k8, k9 = f(x1, x2, x3, x4, x6, u, x8, x9, s0, o0,
+        k1, k2, k3, k4, k5, k6, k7, k8, k9 = _rk4_f(x1, x2, x3, x4, x6, u, x8, x9, s0, o0,
                                                a1, a0, b1, b0, c1, c0, A, T0)
-        l1, l2, l3, l4, l5, l6, l7, l8, l9 = f(x1 + hh * k1, x2 + hh * k2, x3 + hh * k3, x4 + hh * k4,
+        l1, l2, l3, l4, l5, l6, l7, l8, l9 = _rk4_f(x1 + hh * k1, x2 + hh * k2, x3 + hh * k3, x4 + hh * k4,
                                                x6 + hh * k6, u + hh * k7, x8 + hh * k8, x9 + hh * k9,
                                                sm, om, a1, a0, b1, b0, c1, c0, A, T0)
-        m1, m2, m3, m4, m5, m6, m7, m8, m9 = f(x1 + hh * l1, x2 + hh * l2, x3 + hh * l3, x4 + hh * l4,
+        m1, m2, m3, m4, m5, m6, m7, m8, m9 = _rk4_f(x1 + hh * l1, x2 + hh * l2, x3 + hh * l3, x4 + hh * l4,
                                                x6 + hh * l6, u + hh * l7, x8 + hh * l8, x9 + hh * l9,
                                                sm, om, a1, a0, b1, b0, c1, c0, A, T0)
-        n1, n2, n3, n4, n5, n6, n7, n8, n9 = f(x1 + h * m1, x2 + h * m2, x3 + h * m3, x4 + h * m4,
+        n1, n2, n3, n4, n5, n6, n7, n8, n9 = _rk4_f(x1 + h * m1, x2 + h * m2, x3 + h * m3, x4 + h * m4,
                                                x6 + h * m6, u + h * m7, x8 + h * m8, x9 + h * m9,
                                                s1, o1, a1, a0, b1, b0, c1, c0, A, T0)
         h6 = h / 6.0
@@ -162,6 +162,12 @@ def _kernels():
         for r in range(9):
             x_out[k, r, c] = x[r, c]
         x_out[k, 6, c] = x[6, c] + b0 * x[4, c]
+
+    # The helpers are module globals, not closure cells: numba keys a cached
+    # kernel on the pickled closure, and a dispatcher pickles with a fresh uuid
+    # per process, so a closure over them would never load from the cache.
+    global _rk4_f, _rk4_step, _rk4_store
+    _rk4_f, _rk4_step, _rk4_store = f, step, store
 
     @numba.njit(cache=True, fastmath=fm)
     def rk4_vector(x, P, sin_row, omega_row, h, nsub, n_out, z_out, x_out, store_states):
@@ -181,7 +187,7 @@ def _kernels():
                 s0, sm, s1 = sin_row[i], sin_row[i + 1], sin_row[i + 2]
                 o0, om, o1 = omega_row[i], omega_row[i + 1], omega_row[i + 2]
                 for c in range(C):
-                    y = step(x[0, c], x[1, c], x[2, c], x[3, c], x[4, c], x[5, c], x[6, c], x[7, c], x[8, c],
+                    y = _rk4_step(x[0, c], x[1, c], x[2, c], x[3, c], x[4, c], x[5, c], x[6, c], x[7, c], x[8, c],
                              s0, sm, s1, o0, om, o1, h,
                              P[0, c], P[1, c], P[2, c], P[3, c], P[4, c], P[5, c], P[6, c], P[8, c])
                     x[0, c], x[1, c], x[2, c], x[3, c], x[4, c] = y[0], y[1], y[2], y[3], y[4]
@@ -190,7 +196,7 @@ def _kernels():
                 z_out[k, c] = x[7, c]
             if store_states:
                 for c in range(C):
-                    store(x_out, k, x, c, P[3, c])
+                    _rk4_store(x_out, k, x, c, P[3, c])
 
     @numba.njit(cache=True, fastmath=fm)
     def rk4_scalar(x, P, sin_row, omega_row, h, nsub, n_out, z_out, x_out, store_states):
@@ -202,7 +208,7 @@ def _kernels():
             for k in range(n_out):
                 for j in range(nsub):
                     i = 2 * (k * nsub + j)
-                    y = step(y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7], y[8],
+                    y = _rk4_step(y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7], y[8],
                              sin_row[i], sin_row[i + 1], sin_row[i + 2],
                              omega_row[i], omega_row[i + 1], omega_row[i + 2], h,
                              a1, a0, b1, b0, c1, c0, A, T0)

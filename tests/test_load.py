@@ -89,6 +89,7 @@ def record_serial_under_load(tmp_path, seconds: float, n_hogs: int) -> dict:
     summary = json.loads(r.stdout)
     info = log_info(out)
     rows, backwards = _timestamps_and_rows(out)
+    assert info["arrays"], (json.dumps(summary["losses"]), json.dumps(summary["serial"]), json.dumps(dev.counters))
     arr = info["arrays"][0]
     lost = summary["losses"][cfg.name]
     fig = {"rows": rows, "expected": int(round(seconds * cfg.rate)), "rows_per_frame": cfg.rows,
