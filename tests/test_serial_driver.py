@@ -18,7 +18,7 @@ from drivers.emulated_serial import EmulatedSerialDevice, EmulationConfig
 from drivers.serial import ClockMapper, SerialConfig, SerialStream
 from drivers.serial_protocol import encode_csv_line, encode_frame
 from hil.block import Status
-from hil.errors import BadInput
+from hil.errors import BadInput, DeviceError
 
 HIL = [sys.executable, "-c", "import cli; cli.main()"]
 GOOD = {"name": "adc", "port": "/dev/ttyACM0", "channels": 4, "rate": 10000.0, "rows": 10,
@@ -289,6 +289,166 @@ def test_clock_mapper_ignores_late_points_and_steers_smoothly():
     assert np.all(np.diff(np.r_[t1, t2]) > 0)
 
 
+def _mapped(m: ClockMapper, x_us: np.ndarray, host_ns: np.ndarray, batch: int = 10):
+    """Observe frames ``batch`` at a time and map each batch, as SerialStream does."""
+    out = []
+    for i in range(0, x_us.shape[0], batch):
+        xs, hs = x_us[i:i + batch], host_ns[i:i + batch]
+        m.observe(xs, hs)
+        nxt = x_us[i + batch] if i + batch < x_us.shape[0] else xs[-1] + 1000.0
+        out.append(m.to_host(xs, nxt))
+    return np.concatenate(out)
+
+
+def test_clock_mapper_slews_backward_corrections_never_steps_back():
+    # Under load the first second of frames arrives 150 ms late; then the latency
+    # drops to 0.2 ms and the lower envelope (the fit) moves back by ~150 ms. A step
+    # there sent timestamps 150 ms backwards; the output is slewed instead.
+    x = np.arange(0, 14e6, 1000.0)  # device µs, 1 kHz frames for 14 s
+    true = 1e9 + x * 1000
+    lat = np.where(x < 1e6, 150e6, 0.2e6)
+    m = ClockMapper()
+    t = _mapped(m, x, (true + lat).astype(np.int64))
+    d = np.diff(t)
+    assert d.min() > 0  # strictly increasing
+    # slewed at most 2 % off the fitted slope (itself within the ±1e-3 skew clamp)
+    assert d.min() >= 0.98 * 0.999 * 1e6 - 2 and d.max() <= 1.02 * 1.001 * 1e6 + 2
+    assert m.jumps == []
+    err = t - (true + 0.2e6)
+    assert err[x < 1e6].max() > 100e6  # it did start 150 ms ahead of the truth
+    assert np.abs(err[x >= 10e6]).max() < 1e6  # and converged (150 ms / 2 % = 7.5 s)
+
+
+def test_clock_mapper_jumps_forward_and_records_the_size():
+    # The host sees every frame 200 ms later from 5 s on: once the old bins leave
+    # the window the fit moves forward, the output jumps to it and says by how much.
+    x = np.arange(0, 10e6, 1000.0)
+    true = 1e9 + x * 1000 + np.where(x >= 5e6, 200e6, 0.0)
+    m = ClockMapper(window_s=2.0)
+    t = _mapped(m, x, (true + 0.2e6).astype(np.int64))
+    assert np.diff(t).min() > 0
+    assert len(m.jumps) == 1
+    x_jump, size = m.jumps[0]
+    assert 5e6 < x_jump < 8e6 and 150e6 < size <= 200e6
+    assert np.abs(t[x >= 9e6] - (true[x >= 9e6] + 0.2e6)).max() < 1e6
+
+
+def test_clock_mapper_restart_never_goes_back():
+    m = ClockMapper()
+    x = np.arange(0, 1e6, 1000.0)
+    t1 = _mapped(m, x, (2e9 + x * 1000).astype(np.int64))
+    m.reset()  # a device restart: its clock starts again at 0, host time 1 s earlier
+    t2 = _mapped(m, x, (1e9 + x * 1000).astype(np.int64))
+    assert t2[0] > t1[-1] and np.diff(t2).min() > 0
+
+
+def test_stream_holds_the_recordings_rows_and_counts_the_rest():
+    c = cfg()  # 10 rows per frame
+    R = c.rows
+    counts = np.zeros((60 * R, c.channels), np.int16)
+    wire = frames_wire(np.arange(60), np.arange(60) * R * 100, counts, R)
+    stream = SerialStream(c)
+    stream.end_rows = 405
+    stream.feed(b"\x00", 0)
+    for i, w in enumerate(wire):
+        if i not in (20, 21):  # two frames lost in transit
+            stream.feed(w, 1_000_000_000 + i * 1_000_000)
+    b = stream.block()
+    k = stream.counters
+    assert b.n == 405 - 2 * R and b.seq[-1] == 404
+    assert (k.rows_lost, k.rows_after_end) == (2 * R, 600 - 2 * R - b.n)
+    assert stream.rows_due == 0 and stream.finish() == 0
+    # the end of a recording arrives late: what has not come is counted lost
+    s2 = SerialStream(c)
+    s2.end_rows = 405
+    s2.feed(b"\x00" + b"".join(wire[:30]), 10**9)
+    b2 = s2.block()
+    assert b2.n == 300 and s2.rows_due == 105
+    assert s2.finish() == 105 and s2.counters.rows_lost_at_end == 105
+
+
+def test_info_counts_gaps_in_row_order_not_timestamp_order(tmp_path):
+    # A block whose timestamps went back (as the old clock mapping did) must show
+    # as non-monotonic, not as thousands of fake drops.
+    from hil.block import SampleBlock
+    from hil.log import LogWriter
+    from replay.info import log_info
+
+    def blk(seq, t):
+        n = len(seq)
+        return SampleBlock("a", ("c0",), np.asarray(t, np.int64), np.zeros((n, 1)),
+                           np.zeros((n, 1), np.int32), np.zeros((n, 1), np.uint8),
+                           np.asarray(seq, np.int64), 0, "z")
+
+    out = tmp_path / "back.mcap"
+    period = 1_000_000
+    with LogWriter(out, block_ns=100 * period) as w:
+        seq = np.arange(0, 3000)
+        t = seq * period + 1_000_000_000
+        t[1500:] -= 150_000_000  # one backwards step of 150 ms, rows continue
+        w.write_block(blk(seq[:1500], t[:1500]))
+        w.write_block(blk(seq[1500:2800], t[1500:2800]))
+        w.write_block(blk(seq[2810:], t[2810:]))  # a real gap of 10 rows
+    a = log_info(out)["arrays"][0]
+    assert a["drops"] == 10 and a["gap_count"] == 1
+    assert a["non_monotonic"] == 1
+    assert a["rows"] == 2990
+
+
+def test_record_says_it_compiles_before_it_opens_the_port(tmp_path, monkeypatch):
+    # first run after install: the message comes before any device is touched
+    import drivers.serial
+    import drivers.warm
+    import hil.numbacache
+    from click.testing import CliRunner
+
+    import cli
+
+    calls = []
+    monkeypatch.setattr(hil.numbacache, "kernels_cached", lambda f, env=None: False)
+    monkeypatch.setattr(drivers.warm, "warm_bench", lambda b, i=None: calls.append("warm"))
+
+    def fake_open(port, baud, timeout=0.05):
+        calls.append("open")
+        raise DeviceError(f"cannot open serial port {port}: test")
+
+    monkeypatch.setattr(drivers.serial, "open_port", fake_open)
+    r = CliRunner().invoke(
+        cli.cli, ["record", str(_write_bench(tmp_path)), "--duration", "1s",
+                  "-o", str(tmp_path / "r.mcap")])
+    assert r.stderr.splitlines()[0] == "compiling kernels (first run after install)…"
+    assert calls == ["warm", "open"]
+
+
+def test_numba_cache_falls_back_to_a_user_dir_when_the_tree_is_not_writable(tmp_path):
+    # An install where the package tree cannot be written: its __pycache__ cannot
+    # be made (here a file stands in the way, which stops root too).
+    import shutil
+
+    import hil.numbacache as nc
+
+    root = Path(nc.__file__).resolve().parent.parent
+    site = tmp_path / "site"
+    for pkg in ("hil", "drivers", "fusion"):
+        shutil.copytree(root / pkg, site / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    (site / "hil" / "__pycache__").write_text("not a directory")
+    home = tmp_path / "cache-home"
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(XDG_CACHE_HOME=str(home), PYTHONPATH=str(site), PYTHONDONTWRITEBYTECODE="1")
+    code = ("import os, hil, numba.core.config as c; "
+            "print(os.environ['NUMBA_CACHE_DIR']); print(c.CACHE_DIR)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       cwd=tmp_path, timeout=120)
+    assert r.returncode == 0, r.stderr
+    want = str(home / "gyrobench" / "numba")
+    assert r.stdout.split() == [want, want] and Path(want).is_dir()
+    # a writable tree keeps numba's own place; a user setting always wins
+    assert nc.choose(site, {}, lambda d: True) is None
+    assert nc.choose(site, {"NUMBA_CACHE_DIR": "/x"}, lambda d: False) is None
+    assert nc.choose(site, {"XDG_CACHE_HOME": "/c"}, lambda d: d.name != "fusion") == \
+        "/c/gyrobench/numba"
+
+
 # --------------------------------------------------------------------------- hil record
 
 BENCH = """
@@ -402,5 +562,11 @@ def test_hangup_reconnects_when_asked(tmp_path):
     # the emulator lost at least the frames made while its pty was closed
     assert summary["frames_lost"] >= int((led["fate"] & 64).astype(bool).sum())
     assert b.n + jump == b.seq[-1] + 1
+    from replay.info import log_info
+
+    a = log_info(out)["arrays"][0]
+    losses = json.loads(r.stdout)["losses"]["small"]
+    assert a["recorder_losses"] == losses and a["drops"] == losses["rows_lost"] == jump
+    assert a["non_monotonic"] == 0
     # samples on both sides of the gap keep arriving: ~3 s minus the outage
     assert 0.6 * 3 * 5000 < b.n < 3 * 5000
