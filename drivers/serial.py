@@ -518,6 +518,14 @@ class SerialStream:
         if self._index0 is None:
             self._index0 = int(row_index[0])
         if self.end_rows is not None:
+            # a gap whose next row is past the end: none of it lies between logged
+            # rows; the part before the end is lost at the end, the rest after it
+            E = self._index0 + self.end_rows
+            tail = (gap_rows > 0) & (index >= E)
+            if tail.any():
+                g = gap_rows[tail]
+                self.counters.rows_lost -= int(g.sum())
+                self.counters.rows_lost_at_end += int(np.clip(E - (index[tail] - g), 0, g).sum())
             late = row_index - self._index0 >= self.end_rows
             if late.any():
                 self.counters.rows_after_end += int(late.sum())
@@ -779,11 +787,12 @@ class SerialSource:
             if now >= t_stop or now - last_data >= idle_s:
                 break
             time.sleep(0.01)
-        lost = self.stream.finish()
+        self.stream.finish()
+        lost = self.stream.counters.rows_lost_at_end
         if lost:
             events.append(Event(int(end_ns), "rows_lost_at_end",
-                                f"{lost} rows sampled before the end had not arrived after "
-                                f"waiting; counted lost", "warn", self.name))
+                                f"{lost} rows sampled before the end did not arrive "
+                                f"(after the last row logged); counted lost", "warn", self.name))
         events.extend(self._summaries(int(end_ns), force=True))
         return blocks, events
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 #: Packages whose modules hold cached kernels.
@@ -43,10 +42,12 @@ def writable(directory: Path) -> bool:
     """Whether numba can write its cache files in ``directory/__pycache__``
     (tried for real: permission bits say nothing on a read-only mount or to root)."""
     cache = directory / "__pycache__"
+    probe = cache / f".write-test-{os.getpid()}"
     try:
-        cache.mkdir(exist_ok=True)
-        with tempfile.TemporaryFile(dir=cache):
-            pass
+        if not cache.is_dir():
+            cache.mkdir()
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(probe)
     except OSError:
         return False
     return True
@@ -79,6 +80,8 @@ def configure(env=os.environ) -> str | None:
         try:
             os.makedirs(d, exist_ok=True)
         except OSError:
+            import tempfile
+
             d = os.path.join(tempfile.gettempdir(), f"gyrobench-numba-{os.getuid()}")
             os.makedirs(d, exist_ok=True)
         env["NUMBA_CACHE_DIR"] = d

@@ -365,6 +365,18 @@ def test_stream_holds_the_recordings_rows_and_counts_the_rest():
     b2 = s2.block()
     assert b2.n == 300 and s2.rows_due == 105
     assert s2.finish() == 105 and s2.counters.rows_lost_at_end == 105
+    # frames lost across the end: the rows before it are lost at the end (no logged
+    # row follows them, so the log cannot show them as a gap), the others are after it
+    s3 = SerialStream(c)
+    s3.end_rows = 405
+    s3.feed(b"\x00", 0)
+    for i, w in enumerate(wire):
+        if i not in (20, 21, 39, 40, 41):
+            s3.feed(w, 1_000_000_000 + i * 1_000_000)
+    b3 = s3.block()
+    k3 = s3.counters
+    assert (b3.n, k3.rows_lost, k3.rows_lost_at_end) == (370, 20, 15)
+    assert s3.finish() == 0 and b3.n + k3.rows_lost + k3.rows_lost_at_end == 405
 
 
 def test_info_counts_gaps_in_row_order_not_timestamp_order(tmp_path):
