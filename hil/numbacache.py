@@ -90,13 +90,15 @@ def configure(env=os.environ) -> str | None:
 
 def cache_dir_of(module_file: str | os.PathLike, env=os.environ) -> Path:
     """Where numba keeps the cache of the kernels in ``module_file``: its
-    ``__pycache__``, or under ``NUMBA_CACHE_DIR`` the source directory's full
-    path (numba's ``_UserProvidedCacheLocator``)."""
-    src = Path(module_file).resolve().parent
+    ``__pycache__``, or under ``NUMBA_CACHE_DIR`` a folder named after the source
+    directory and the SHA-1 of its path (numba's ``UserProvidedCacheLocator``)."""
+    src = os.path.dirname(os.path.abspath(module_file))
     user = env.get("NUMBA_CACHE_DIR")
     if user:
-        return Path(user) / src.relative_to(src.anchor)
-    return src / "__pycache__"
+        import hashlib
+
+        return Path(user) / f"{os.path.basename(src)}_{hashlib.sha1(src.encode()).hexdigest()}"
+    return Path(src) / "__pycache__"
 
 
 def kernels_cached(module_file: str | os.PathLike, env=os.environ) -> bool:

@@ -461,6 +461,25 @@ def test_numba_cache_falls_back_to_a_user_dir_when_the_tree_is_not_writable(tmp_
         "/c/gyrobench/numba"
 
 
+def test_cache_location_is_where_numba_looks(tmp_path):
+    from numba.core.caching import UserProvidedCacheLocator
+
+    import drivers.serial_protocol
+    import hil.numbacache as nc
+
+    f = drivers.serial_protocol.__file__
+    env = {"NUMBA_CACHE_DIR": str(tmp_path)}
+    d = nc.cache_dir_of(f, env)
+    assert d == tmp_path / UserProvidedCacheLocator.get_suitable_cache_subpath(f)
+    assert nc.cache_dir_of(f, {}) == Path(f).parent / "__pycache__"
+    assert not nc.kernels_cached(f, env)
+    d.mkdir()
+    tag = f"py{sys.version_info.major}{sys.version_info.minor}"
+    (d / f"serial_protocol._decode_stream-568.{tag}.nbi").write_bytes(b"")
+    assert nc.kernels_cached(f, env)
+    assert not nc.kernels_cached(str(Path(f).with_name("serial.py")), env)
+
+
 # --------------------------------------------------------------------------- hil record
 
 BENCH = """
