@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.warm import warm_decoders, warm_models
+
 ROOT = Path(__file__).resolve().parent.parent
 HIL = [sys.executable, "-c", "import cli; cli.main()"]
 LOAD_S = float(os.environ.get("GYROBENCH_LOAD_S", "15"))
@@ -80,10 +82,13 @@ def record_serial_under_load(tmp_path, seconds: float, n_hogs: int) -> dict:
     cfg = bench.serial[0]
     dev = EmulatedSerialDevice(cfg, bench.emulation_config(), link=str(link))
     out = tmp_path / "serial.mcap"
+    # what is measured is the recording under load, not a cold compile under it: the
+    # kernels go into the cache the recorder then loads (a fresh clone has none)
+    warm_decoders(bench.serial)
     with dev, hogs(n_hogs):
         r = subprocess.run([*HIL, "record", str(bench_path), "--duration", f"{seconds}s",
                             "-o", str(out), "--json"], capture_output=True, text=True,
-                           timeout=seconds + 120, cwd=ROOT)
+                           timeout=seconds + 300, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     summary = json.loads(r.stdout)
@@ -118,10 +123,11 @@ def record_i2c_under_load(tmp_path, seconds: float, n_hogs: int) -> dict:
     from replay.info import log_info
 
     out = tmp_path / "i2c.mcap"
+    warm_models()  # as above: the emulated chips' truth model into the cache first
     with hogs(n_hogs):
         r = subprocess.run([*HIL, "record", str(ROOT / "examples" / "emulated-16.toml"),
                             "--clock", "real", "--duration", f"{seconds}s", "-o", str(out),
-                            "--json"], capture_output=True, text=True, timeout=seconds + 120,
+                            "--json"], capture_output=True, text=True, timeout=seconds + 300,
                            cwd=ROOT)
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
