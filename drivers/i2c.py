@@ -635,8 +635,10 @@ class I2CArray:
         m.run = int(run[-1])
         return np.where(run >= self.stale_run, np.uint8(Status.STALE), np.uint8(0))
 
-    def emit(self, final: bool = False) -> list[SampleBlock]:
-        """Blocks of every row all healthy chips have delivered (all rows if ``final``)."""
+    def emit(self, final: bool = False, until_ns: int | None = None) -> list[SampleBlock]:
+        """Blocks of every row all healthy chips have delivered (all rows if ``final``;
+        with ``until_ns`` at least the rows of that much time from the first row,
+        MISSING where no chip delivered them)."""
         out = []
         now = self.clock.now_ns()
         for g in self.groups:
@@ -645,6 +647,8 @@ class I2CArray:
             healthy = [m for m in g.members if m.state == "ok"]
             if final:
                 R = max(m.next_row for m in g.members)
+                if until_ns is not None:
+                    R = max(R, int(round(until_ns / g.period)))
             elif healthy:
                 R = min(m.next_row for m in healthy)
             else:
@@ -806,7 +810,7 @@ class I2CSource:
                 m.next_poll = -(1 << 62)
             arr.poll()
             self.finished = True
-        blocks = arr.emit(final=final)
+        blocks = arr.emit(final=final, until_ns=self.until_ns)
         if self.until_ns is not None:
             # rows follow device time: the recording holds until_ns of it, no more
             # (a late last poll finds samples past the end in the FIFOs)
