@@ -635,8 +635,10 @@ class I2CArray:
         m.run = int(run[-1])
         return np.where(run >= self.stale_run, np.uint8(Status.STALE), np.uint8(0))
 
-    def emit(self, final: bool = False) -> list[SampleBlock]:
-        """Blocks of every row all healthy chips have delivered (all rows if ``final``)."""
+    def emit(self, final: bool = False, until_ns: int | None = None) -> list[SampleBlock]:
+        """Blocks of every row all healthy chips have delivered (all rows if ``final``;
+        with ``until_ns`` at least the rows of that much time from the first row,
+        MISSING where no chip delivered them)."""
         out = []
         now = self.clock.now_ns()
         for g in self.groups:
@@ -645,6 +647,8 @@ class I2CArray:
             healthy = [m for m in g.members if m.state == "ok"]
             if final:
                 R = max(m.next_row for m in g.members)
+                if until_ns is not None:
+                    R = max(R, int(round(until_ns / g.period)))
             elif healthy:
                 R = min(m.next_row for m in healthy)
             else:
@@ -757,6 +761,8 @@ class I2CSource:
         self.rows = 0
         self.missing = 0  # chip-samples (rows x chips) with no data
         self.gaps = 0  # GAP_BEFORE flags (samples lost before them)
+        self.rows_after_end = 0  # rows sampled after until_ns (not logged, not lost)
+        self._t_first: dict[str, int] = {}  # array -> time of its first row
 
     def start(self, stream_at_ns: int | None = 0) -> None:
         """Bring every chip up; the recording starts now (or at ``stream_at_ns``)."""
@@ -804,7 +810,20 @@ class I2CSource:
                 m.next_poll = -(1 << 62)
             arr.poll()
             self.finished = True
-        blocks = arr.emit(final=final)
+        blocks = arr.emit(final=final, until_ns=self.until_ns)
+        if self.until_ns is not None:
+            # rows follow device time: the recording holds until_ns of it, no more
+            # (a late last poll finds samples past the end in the FIFOs)
+            kept = []
+            for b in blocks:
+                if b.n and b.array not in self._t_first:
+                    self._t_first[b.array] = int(b.t_ns[0])
+                cut = self._t_first.get(b.array, 0) + int(self.until_ns)
+                k = int(np.searchsorted(b.t_ns, cut))
+                self.rows_after_end += b.n - k
+                if k:
+                    kept.append(b if k == b.n else b.slice(0, k))
+            blocks = kept
         for b in blocks:
             self.rows += b.n
             st = b.status[:, ::3]
@@ -833,6 +852,13 @@ class I2CSource:
         """Rows, missing chip-samples, gaps, faulty chips so far."""
         faulty = sum(1 for m in self.array.members if m.state != "ok")
         return {"rows": self.rows, "missing": self.missing, "gaps": self.gaps, "faulty": faulty}
+
+    def loss_counters(self) -> dict[str, int]:
+        """What the recording lost, for the log's ``losses`` record: rows handed
+        out, chip-samples with no data (rows × chips, logged as MISSING), gaps
+        (GAP_BEFORE flags) and chips faulty at the end."""
+        return {"rows_out": self.rows, **{k: v for k, v in self.stats().items() if k != "rows"},
+                "rows_after_end": self.rows_after_end}
 
     def close(self) -> None:
         close = getattr(self.bus, "close", None)
