@@ -33,6 +33,20 @@ def _duration(ctx, param, value):
     return parse_duration(value, f"--{param.name}")
 
 
+#: Range of ``replay --speed``: slower than 1/1000 or faster than 1e6 × real time is
+#: a typo (a pause of hours per block, or no pacing at all: use --max).
+SPEED_RANGE = (1e-3, 1e6)
+
+
+def _speed(ctx, param, value):
+    import math
+
+    if not (math.isfinite(value) and SPEED_RANGE[0] <= value <= SPEED_RANGE[1]):
+        raise click.BadParameter(f"{value!r}: must be a number within {SPEED_RANGE[0]:g} .. {SPEED_RANGE[1]:g} "
+                                 "(--max for no pacing)")
+    return value
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="gyrobench", prog_name="hil")
 def cli() -> None:
@@ -99,17 +113,21 @@ def model(out_dir: str | None, as_json: bool) -> None:
 @cli.command()
 @click.option("--scenario", required=True, help="Built-in scenario name (seed, static, ...) or a scenario .toml.")
 @click.option("--duration", required=True, callback=_duration, help="Simulated time: 10s, 5m, 2h.")
-@click.option("--channels", "gyros", type=int, default=None, help="Number of gyros (default: the scenario's).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random draw.")
+@click.option("--channels", "gyros", type=click.IntRange(1), default=None,
+              help="Number of gyros (default: the scenario's).")
+@click.option("--seed", type=click.IntRange(0, 2**63 - 1), default=0, show_default=True,
+              help="Seed of every random draw.")
 @click.option("--states", is_flag=True, help="Also log the truth model's nine states per channel.")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap or RUN.csv.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def simulate(scenario: str, duration: float, gyros: int | None, seed: int, states: bool, out: str,
              as_json: bool) -> None:
     """Emulated recording with no transport, virtual clock, truth Ω logged too."""
+    from hil.paths import check_output
     from hil.scenario import load_scenario
     from hil.simulate import simulate as run
 
+    check_output(out, [scenario])
     res = run(load_scenario(scenario), duration, out, gyros=gyros, seed=seed, states=states)
     if as_json:
         _print_json({"version": 1, **res.summary()})
@@ -180,7 +198,8 @@ def export_cmd(run: str, out: str, array, units, channels) -> None:
 
 @cli.command()
 @click.argument("run", metavar="RUN.mcap", type=click.Path(dir_okay=False))
-@click.option("--speed", type=float, default=1.0, show_default=True, help="Pace at SPEED × real time.")
+@click.option("--speed", type=float, default=1.0, show_default=True, callback=_speed,
+              help="Pace at SPEED × real time (1e-3 .. 1e6).")
 @click.option("--max", "as_fast", is_flag=True, help="As fast as possible (no pacing).")
 @click.option("--array", default=None, help="Array to replay (default: all).")
 @click.option("--channels", default=None, help="Comma-separated channel subset (with --array).")
@@ -442,7 +461,8 @@ def _int_list(ctx, param, value):
 @click.option("--duration", default="1s", show_default=True, callback=_duration, help="Simulated time per run.")
 @click.option("--methods", default=None, help="Comma-separated subset of raw,average,ivw,ekf,ekf_x8,ratekf.")
 @click.option("--rho", type=float, default=None, help="Override the scenario's common-mode correlation ρ.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Base seed; each task derives its own.")
+@click.option("--seed", type=click.IntRange(0, 2**63 - 1), default=0, show_default=True,
+              help="Base seed; each task derives its own.")
 @click.option("--workers", type=int, default=None, help="Local worker processes (default: all cores).")
 @click.option("--dask", "dask_addr", default=None, help="tcp://HOST:PORT of a Dask scheduler, or 'local'.")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
@@ -457,7 +477,10 @@ def sweep(scenario, ns, runs, duration, methods, rho, seed, workers, dask_addr, 
     spec = SweepSpec(scenario, ns, runs, duration, seed,
                      tuple(m.strip() for m in methods.split(",")) if methods else SWEEP_METHODS, rho)
     spec.validate()
-    spec.load()
+    sc = spec.load()
+    # each task holds its whole run in memory (N gyros × duration × rate)
+    sc.check_fits(max(ns), int(duration * sc.sample_rate) + 1,
+                  f"--n {max(ns)} --duration {duration:g}s ({sc.name} at {sc.sample_rate:g} Hz)")
     result = run_sweep(spec, out_dir, workers=workers, dask=dask_addr)
     files = write_outputs(result, out_dir)
     data = result.to_json()
@@ -489,7 +512,10 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
     import threading
 
     from drivers.bench import build_emulators
+    from hil.paths import free_link_path
 
+    if link is not None:
+        free_link_path(link)
     _, devices = build_emulators(config, link=link)
     stop = threading.Event()
     handlers = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -536,6 +562,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
 
     if Path(out).suffix.lower() != ".mcap":
         raise BadInput(f"{out}: output must end in .mcap")
+    from hil.paths import check_output
+
+    check_output(out, [config])
     port = list(ports) or None
     recon = True if reconnect else None
     if fuse_method:
@@ -553,10 +582,18 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
 
         sinks.append(FusionSink(fuse_method))  # the recorder logs its estimates beside the samples
     meter = BenchMeter(duration, f"record -> {out}")
+    from hil.errors import DeviceError
+
     try:
         res = run(meter.wrap(sources), out, duration, clock=VirtualClock() if kind == "virtual" else RealClock(),
                   sinks=sinks, config_text=bench.text, config_name=Path(config).name, progress=False,
                   metadata=_record_metadata(sources, kind))
+    except DeviceError as e:
+        if as_json:  # the documented summary, with the failure in "error" (docs/cli-json.md)
+            partial = getattr(e, "result", None)
+            base = partial.summary() if partial is not None else {"path": out}
+            _print_json({"version": 1, **base, "error": str(e), "clock": kind})
+        raise
     finally:
         meter.close()
     serial = {s.name: s.counters for s in sources if hasattr(s, "counters")}
@@ -643,36 +680,65 @@ def scan(bus: int | None, emulate: str | None, as_json: bool) -> None:
 def init(bus: int | None, emulate: str | None, out: str, force: bool) -> None:
     """Write a bench config from what a scan finds (loadable by `hil record`)."""
     from drivers.config import init_config
+    from hil.paths import check_output
 
+    check_output(out, [emulate])
     _, results = init_config(out, bus=bus, emulate=emulate, force=force)
     gyros = sum(1 for r in results for d in r.devices if d.part)
     muxes = sum(len(r.muxes) for r in results)
     click.echo(f"{out}: {gyros} gyro(s), {muxes} mux(es)")
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: runs the CLI and maps errors to exit codes."""
-    try:
-        rv = cli.main(args=argv, prog_name="hil", standalone_mode=False)
-    except click.exceptions.Abort:
-        click.echo("hil: aborted", err=True)
-        sys.exit(130)
-    except click.ClickException as e:
-        e.show()
-        sys.exit(e.exit_code)
-    except HilError as e:
-        click.echo(f"hil: error: {e}", err=True)
-        sys.exit(e.exit_code)
-    except OSError as e:
-        if e.filename is None:
-            raise
-        # A file or folder the user named cannot be read or written: bad usage.
-        click.echo(f"hil: error: {e.filename}: {e.strerror}", err=True)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        click.echo("hil: interrupted", err=True)
-        sys.exit(130)
-    sys.exit(rv if isinstance(rv, int) else 0)
+    """Console entry point: runs the CLI and maps errors to exit codes.
+
+    Every failure is one line on stderr (DESIGN.md §8). Numeric RuntimeWarnings
+    raised on the way are held back: after a failure only the error line is
+    printed, after a success each distinct warning is one ``hil: warning:`` line.
+    """
+    import warnings
+
+    from hil.paths import DISK_ERRNOS
+
+    code = 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default", RuntimeWarning)
+        try:
+            rv = cli.main(args=argv, prog_name="hil", standalone_mode=False)
+            code = rv if isinstance(rv, int) else 0
+        except click.exceptions.Abort:
+            click.echo("hil: aborted", err=True)
+            code = 130
+        except click.exceptions.Exit as e:
+            code = e.exit_code
+        except click.ClickException as e:
+            ctx = getattr(e, "ctx", None)
+            where = ctx.command_path if ctx is not None else "hil"
+            click.echo(f"{where}: error: {_one_line(e.format_message())} (see {where} --help)", err=True)
+            code = e.exit_code
+        except HilError as e:
+            click.echo(f"hil: error: {_one_line(e)}", err=True)
+            code = e.exit_code
+        except OSError as e:
+            where = f"{e.filename}: " if e.filename is not None else ""
+            click.echo(f"hil: error: {where}{_one_line(e.strerror or e)}", err=True)
+            # a full disk or an I/O error is a device failure; a path that cannot be used is bad usage
+            code = 3 if e.errno in DISK_ERRNOS or e.filename is None else 2
+        except KeyboardInterrupt:
+            click.echo("hil: interrupted", err=True)
+            code = 130
+        if code == 0:
+            seen = set()
+            for w in caught:
+                text = _one_line(w.message)
+                if issubclass(w.category, RuntimeWarning) and text not in seen:
+                    seen.add(text)
+                    click.echo(f"hil: warning: {text}", err=True)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,35 @@ def load_toml(path: str | Path) -> dict:
         raise BadInput(f"{path}: TOML syntax error: {e}") from None
 
 
+def available_memory() -> int:
+    """Bytes of memory a new allocation can get (``MemAvailable`` of /proc/meminfo, else
+    the physical memory)."""
+    try:
+        with open("/proc/meminfo", "rb") as f:
+            for line in f:
+                if line.startswith(b"MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not Linux
+        return 1 << 62
+
+
+def check_memory(nbytes: float, what: str) -> None:
+    """Refuse up front a job whose estimated memory (``nbytes``) exceeds what is available."""
+    avail = available_memory()
+    if nbytes > avail:
+        raise BadInput(f"{what}: needs about {_gib(nbytes)} of memory, {_gib(avail)} is available")
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.3g} GiB" if n >= 2**30 else f"{n / 2**20:.3g} MiB"
+
+
 class Section:
     """A config table with typed getters; every error names ``where.key``."""
 

@@ -57,6 +57,7 @@ class EmulatedArray:
                  array: str | None = None) -> None:
         self.scenario = sc = scenario
         self.gyros = int(gyros if gyros is not None else sc.gyros)
+        sc.check_fits(self.gyros)
         self.channels = channel_names(self.gyros, sc.axes)
         self.array = array or sc.name
         C = len(self.channels)

@@ -36,6 +36,18 @@ import numpy as np
 from hil.errors import BadInput
 
 
+#: Bounds of the parameters (SI output units). Noise terms above LIMIT_NOISE
+#: would overflow float64 once squared and summed; 20 Gauss–Markov processes
+#: per decade are far more than a flat Allan floor needs (1–3 suffice);
+#: correlation times outside [1 ns, 1e12 s] are outside any recording.
+LIMIT_NOISE = 1.0e6
+LIMIT_PER_DECADE = 20
+LIMIT_PROCESSES = 256
+LIMIT_TAU = (1.0e-9, 1.0e12)
+LIMIT_SCALE_SPREAD = 10.0
+LIMIT_NOISE_SPREAD = 1.0e3
+
+
 @dataclass(frozen=True)
 class ErrorModel:
     sigma: float = 0.0  # white noise, per-sample standard deviation (output units)
@@ -68,13 +80,16 @@ class ErrorModel:
             if key == "bi_tau":
                 ok = (isinstance(value, list) and len(value) == 2
                       and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-                      and 0 < value[0] < value[1])
+                      and LIMIT_TAU[0] <= value[0] < value[1] <= LIMIT_TAU[1])
                 if not ok:
-                    raise BadInput(f"{where}.bi_tau: expected [tau_min, tau_max] with 0 < tau_min < tau_max, got {value!r}")
+                    raise BadInput(f"{where}.bi_tau: expected [tau_min, tau_max] with "
+                                   f"{LIMIT_TAU[0]:g} <= tau_min < tau_max <= {LIMIT_TAU[1]:g} s, got {value!r}")
                 out[key] = (float(value[0]), float(value[1]))
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise BadInput(f"{where}.{key}: expected a finite number, got {value!r}")
+            if key == "bi_per_decade" and not float(value).is_integer():
+                raise BadInput(f"{where}.bi_per_decade: expected an integer, got {value!r}")
             out[key] = int(value) if key == "bi_per_decade" else float(value)
         model = cls(**out)
         model.validate(where)
@@ -84,18 +99,46 @@ class ErrorModel:
         for key in ("sigma", "arw", "bias_instability", "rrw", "bias_spread", "scale_spread", "lsb"):
             if getattr(self, key) < 0:
                 raise BadInput(f"{where}.{key}: must be >= 0, got {getattr(self, key)!r}")
+        for key in ("sigma", "arw", "bias_instability", "rrw", "bias", "bias_spread", "lsb"):
+            if not abs(getattr(self, key)) <= LIMIT_NOISE:
+                raise BadInput(f"{where}.{key}: must be within ±{LIMIT_NOISE:g} (output units), "
+                               f"got {getattr(self, key)!r}")
+        if not self.scale_spread <= LIMIT_SCALE_SPREAD:
+            raise BadInput(f"{where}.scale_spread: must be <= {LIMIT_SCALE_SPREAD:g}, got {self.scale_spread!r}")
+        if not self.noise_spread <= LIMIT_NOISE_SPREAD:
+            raise BadInput(f"{where}.noise_spread: must be <= {LIMIT_NOISE_SPREAD:g}, got {self.noise_spread!r}")
         if not 0.0 <= self.correlation <= 1.0:
             raise BadInput(f"{where}.correlation: must be in [0, 1], got {self.correlation!r}")
         if self.noise_spread < 1.0:
             raise BadInput(f"{where}.noise_spread: must be >= 1, got {self.noise_spread!r}")
-        if self.bi_per_decade < 1:
-            raise BadInput(f"{where}.bi_per_decade: must be >= 1, got {self.bi_per_decade!r}")
+        if not 1 <= self.bi_per_decade <= LIMIT_PER_DECADE:
+            raise BadInput(f"{where}.bi_per_decade: must be in 1..{LIMIT_PER_DECADE}, got {self.bi_per_decade!r}")
+        lo, hi = self.bi_tau
+        if not LIMIT_TAU[0] <= lo < hi <= LIMIT_TAU[1]:
+            raise BadInput(f"{where}.bi_tau: expected {LIMIT_TAU[0]:g} <= tau_min < tau_max <= "
+                           f"{LIMIT_TAU[1]:g} s, got {list(self.bi_tau)!r}")
+        if self._n_taus() > LIMIT_PROCESSES:
+            raise BadInput(f"{where}.bi_per_decade: {self._n_taus()} Gauss–Markov processes per channel "
+                           f"over bi_tau {list(self.bi_tau)!r} (limit {LIMIT_PROCESSES})")
+
+    def processes(self) -> int:
+        """Number of Gauss–Markov processes per channel (0 without bias instability)."""
+        return self._n_taus() if self.bias_instability > 0 else 0
+
+    def _n_taus(self) -> int:
+        lo, hi = self.bi_tau
+        return max(1, int(round(math.log10(hi / lo) * self.bi_per_decade)) + 1)
+
+    def bytes_per_sample(self) -> int:
+        """float64 bytes drawn and held per channel and sample by :meth:`ErrorProcess.noise`
+        (own and common-mode normals, the mixed copy, the output)."""
+        k = 1 + self.processes() + (1 if self.rrw > 0 else 0)
+        return 8 * (3 * k + 1)
 
     def gauss_markov_taus(self) -> np.ndarray:
         """Correlation times of the bias-instability processes (geometric, inclusive)."""
         lo, hi = self.bi_tau
-        n = max(1, int(round(math.log10(hi / lo) * self.bi_per_decade)) + 1)
-        return np.geomspace(lo, hi, n)
+        return np.geomspace(lo, hi, self._n_taus())
 
 
 @functools.cache

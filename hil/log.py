@@ -574,8 +574,13 @@ class McapFileWriter:
     def __init__(self, path, *, profile: str = PROFILE, library: str = LIBRARY,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, compression: str = "zstd",
                  level: int = 3):
+        from hil.paths import writing
+
         self.path = str(path)
-        self._f = open(self.path, "wb", buffering=1 << 20)
+        with writing(self.path):
+            self._f = open(self.path, "wb", buffering=1 << 20)
+        #: the OSError that stopped the writer (disk full, I/O error), if any
+        self.failed: OSError | None = None
         self._pos = 0
         self._crc = 0
         self.chunk_bytes = int(chunk_bytes)
@@ -604,9 +609,31 @@ class McapFileWriter:
 
     # -- low level -------------------------------------------------------
     def _emit(self, b) -> None:
-        self._f.write(b)
+        self._io(self._f.write, b)
         self._crc = zlib.crc32(b, self._crc)
         self._pos += len(b)
+
+    def _io(self, fn, *args):
+        """One file operation; a failure (disk full, I/O error) closes the file, keeping
+        the bytes already on disk, and raises :class:`DeviceError` naming the file."""
+        from hil.paths import disk_error
+
+        if self.failed is not None:
+            raise disk_error(self.path, self.failed)
+        try:
+            return fn(*args)
+        except OSError as e:
+            self.failed = e
+            self._drop_file()
+            raise disk_error(self.path, e) from None
+
+    def _drop_file(self) -> None:
+        """Close after a failed write: what reached the disk stays (``hil recover`` reads it)."""
+        try:
+            self._f.close()
+        except OSError:
+            pass
+        self.closed = True
 
     def _reset_chunk(self) -> None:
         self._parts: list[bytes] = []
@@ -719,7 +746,7 @@ class McapFileWriter:
         self._chunk_index.append(_record(OP_CHUNK_INDEX, body))
         self.chunk_count += 1
         self._reset_chunk()
-        self._f.flush()
+        self._io(self._f.flush)
 
     # -- metadata / attachments -------------------------------------------
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -745,6 +772,10 @@ class McapFileWriter:
     def finish(self) -> None:
         """Write the last chunk, DataEnd, the summary, the footer; close the file."""
         if self.closed:
+            if self.failed is not None:
+                from hil.paths import disk_error
+
+                raise disk_error(self.path, self.failed)
             return
         self.flush_chunk()
         self._emit(_record(OP_DATA_END, _U32.pack(self._crc)))
@@ -771,18 +802,20 @@ class McapFileWriter:
         body = b"".join(summary) + b"".join(offsets)
         footer_head = _REC.pack(OP_FOOTER, 20) + struct.pack("<QQ", summary_start, summary_offset_start)
         crc = zlib.crc32(footer_head, zlib.crc32(body))
-        self._f.write(body)
-        self._f.write(footer_head + _U32.pack(crc) + MAGIC)
-        self._f.flush()
-        self._f.close()
+        self._io(self._f.write, body)
+        self._io(self._f.write, footer_head + _U32.pack(crc) + MAGIC)
+        self._io(self._f.flush)
+        self._io(self._f.close)
         self.closed = True
 
     def abandon(self) -> None:
         """Close the file without finalizing (tests of crash behaviour)."""
         if not self.closed:
-            self._f.flush()
-            self._f.close()
-            self.closed = True
+            try:
+                self._f.flush()
+            except OSError:
+                pass
+            self._drop_file()
 
 
 # ---------------------------------------------------------------------------

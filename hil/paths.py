@@ -2,17 +2,107 @@
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import stat
+from contextlib import contextmanager
 from pathlib import Path
 
-from hil.errors import BadInput
+from hil.errors import BadInput, DeviceError
+
+#: errno values that mean "the disk (or quota) cannot take more": exit 3, not 2.
+DISK_ERRNOS = frozenset(e for e in (getattr(errno, n, None) for n in ("ENOSPC", "EDQUOT", "EFBIG", "EIO"))
+                        if e is not None)
+
+
+def input_file(path, what: str = "input file") -> str:
+    """``path`` as str if it is an existing regular file; else one-line :class:`BadInput`.
+
+    A FIFO, socket or device would block a reader forever or feed it
+    endless bytes, so only regular files (or symlinks to them) are read.
+    """
+    path = str(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise BadInput(f"{path}: no such file") from None
+    except OSError as e:
+        raise BadInput(f"{path}: cannot open: {e.strerror}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise BadInput(f"{path}: is a folder, the {what} must be a file")
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode) \
+            else "a device"
+        raise BadInput(f"{path}: is {kind}, not a regular file; the {what} must be a file")
+    return path
+
+
+def same_file(a, b) -> bool:
+    """Do ``a`` and ``b`` name one file (same device and inode: hard links and symlinks too)?"""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
 
 
 def distinct_output(src, out) -> None:
-    """Refuse to write a command's output over its input: nothing recorded is lost."""
-    a, b = Path(src), Path(out)
-    if a.exists() and b.exists() and a.resolve() == b.resolve():
-        raise BadInput(f"{out}: is the input file; write the output to another path")
+    """Refuse to write a command's output over one of its inputs: nothing recorded is lost.
+
+    ``src`` is one path or several. Files are compared by identity
+    (:func:`os.path.samefile`), so a hard link or a symlink to an input is
+    refused as well as the same name.
+    """
+    srcs = [src] if isinstance(src, (str, os.PathLike)) else list(src)
+    for s in srcs:
+        if s is not None and same_file(s, out):
+            raise BadInput(f"{out}: is the input file {s}; write the output to another path")
+
+
+def check_output(out, inputs=()) -> str:
+    """A file path a command may write: not one of ``inputs``, not a folder.
+
+    Writing an existing file's name replaces it (as ``-o`` says); writing
+    over an input, or over a folder, is refused with one line.
+    """
+    out = str(out)
+    distinct_output([i for i in inputs if i is not None], out)
+    if os.path.isdir(out):
+        raise BadInput(f"{out}: is a folder, the output must be a file path")
+    return out
+
+
+def free_link_path(link) -> str:
+    """A path where a symlink may be placed: absent, or a symlink this tool left (to a pty).
+
+    A regular file, folder or any other link target is never replaced.
+    """
+    link = str(link)
+    if os.path.islink(link):
+        if os.readlink(link).startswith("/dev/pts/"):
+            return link
+        raise BadInput(f"{link}: is a symlink to {os.readlink(link)}, not to a pty; "
+                       "give a path that does not exist")
+    if os.path.lexists(link):
+        raise BadInput(f"{link}: exists and is not a pty symlink; give a path that does not exist")
+    return link
+
+
+def disk_error(path, e: OSError) -> DeviceError:
+    """A write that failed at the OS (disk full, quota, I/O error) as a one-line exit-3 error."""
+    return DeviceError(f"{path}: cannot write: {e.strerror or e} (errno {e.errno})")
+
+
+@contextmanager
+def writing(path):
+    """Turn an OSError raised while writing ``path`` into one line naming it (exit 3 for a
+    full disk or an I/O error, exit 2 when the path cannot be opened at all)."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno in DISK_ERRNOS:
+            raise disk_error(path, e) from None
+        raise BadInput(f"{path}: cannot write: {e.strerror or e}") from None
 
 
 def strict_json(obj):

@@ -136,7 +136,9 @@ def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text
         if not log.closed:
             log.close()
     if result.error is not None:
-        raise DeviceError(f"{result.error} (log finalized: {out})")
+        err = DeviceError(f"{result.error} (log finalized: {out})")
+        err.result = result  # the summary so far, for `record --json`
+        raise err
     return result
 
 

@@ -26,6 +26,16 @@ from hil.errors import BadInput
 from hil.model import DEFAULT_INTERNAL_RATE, GyroParams
 from hil.stimulus import AXES, Stimulus
 
+#: Bounds of [array] rates, Hz: the RK4 truth model needs the internal step far
+#: below the 3 kHz carrier and a finite number of steps per sample.
+MAX_SAMPLE_RATE = 1.0e7
+MAX_INTERNAL_RATE = 1.0e8
+#: Per-channel bytes an emulated array holds whatever the block size (name,
+#: coefficients, constant errors, states), and per channel and sample beyond the
+#: error model's draws (truth output, base signal, values, raw and status).
+_CHANNEL_BYTES = 400
+_SAMPLE_BYTES = 8 * 6
+
 _TOP = {"array", "stimulus", "errors", "model", "spread", "analysis", "faults"}
 _FAULT_KINDS = ("stuck", "spikes")
 
@@ -83,6 +93,10 @@ class Scenario:
             raise BadInput(f"{where}.array.axes: expected a list of distinct axes from x, y, z, got {axes!r}")
         model = top.table("model")
         params = GyroParams().replace(**model.data) if model.data else GyroParams()
+        for key in model.data:
+            # the three pairs s² + k1 s + k0 are stable only for k1, k0 > 0 (Routh–Hurwitz);
+            # A, w0 and T0 are magnitudes: a negative one flips the sign of S
+            model.number(key, positive=True)
         spread = top.table("spread", set(GyroParams.names()))
         spreads = tuple((k, spread.number(k, minimum=0.0)) for k in spread.data)
         analysis = top.table("analysis", {"settle"})
@@ -93,9 +107,9 @@ class Scenario:
             name=arr.string("name", where.rsplit("/", 1)[-1].removesuffix(".toml")),
             gyros=arr.number("gyros", 16, integer=True, minimum=1),
             axes=tuple(axes),
-            sample_rate=arr.number("sample_rate", 20_000.0, positive=True),
+            sample_rate=_rate(arr, "sample_rate", 20_000.0, MAX_SAMPLE_RATE),
             output=arr.string("output", "z", choices=("z", "rate")),
-            internal_rate=arr.number("internal_rate", DEFAULT_INTERNAL_RATE, positive=True),
+            internal_rate=_rate(arr, "internal_rate", DEFAULT_INTERNAL_RATE, MAX_INTERNAL_RATE),
             stimulus=Stimulus.from_config(top.data.get("stimulus", {}), f"{where}.stimulus", base_dir),
             errors=ErrorModel.from_config(top.data.get("errors", {}), f"{where}.errors"),
             params=params,
@@ -105,6 +119,28 @@ class Scenario:
             source=where,
             text=text,
         )
+
+
+    def memory_bytes(self, gyros: int | None = None, rows: int = 1) -> int:
+        """Estimated bytes to emulate ``gyros`` of this array ``rows`` samples at a time."""
+        channels = (self.gyros if gyros is None else int(gyros)) * len(self.axes)
+        return channels * (_CHANNEL_BYTES + 16 * self.errors.processes()
+                           + int(rows) * (_SAMPLE_BYTES + self.errors.bytes_per_sample()))
+
+    def check_fits(self, gyros: int | None = None, rows: int = 1, what: str | None = None) -> None:
+        """Refuse up front an array that cannot fit in memory, naming the estimate."""
+        from hil.config import check_memory
+
+        n = self.gyros if gyros is None else int(gyros)
+        check_memory(self.memory_bytes(n, rows),
+                     what or f"{self.source or self.name}: {n} gyros × {len(self.axes)} axes, {rows} samples a block")
+
+
+def _rate(sec: Section, key: str, default: float, limit: float) -> float:
+    v = sec.number(key, default, positive=True)
+    if v > limit:
+        raise BadInput(f"{sec.where}.{key}: must be <= {limit:g} Hz, got {v!r}")
+    return v
 
 
 def builtin_names() -> list[str]:

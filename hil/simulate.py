@@ -56,6 +56,7 @@ def simulate(scenario: Scenario, duration: float, out: str | Path, *, gyros: int
         raise BadInput(f"duration must be a positive number of seconds, got {duration!r}")
     if gyros is not None and gyros < 1:
         raise BadInput(f"--channels must be at least 1, got {gyros}")
+    scenario.check_fits(gyros, max(BLOCK_MIN_SAMPLES, int(round(BLOCK_SECONDS * scenario.sample_rate))))
     emu = EmulatedArray(scenario, gyros=gyros, seed=seed)
     n_total = int(round(duration * emu.sample_rate))
     if n_total < 1:

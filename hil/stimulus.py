@@ -25,6 +25,11 @@ from hil.errors import BadInput
 
 AXES = ("x", "y", "z")
 _UNITS = {"rad/s": 1.0, "deg/s": math.pi / 180.0}
+#: Largest rate a stimulus may ask for, rad/s (≈ 573 000 °/s: two orders of magnitude
+#: above the widest MEMS gyro range, ±4000 °/s; beyond it the truth model overflows).
+MAX_RATE = 1.0e4
+#: Highest stimulus frequency, Hz (the truth model's internal step is far coarser).
+MAX_FREQUENCY = 1.0e6
 
 
 @dataclass(frozen=True)
@@ -133,6 +138,8 @@ def load_table(path: str | Path, column: str | int = 1, units: str = "rad/s") ->
             raise BadInput(f"{path}: line {lineno}: not a number: {line.strip()!r}") from None
         if not (math.isfinite(t) and math.isfinite(v)):
             raise BadInput(f"{path}: line {lineno}: NaN or infinite value: {line.strip()!r}")
+        if abs(v * scale) > MAX_RATE:
+            raise BadInput(f"{path}: line {lineno}: rate {v!r} {units} is beyond ±{MAX_RATE:g} rad/s")
         if rows and t <= rows[-1][0]:
             raise BadInput(f"{path}: line {lineno}: time {t!r} is not after the previous {rows[-1][0]!r}")
         rows.append((t, v))
@@ -148,7 +155,8 @@ def _unit_scale(units: str, where: str) -> float:
     return _UNITS[units]
 
 
-def _number(cfg: dict, key: str, where: str, default=None, positive=False) -> float:
+def _number(cfg: dict, key: str, where: str, default=None, positive=False, limit: float | None = None) -> float:
+    """A finite number (> 0 with ``positive``; |v| <= ``limit`` when given)."""
     if key not in cfg:
         if default is None:
             raise BadInput(f"{where}.{key}: missing (a number is required)")
@@ -158,7 +166,17 @@ def _number(cfg: dict, key: str, where: str, default=None, positive=False) -> fl
         raise BadInput(f"{where}.{key}: expected a finite number, got {v!r}")
     if positive and v <= 0:
         raise BadInput(f"{where}.{key}: must be > 0, got {v!r}")
+    if limit is not None and abs(v) > limit:
+        raise BadInput(f"{where}.{key}: must be within ±{limit:g}, got {v!r}")
     return float(v)
+
+
+def _rate(cfg: dict, key: str, where: str, scale: float, default=None) -> float:
+    """A rate in rad/s (``scale`` converts the table's units), at most :data:`MAX_RATE`."""
+    v = scale * _number(cfg, key, where, default)
+    if abs(v) > MAX_RATE:
+        raise BadInput(f"{where}.{key}: {cfg[key]!r} is beyond ±{MAX_RATE:g} rad/s")
+    return v
 
 
 _KEYS = {
@@ -173,6 +191,8 @@ _KEYS = {
 def from_config(cfg: dict | float | int, where: str = "stimulus", base_dir: Path | None = None):
     """A profile from a config table (or a bare number: a constant rate in rad/s)."""
     if isinstance(cfg, (int, float)) and not isinstance(cfg, bool):
+        if not math.isfinite(cfg) or abs(cfg) > MAX_RATE:
+            raise BadInput(f"{where}: expected a finite rate within ±{MAX_RATE:g} rad/s, got {cfg!r}")
         return Constant(float(cfg))
     if not isinstance(cfg, dict):
         raise BadInput(f"{where}: expected a table like {{type = \"sine\", ...}} or a number, got {cfg!r}")
@@ -193,10 +213,11 @@ def from_config(cfg: dict | float | int, where: str = "stimulus", base_dir: Path
         return load_table(path, cfg.get("column", 1), units)
     s = _unit_scale(units, f"{where}.units")
     if kind == "constant":
-        return Constant(s * _number(cfg, "value", where))
+        return Constant(_rate(cfg, "value", where, s))
     if kind == "sine":
-        return Sine(s * _number(cfg, "amplitude", where), _number(cfg, "frequency", where, positive=True),
-                    _number(cfg, "phase", where, 0.0), s * _number(cfg, "offset", where, 0.0))
+        return Sine(_rate(cfg, "amplitude", where, s),
+                    _number(cfg, "frequency", where, positive=True, limit=MAX_FREQUENCY),
+                    _number(cfg, "phase", where, 0.0, limit=1e6), _rate(cfg, "offset", where, s, 0.0))
     if kind == "steps":
         times, values = cfg.get("times"), cfg.get("values")
         if not isinstance(times, list) or not isinstance(values, list) or len(times) != len(values) or not times:
@@ -205,15 +226,20 @@ def from_config(cfg: dict | float | int, where: str = "stimulus", base_dir: Path
             for i, v in enumerate(seq):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                     raise BadInput(f"{where}.{key}[{i}]: expected a finite number, got {v!r}")
+                if key == "values" and abs(s * v) > MAX_RATE:
+                    raise BadInput(f"{where}.values[{i}]: {v!r} is beyond ±{MAX_RATE:g} rad/s")
         if any(b <= a for a, b in zip(times, times[1:])):
             raise BadInput(f"{where}.times: must be strictly increasing, got {times!r}")
         return Steps(tuple(float(t) for t in times), tuple(s * float(v) for v in values))
     method = cfg.get("method", "linear")
     if method not in ("linear", "log"):
         raise BadInput(f"{where}.method: expected 'linear' or 'log', got {method!r}")
-    f0 = _number(cfg, "f0", where, positive=True)
-    f1 = _number(cfg, "f1", where, positive=True)
-    return Chirp(s * _number(cfg, "amplitude", where), f0, f1, _number(cfg, "duration", where, positive=True), method)
+    f0 = _number(cfg, "f0", where, positive=True, limit=MAX_FREQUENCY)
+    f1 = _number(cfg, "f1", where, positive=True, limit=MAX_FREQUENCY)
+    duration = _number(cfg, "duration", where, positive=True)
+    if duration < 1e-6 or duration > 1e9:
+        raise BadInput(f"{where}.duration: must be within 1e-06 .. 1e+09 s, got {duration!r}")
+    return Chirp(_rate(cfg, "amplitude", where, s), f0, f1, duration, method)
 
 
 @dataclass(frozen=True)

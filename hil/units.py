@@ -11,6 +11,8 @@ _DURATION = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(ms|s
 _SECONDS = {None: 1.0, "s": 1.0, "ms": 1e-3, "m": 60.0, "min": 60.0, "h": 3600.0}
 
 DEG = math.pi / 180.0
+#: Longest duration, s: a log's times are ROS Time stamps with int32 seconds.
+MAX_DURATION = float(2**31 - 1)
 
 
 def parse_duration(text: str, what: str = "duration") -> float:
@@ -21,4 +23,6 @@ def parse_duration(text: str, what: str = "duration") -> float:
     value = float(m.group(1)) * _SECONDS[m.group(2)]
     if not math.isfinite(value) or value <= 0:
         raise BadInput(f"{what} {text!r}: must be a positive time")
+    if value > MAX_DURATION:
+        raise BadInput(f"{what} {text!r}: longer than {MAX_DURATION:.0f} s, the longest time a log holds")
     return value

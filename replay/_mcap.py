@@ -168,6 +168,9 @@ class McapFile:
     def __init__(self, path, *, verify_crc: bool = True):
         self.path = str(path)
         self.verify_crc = verify_crc
+        from hil.paths import input_file
+
+        input_file(self.path, "log")   # a FIFO or device would block or never end
         try:
             self.size = os.path.getsize(self.path)
             self.f = open(self.path, "rb")

@@ -35,13 +35,40 @@ from replay.reader import LogReader
 CSV_UNITS = ("deg/s", "rad/s")
 TIME_COLUMNS = {"t_ns": "ns", "t_s": "s", "time": "s"}
 _DECL = re.compile(r"^#\s*([A-Za-z_]+)\s*:\s*(.*?)\s*$")
+#: Latest time a log can hold: ROS builtin_interfaces/Time has int32 seconds.
+MAX_T_NS = (2**31 - 1) * 10**9 + 999_999_999
+#: The text encoding of a CSV; a UTF-8 byte order mark is skipped ("utf-8-sig").
+CSV_ENCODING = "utf-8-sig"
+
+
+def _check_text(path: str) -> None:
+    """One line for a file that is not UTF-8 text (an MCAP log, a Latin-1 export)."""
+    import codecs
+
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if head == b"\x89MCAP0\r\n":
+            raise BadInput(f"{path}: is an MCAP log, not a CSV (use `hil export` to get a CSV from it)")
+        f.seek(0)
+        dec = codecs.getincrementaldecoder(CSV_ENCODING)()
+        off = 0
+        while True:
+            block = f.read(1 << 20)
+            try:
+                dec.decode(block, final=not block)
+            except UnicodeDecodeError as e:
+                raise BadInput(f"{path}: byte {off + e.start}: not UTF-8 text "
+                               f"(0x{block[e.start]:02x}); save the CSV as UTF-8") from None
+            if not block:
+                return
+            off += len(block)
 
 
 def _head(path: str, delimiter: str):
     """Declarations, header names, and the 0-based index of the header line."""
     decl: dict[str, str] = {}
     try:
-        f = open(path, "r", encoding="utf-8", newline="")
+        f = open(path, "r", encoding=CSV_ENCODING, newline="")
     except OSError as e:
         raise BadInput(f"{path}: cannot open: {e.strerror}") from None
     with f:
@@ -61,7 +88,7 @@ def _head(path: str, delimiter: str):
 
 def _locate_error(path: str, start: int, names: list[str], delimiter: str, tcol: str | None):
     """Slow path after numpy refused the file: find the first bad line and cell."""
-    with open(path, "r", encoding="utf-8", newline="") as f:
+    with open(path, "r", encoding=CSV_ENCODING, newline="") as f:
         for i, line in enumerate(f):
             if i <= start:
                 continue
@@ -86,7 +113,10 @@ def _locate_error(path: str, start: int, names: list[str], delimiter: str, tcol:
 def read_csv(csv_path, *, rate: float | None = None, units: str | None = None,
              t0_ns: int = 0, delimiter: str = ","):
     """Parse a CSV in the documented layout: ``(channels, t_ns, values, units, decl)``."""
-    path = str(csv_path)
+    from hil.paths import input_file
+
+    path = input_file(csv_path, "CSV")
+    _check_text(path)
     decl, names, hline = _head(path, delimiter)
     if units is None:
         units = decl.get("units")
@@ -115,7 +145,7 @@ def read_csv(csv_path, *, rate: float | None = None, units: str | None = None,
     if tcol is None and (rate is None or not math.isfinite(rate) or rate <= 0):
         raise BadInput(f"{path}: no time column (t_ns, t_s or time) and no positive rate given")
     first = 1 if tcol else 0
-    kw = dict(delimiter=delimiter, skiprows=hline + 1, comments="#", ndmin=2, encoding="utf-8")
+    kw = dict(delimiter=delimiter, skiprows=hline + 1, comments="#", ndmin=2, encoding=CSV_ENCODING)
     try:
         import warnings
         with warnings.catch_warnings():
@@ -139,8 +169,16 @@ def read_csv(csv_path, *, rate: float | None = None, units: str | None = None,
         t_s = allcols[:, 0]
         if not np.all(np.isfinite(t_s)):
             raise BadInput(f"{path}: column {tcol}: non-finite time")
+        big = np.flatnonzero(np.abs(t_s) > MAX_T_NS / 1e9)
+        if big.size:
+            raise BadInput(f"{path}: data row {int(big[0]) + 1}: {tcol} = {t_s[big[0]]!r} is past the "
+                           f"latest time a log holds ({MAX_T_NS / 1e9:.0f} s)")
         t_ns = np.rint(t_s * 1e9).astype(np.int64)
     else:
+        last = int(t0_ns) + (n - 1) * (1e9 / rate)
+        if last > MAX_T_NS:
+            raise BadInput(f"{path}: {n} rows at {rate!r} Hz end at {last:.4g} ns, past the latest time "
+                           f"a log holds ({MAX_T_NS} ns)")
         t_ns = int(t0_ns) + np.rint(np.arange(n, dtype=np.float64) * (1e9 / rate)).astype(np.int64)
     bad = np.flatnonzero(np.diff(t_ns) <= 0)
     if bad.size:
@@ -148,6 +186,9 @@ def read_csv(csv_path, *, rate: float | None = None, units: str | None = None,
                        f"({int(t_ns[bad[0]])} then {int(t_ns[bad[0] + 1])} ns)")
     if t_ns[0] < 0:
         raise BadInput(f"{path}: negative time {int(t_ns[0])} ns in the first row")
+    if t_ns[-1] > MAX_T_NS:
+        raise BadInput(f"{path}: time {int(t_ns[-1])} ns in the last row is past the latest time a log "
+                       f"holds ({MAX_T_NS} ns: int32 seconds)")
     return tuple(channels), t_ns, values, units, decl
 
 
@@ -170,6 +211,9 @@ def import_csv(csv_path, out_path, *, rate: float | None = None, units: str | No
 
     NaN cells become samples with the MISSING status bit.
     """
+    from hil.paths import check_output
+
+    check_output(out_path, [csv_path])
     channels, t_ns, values, units, decl = read_csv(csv_path, rate=rate, units=units,
                                                    t0_ns=t0_ns, delimiter=delimiter)
     array = array or decl.get("array") or "csv"
@@ -191,8 +235,11 @@ def export_csv(log_path, csv_path, *, array: str | None = None, channels=None,
     ``units``: "rad/s" or "deg/s"; default: the units stored in the log (so a
     deg/s import exports as deg/s, bit for bit).
     """
+    from hil.paths import check_output, writing
+
+    check_output(csv_path, [log_path])
     rows = 0
-    with LogReader(log_path) as r:
+    with LogReader(log_path) as r, writing(csv_path):
         arrays = r.arrays()
         if array is None:
             if len(arrays) != 1:

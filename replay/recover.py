@@ -1,34 +1,69 @@
 """Recovery of damaged or unfinished logs (``hil recover IN.mcap -o OUT.mcap``).
 
 Handles a file without footer/summary (a killed writer), a truncated tail,
-and damaged chunks (bad CRC, bad zstd data, a corrupt length field). The
-input is walked record by record in file order (the stock seeking reader
-needs the footer; this does not). Every complete message before the damage
-is kept; after a damaged chunk whose framing is intact we continue with the
-next record; when the framing itself is broken we resynchronise on the next
-record that validates (a chunk must decompress and match its CRC). The
-output is a finalized file with the same profile, schemas, channel ids,
-metadata and attachments. Messages lost are counted from the message indexes
-that follow a damaged chunk, when those survived.
+damaged chunks (bad CRC, bad zstd data), damaged record headers (a flipped
+opcode, a corrupt length) and damaged definitions. The input is walked record
+by record in file order (the stock seeking reader needs the footer; this does
+not), and nothing in it is trusted without a check:
+
+- a chunk is kept when it decompresses and its ``uncompressed_crc`` matches
+  (MCAP spec, Chunk record); every message of such a chunk is kept;
+- any record that does not validate (an opcode out of range, a length past
+  the end, content that does not parse exactly, a chunk whose CRC fails)
+  is not skipped by its own length, which may be the damaged field: the scan
+  resynchronises on the next offset where a record validates by opcode,
+  plausible length and content (a chunk's CRC, an attachment's CRC, the exact
+  layout of a definition or message index);
+- schemas and channels come from the summary section when its CRC verifies
+  (else from each summary record that parses), so a damaged data-section
+  copy loses nothing; the chunk index of a verified summary names every
+  chunk, so one that the scan could not reach is still found.
+
+The output is a finalized file with the same profile, schemas, channel ids,
+metadata and attachments. :class:`RecoverStats` says exactly what was lost:
+each dropped chunk (offset, length, time range, message count when a message
+index tells it), each byte range not part of a kept record, and the messages
+whose channel definition was lost.
 """
 
 from __future__ import annotations
 
 import struct
-from dataclasses import asdict, dataclass
+import zlib
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from hil.errors import BadInput
-from hil.log import SAMPLE_BLOCK_TYPE, CdrError, McapFileWriter, decode_sample_block
-from replay._mcap import (OP_ATTACHMENT, OP_CHANNEL, OP_CHUNK, OP_MESSAGE, OP_METADATA, OP_SCHEMA,
-                          McapError, McapFile, _Buf, parse_attachment, parse_channel,
+from hil.log import (MAGIC, OP_ATTACHMENT_INDEX, OP_CHUNK_INDEX, OP_DATA_END, OP_FOOTER, OP_HEADER,
+                     OP_MESSAGE_INDEX, OP_METADATA_INDEX, OP_STATISTICS, OP_SUMMARY_OFFSET,
+                     SAMPLE_BLOCK_TYPE, CdrError, McapFileWriter, decode_sample_block)
+from replay._mcap import (MAX_CHUNK_BYTES, OP_ATTACHMENT, OP_CHANNEL, OP_CHUNK, OP_MESSAGE, OP_METADATA,
+                          OP_SCHEMA, McapError, McapFile, _Buf, parse_attachment, parse_channel,
                           parse_message, parse_metadata, parse_schema)
-from hil.log import OP_DATA_END, OP_FOOTER, OP_MESSAGE_INDEX
 
 _WINDOW = 8 << 20
-_RESYNC_OPS = np.array([OP_SCHEMA, OP_CHANNEL, OP_CHUNK, OP_ATTACHMENT, OP_METADATA, OP_DATA_END],
-                       np.uint8)
+#: Records the resync may land on: each has a check strong enough that a
+#: random byte pattern (compressed data) does not pass it.
+_RESYNC_OPS = np.array([OP_SCHEMA, OP_CHANNEL, OP_CHUNK, OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA,
+                        OP_DATA_END], np.uint8)
+#: Summary-section records: valid framing is enough to step over them.
+_INDEX_OPS = {OP_CHUNK_INDEX, OP_ATTACHMENT_INDEX, OP_METADATA_INDEX, OP_STATISTICS, OP_SUMMARY_OFFSET}
+_ENCODINGS = ("ros2msg", "ros2idl", "protobuf", "jsonschema", "flatbuffer", "ros1msg", "omgidl", "")
+_COMPRESSIONS = ("zstd", "lz4", "")
+_FOOTER_BYTES = 9 + 20 + 8
+
+
+@dataclass
+class LostChunk:
+    """A chunk that was not kept (its CRC failed, it does not decompress, or it is cut)."""
+
+    offset: int
+    length: int | None          # bytes of the record, when its header or an index tells
+    start_time: int | None
+    end_time: int | None
+    messages: int | None        # from its message indexes, when they survived
+    reason: str
 
 
 @dataclass
@@ -42,21 +77,29 @@ class RecoverStats:
     samples_kept: int = 0
     chunks_kept: int = 0
     chunks_damaged: int = 0
-    messages_lost: int = 0          # counted from message indexes of damaged chunks
+    messages_lost: int = 0          # messages of lost chunks (counted from their message indexes)
     messages_no_channel: int = 0    # messages whose channel definition was lost
-    bytes_skipped: int = 0          # unreadable bytes between records (resync)
-    tail_bytes_lost: int = 0        # incomplete record at the end of the file
+    bytes_skipped: int = 0          # bytes in lost ranges before the end of the data
+    tail_bytes_lost: int = 0        # bytes after the last record that validates
     metadata_kept: int = 0
     attachments_kept: int = 0
+    definitions_from_summary: int = 0   # schemas/channels taken from the summary section
+    lost_chunks: list = field(default_factory=list)      # [LostChunk as dict]
+    lost_ranges: list = field(default_factory=list)      # [[start, end)] byte ranges of the input
 
     def line(self) -> str:
         lost = []
         if self.chunks_damaged:
-            lost.append(f"{self.chunks_damaged} damaged chunk(s) ({self.messages_lost} messages indexed)")
+            known = [c["messages"] for c in self.lost_chunks if c["messages"] is not None]
+            unknown = len(self.lost_chunks) - len(known)
+            msgs = f"{sum(known)} messages" + (f", {unknown} chunk(s) with no index" if unknown else "")
+            lost.append(f"{self.chunks_damaged} chunk(s) ({msgs}) at byte "
+                        + ", ".join(str(c["offset"]) for c in self.lost_chunks[:5])
+                        + (" …" if len(self.lost_chunks) > 5 else ""))
         if self.messages_no_channel:
             lost.append(f"{self.messages_no_channel} messages without channel")
         if self.bytes_skipped:
-            lost.append(f"{self.bytes_skipped} unreadable bytes")
+            lost.append(f"{self.bytes_skipped} unreadable bytes in {len(self.lost_ranges)} range(s)")
         if self.tail_bytes_lost:
             lost.append(f"{self.tail_bytes_lost} bytes of truncated tail")
         return (f"{self.input}: kept {self.messages_kept} messages ({self.samples_kept} samples) "
@@ -66,6 +109,175 @@ class RecoverStats:
         return asdict(self)
 
 
+# -- opening ---------------------------------------------------------------------
+
+def _open(path: str) -> McapFile:
+    """The input as :class:`McapFile`; a damaged Header record (good magic) is scanned past."""
+    try:
+        return McapFile(path, verify_crc=True)
+    except McapError as e:
+        if e.offset != 8:
+            raise
+    src = McapFile.__new__(McapFile)    # magic good, header record damaged
+    src.path, src.verify_crc = path, True
+    import os
+
+    src.size = os.path.getsize(path)
+    src.f = open(path, "rb")
+    src.profile, src.library = "", ""
+    src.data_start = 8
+    src.summary, src.finalized, src.not_finalized_reason = None, False, "damaged header"
+    return src
+
+
+class _Footer:
+    """Where the summary starts, from a footer at the end of the file (CRC or not)."""
+
+    def __init__(self, src: McapFile):
+        self.summary_start = None
+        if src.size < src.data_start + _FOOTER_BYTES or not src._magic_at(src.size - 8):
+            return
+        src.f.seek(src.size - _FOOTER_BYTES)
+        raw = src.f.read(29)
+        op, length = struct.unpack_from("<BQ", raw)
+        s_start = struct.unpack_from("<Q", raw, 9)[0]
+        if op == OP_FOOTER and length == 20 and src.data_start <= s_start <= src.size - _FOOTER_BYTES:
+            self.summary_start = s_start
+            self.offset = src.size - _FOOTER_BYTES
+
+
+def _summary_records(src: McapFile, start: int, end: int):
+    """``(op, _Buf)`` of the summary records that frame correctly (best effort, no CRC)."""
+    src.f.seek(start)
+    body = src.f.read(end - start)
+    o = 0
+    while len(body) - o >= 9:
+        op, n = struct.unpack_from("<BQ", body, o)
+        if n > len(body) - o - 9:
+            return
+        yield op, _Buf(body, o + 9, o + 9 + n, start, src.path)
+        o += 9 + n
+
+
+# -- validation of one record ------------------------------------------------------
+
+def _chunk_header(b: _Buf):
+    """Header fields of a chunk body if its layout is self-consistent, else None."""
+    try:
+        t0, t1, usize, ucrc = b.u64(), b.u64(), b.u64(), b.u32()
+        n = b.u32()
+        if n > 8:
+            return None
+        comp = bytes(b.raw(n)).decode("ascii")
+        rlen = b.u64()
+    except (McapError, UnicodeError):
+        return None
+    if comp not in _COMPRESSIONS or rlen != b.end - b.o or t0 > t1 or usize > MAX_CHUNK_BYTES:
+        return None
+    if comp == "" and usize != rlen:
+        return None
+    return t0, t1, usize, ucrc, comp
+
+
+def _printable(*texts: str) -> bool:
+    return all(t.isprintable() and "\ufffd" not in t for t in texts)
+
+
+def _message_index_ok(b: _Buf) -> int | None:
+    """Number of entries of a well-formed message index body, else None."""
+    if b.end - b.o < 6:
+        return None
+    _cid, n = struct.unpack_from("<HI", b.d, b.o)
+    if n != b.end - b.o - 6 or n % 16:
+        return None
+    if n:
+        e = np.frombuffer(bytes(b.d[b.o + 6:b.end]), "<u8").reshape(-1, 2)
+        if np.any(np.diff(e[:, 0].astype(np.float64)) < 0) or np.any(e[:, 1] >= MAX_CHUNK_BYTES):
+            return None
+    return n // 16
+
+
+def _valid(src: McapFile, off: int, op: int, length: int, strict: bool) -> object:
+    """The parsed content if the record at ``off`` validates, else None.
+
+    ``strict`` (resync): only records whose check is strong are accepted.
+    Chunks return their decompressed data (CRC checked) or the string "crc"
+    when the layout is right but the content is damaged.
+    """
+    if length > src.size - off - 9:
+        return None
+    if op == OP_DATA_END:
+        return True if length == 4 else None
+    if op in _INDEX_OPS:
+        return None if strict else True
+    if op == OP_MESSAGE and not strict:
+        return True if length >= 22 else None
+    if op not in (OP_SCHEMA, OP_CHANNEL, OP_CHUNK, OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA):
+        return None
+    if op == OP_CHUNK and length > MAX_CHUNK_BYTES + 64:
+        return None
+    b = src._body(off, length)
+    try:
+        if op == OP_CHUNK:
+            if _chunk_header(b) is None:
+                return None
+            b.o = 0
+            try:
+                data, _, _ = src.decode_chunk(b, off)
+            except McapError:
+                return "crc"
+            return data
+        if op == OP_MESSAGE_INDEX:
+            return _message_index_ok(b)
+        if op == OP_SCHEMA:
+            s = parse_schema(b)
+            ok = b.o == b.end and s.id > 0 and s.encoding in _ENCODINGS and _printable(s.name) and s.name
+            return s if ok else None
+        if op == OP_CHANNEL:
+            c = parse_channel(b)
+            ok = (b.o == b.end and c.topic and _printable(c.topic, c.message_encoding)
+                  and len(c.message_encoding) < 32 and all(_printable(k, v) for k, v in c.metadata.items()))
+            return c if ok else None
+        if op == OP_METADATA:
+            name, md = parse_metadata(b)
+            ok = b.o == b.end and _printable(name) and all(_printable(k) for k in md)
+            return (name, md) if ok else None
+        if op == OP_ATTACHMENT:
+            a = parse_attachment(b)
+            if b.end - b.o != 4:
+                return None
+            crc = struct.unpack_from("<I", b.d, b.o)[0]
+            return a if crc == 0 and not strict or crc == zlib.crc32(b.d[:b.o]) else None
+    except (McapError, UnicodeError, struct.error):
+        return None
+    return None
+
+
+def _resync(src: McapFile, start: int, limit: int) -> int | None:
+    """Offset of the next record at or after ``start`` that validates strictly."""
+    pos = start
+    while pos < limit - 9:
+        src.f.seek(pos)
+        win = src.f.read(min(_WINDOW, limit - pos) + 9)
+        arr = np.frombuffer(win, np.uint8)
+        n = min(len(arr) - 9, limit - pos - 9)
+        if n <= 0:
+            return None
+        cand = np.flatnonzero(np.isin(arr[:n], _RESYNC_OPS))
+        # the record length's high bytes must be zero (< 2**40)
+        cand = cand[(arr[cand + 6] == 0) & (arr[cand + 7] == 0) & (arr[cand + 8] == 0)]
+        for i in cand.tolist():
+            op = win[i]
+            length = struct.unpack_from("<Q", win, i + 1)[0]
+            v = _valid(src, pos + i, op, length, strict=True)
+            if v is not None and not isinstance(v, str):
+                return pos + i
+        pos += n
+    return None
+
+
+# -- the walk ------------------------------------------------------------------------
+
 class _Recoverer:
     def __init__(self, src: McapFile, out: McapFileWriter, stats: RecoverStats):
         self.src, self.out, self.stats = src, out, stats
@@ -73,7 +285,11 @@ class _Recoverer:
         self.channels: dict[int, object] = {}
         self.sample_cids: set[int] = set()
         self.pending_channels: dict[int, object] = {}
-        self.damaged_chunk = False
+        self.spare_schemas: dict[int, object] = {}     # unverified summary copies, used when needed
+        self.spare_channels: dict[int, object] = {}
+        self.last_lost: LostChunk | None = None         # message indexes after it count its messages
+        self.kept_chunks: set[int] = set()
+        self.lost: dict[int, LostChunk] = {}
 
     # definitions --------------------------------------------------------
     def schema(self, s) -> None:
@@ -90,8 +306,12 @@ class _Recoverer:
         if c.id in self.channels:
             return
         if c.schema_id and c.schema_id not in self.schemas:
-            self.pending_channels[c.id] = c
-            return
+            spare = self.spare_schemas.get(c.schema_id)
+            if spare is None:
+                self.pending_channels[c.id] = c
+                return
+            self.schema(spare)
+            self.stats.definitions_from_summary += 1
         self.channels[c.id] = c
         self.out.add_channel(c.topic, c.schema_id, c.message_encoding, c.metadata, channel_id=c.id)
         s = self.schemas.get(c.schema_id)
@@ -100,6 +320,9 @@ class _Recoverer:
 
     def message(self, b: _Buf) -> None:
         cid, seq, lt, pt, data = parse_message(b)
+        if cid not in self.channels and cid in self.spare_channels:
+            self.channel(self.spare_channels[cid])
+            self.stats.definitions_from_summary += 1
         if cid not in self.channels:
             self.stats.messages_no_channel += 1
             return
@@ -112,159 +335,281 @@ class _Recoverer:
                 pass
 
     # records ------------------------------------------------------------
-    def handle(self, off: int, op: int, b: _Buf) -> None:
-        src = self.src
+    def chunk(self, off: int, data: bytes) -> None:
+        records = []
+        try:
+            for op2, b2 in self.src.chunk_records(data, off):
+                records.append((op2, b2))
+        except McapError:
+            # the CRC matched the writer's bytes: a chunk the writer framed badly
+            self.lose_chunk(off, None, "records inside do not parse")
+            return
+        self.last_lost = None
+        self.kept_chunks.add(off)
+        self.stats.chunks_kept += 1
+        for op2, b2 in records:
+            if op2 == OP_SCHEMA:
+                self.schema(parse_schema(b2))
+            elif op2 == OP_CHANNEL:
+                self.channel(parse_channel(b2))
+            elif op2 == OP_MESSAGE:
+                self.message(b2)
+
+    def lose_chunk(self, off: int, length: int | None, reason: str) -> LostChunk:
+        lc = self.lost.get(off)
+        if lc is None:
+            src = self.src
+            t0 = t1 = None
+            if length is None and src.size - off >= 9:
+                src.f.seek(off + 1)
+                claim = struct.unpack("<Q", src.f.read(8))[0]
+                length = 9 + claim if claim <= src.size - off - 9 else None
+            if length is not None:
+                h = _chunk_header(src._body(off, length - 9))
+                if h is not None:
+                    t0, t1 = h[0], h[1]
+            lc = LostChunk(off, length, t0, t1, None, reason)
+            self.lost[off] = lc
+        self.last_lost = lc
+        return lc
+
+    def handle(self, off: int, op: int, length: int, value) -> None:
         if op != OP_MESSAGE_INDEX:
-            self.damaged_chunk = False if op != OP_CHUNK else self.damaged_chunk
+            self.last_lost = None
         if op == OP_SCHEMA:
-            self.schema(parse_schema(b))
+            self.schema(value)
         elif op == OP_CHANNEL:
-            self.channel(parse_channel(b))
+            self.channel(value)
         elif op == OP_MESSAGE:
-            self.message(b)
+            self.message(self.src._body(off, length))
         elif op == OP_CHUNK:
-            try:
-                data, _, _ = src.decode_chunk(b, off)
-            except McapError:
-                self.stats.chunks_damaged += 1
-                self.damaged_chunk = True
-                return
-            self.damaged_chunk = False
-            self.stats.chunks_kept += 1
-            try:
-                for op2, b2 in src.chunk_records(data, off):
-                    if op2 == OP_SCHEMA:
-                        self.schema(parse_schema(b2))
-                    elif op2 == OP_CHANNEL:
-                        self.channel(parse_channel(b2))
-                    elif op2 == OP_MESSAGE:
-                        self.message(b2)
-            except McapError:
-                self.stats.chunks_damaged += 1
+            self.chunk(off, value)
         elif op == OP_MESSAGE_INDEX:
-            if self.damaged_chunk and b.end - b.o >= 6:
-                b.u16()
-                n = b.u32()
-                self.stats.messages_lost += n // 16
+            if self.last_lost is not None:
+                self.last_lost.messages = (self.last_lost.messages or 0) + int(value)
         elif op == OP_METADATA:
-            name, md = parse_metadata(b)
-            self.out.add_metadata(name, md)
+            self.out.add_metadata(*value)
             self.stats.metadata_kept += 1
         elif op == OP_ATTACHMENT:
-            a = parse_attachment(b)
+            a = value
             self.out.add_attachment(a["name"], a["data"], a["media_type"], a["log_time"], a["create_time"])
             self.stats.attachments_kept += 1
 
 
-def _plausible(src: McapFile, off: int, op: int, length: int) -> bool:
-    """Does a record that validates start at ``off``? (resync after damage)"""
-    if op == OP_DATA_END:
-        return length == 4
-    try:
-        b = src._body(off, length)
-        if op == OP_CHUNK:
-            src.decode_chunk(b, off)
-            return True
-        if op == OP_SCHEMA:
-            s = parse_schema(b)
-            return b.o == b.end and s.id > 0 and s.encoding in ("ros2msg", "ros2idl", "protobuf",
-                                                                   "jsonschema", "flatbuffer", "ros1msg")
-        if op == OP_CHANNEL:
-            c = parse_channel(b)
-            return b.o == b.end and c.topic.isprintable() and c.message_encoding.isprintable() \
-                and len(c.message_encoding) < 32
-        if op == OP_METADATA:
-            name, _ = parse_metadata(b)
-            return b.o == b.end and name.isprintable()
-        if op == OP_ATTACHMENT:
-            import zlib
-            parse_attachment(b)
-            if b.end - b.o != 4:
-                return False
-            crc = struct.unpack_from("<I", b.d, b.o)[0]
-            return crc == 0 or crc == zlib.crc32(b.d[:b.o])
-    except (McapError, UnicodeError):
-        return False
-    return False
-
-
-def _resync(src: McapFile, start: int) -> int | None:
-    """Offset of the next record that validates at or after ``start``."""
-    pos = start
-    while pos < src.size - 9:
-        src.f.seek(pos)
-        win = src.f.read(_WINDOW + 9)
-        arr = np.frombuffer(win, np.uint8)
-        n = len(arr) - 9
-        if n <= 0:
-            return None
-        cand = np.flatnonzero(np.isin(arr[:n], _RESYNC_OPS))
-        # the record length's high bytes must be zero (< 2**40)
-        cand = cand[(arr[cand + 6] == 0) & (arr[cand + 7] == 0) & (arr[cand + 8] == 0)]
-        for i in cand.tolist():
-            off = pos + i
-            op = win[i]
-            length = struct.unpack_from("<Q", win, i + 1)[0]
-            if length > src.size - off - 9:
-                continue
-            if _plausible(src, off, op, length):
-                return off
-        pos += n
-    return None
+def _load_summary(src: McapFile, rec: _Recoverer, footer: _Footer) -> list:
+    """Definitions from the summary section (verified ones defined now, others kept as
+    spares); the chunk index entries ``(offset, length, t0, t1, message_index_offsets)``."""
+    chunks = []
+    if footer.summary_start is None:
+        return chunks
+    verified = src.summary is not None
+    for op, b in _summary_records(src, footer.summary_start, footer.offset):
+        try:
+            if op == OP_SCHEMA:
+                s = parse_schema(b)
+                if s.id > 0 and s.encoding in _ENCODINGS and _printable(s.name):
+                    (rec.schema(s) if verified else rec.spare_schemas.setdefault(s.id, s))
+            elif op == OP_CHANNEL:
+                c = parse_channel(b)
+                if c.topic and _printable(c.topic, c.message_encoding):
+                    (rec.channel(c) if verified else rec.spare_channels.setdefault(c.id, c))
+            elif op == OP_CHUNK_INDEX and verified:
+                t0, t1, coff, clen = b.u64(), b.u64(), b.u64(), b.u64()
+                mlen = b.u32()
+                mend = b.o + mlen
+                idx = []
+                while b.o < mend:
+                    b.u16()
+                    idx.append(b.u64())
+                chunks.append((coff, clen, t0, t1, idx))
+        except (McapError, UnicodeError, struct.error):
+            continue
+    if verified:
+        rec.stats.definitions_from_summary += len(rec.schemas) + len(rec.channels)
+    return chunks
 
 
 def recover(in_path, out_path, *, quiet: bool = True) -> RecoverStats:
     """Salvage ``in_path`` into a finalized ``out_path``; returns what was kept and lost.
 
     Raises :class:`BadInput` when the input is not an MCAP file at all
-    (empty, bad magic, unreadable header).
+    (empty, bad magic, nothing that validates after the magic).
     """
-    from hil.paths import distinct_output
+    from hil.paths import check_output, input_file
 
-    in_path, out_path = str(in_path), str(out_path)
-    distinct_output(in_path, out_path)
-    src = McapFile(in_path, verify_crc=True)
-    stats = RecoverStats(in_path, out_path, src.finalized)
-    if src.profile:
-        profile = src.profile
-    else:
-        profile = ""
-    out = McapFileWriter(out_path, profile=profile, library=(src.library + " recovered").strip())
-    rec = _Recoverer(src, out, stats)
-    off = src.data_start
+    in_path, out_path = input_file(in_path, "log"), str(out_path)
+    check_output(out_path, [in_path])
+    src = _open(in_path)
     try:
-        while off < src.size:
-            left = src.size - off
+        return _recover(src, in_path, out_path, quiet)
+    finally:
+        src.close()
+
+
+def _data_limit(src: McapFile, footer: _Footer) -> int:
+    """Where the data section ends: the summary start of a footer whose DataEnd record is
+    where it says (so a damaged footer cannot cut the scan short), else the end of file."""
+    s = footer.summary_start
+    if s is not None and s - 13 >= src.data_start:
+        src.f.seek(s - 13)
+        if struct.unpack("<BQ", src.f.read(9)) == (OP_DATA_END, 4):
+            return s
+    return src.size
+
+
+def _repair_chunk(src: McapFile, off: int):
+    """A chunk at ``off`` whose opcode or length field is damaged but whose body is
+    intact: its length is inferred from its own header and the CRC must match."""
+    if src.size - off < 9 + 40:
+        return None
+    src.f.seek(off + 9)
+    head = src.f.read(48)
+    n = struct.unpack_from("<I", head, 28)[0]
+    if n > 4 or 40 + n > len(head):
+        return None
+    rlen = struct.unpack_from("<Q", head, 32 + n)[0]
+    length = 28 + 4 + n + 8 + rlen
+    v = _valid(src, off, OP_CHUNK, length, strict=False)
+    return (length, v) if v is not None and not isinstance(v, str) else None
+
+
+def _data_crc_ok(src: McapFile, off: int) -> bool:
+    """Does the DataEnd record at ``off`` hold the CRC of every byte before it?"""
+    src.f.seek(off + 9)
+    want = struct.unpack("<I", src.f.read(4))[0]
+    if want == 0:
+        return False
+    src.f.seek(0)
+    crc, left = 0, off
+    while left:
+        block = src.f.read(min(left, 1 << 22))
+        crc = zlib.crc32(block, crc)
+        left -= len(block)
+    return crc == want
+
+
+def _recover(src: McapFile, in_path: str, out_path: str, quiet: bool) -> RecoverStats:
+    stats = RecoverStats(in_path, out_path, src.finalized)
+    footer = _Footer(src)
+    limit = _data_limit(src, footer)
+    if src.data_start == 8 and src.profile == "" and _resync(src, 8, limit) is None \
+            and _repair_chunk(src, 8) is None:
+        raise BadInput(f"{in_path}: byte 8: damaged header and no intact MCAP record after it")
+    out = McapFileWriter(out_path, profile=src.profile, library=(src.library + " recovered").strip())
+    rec = _Recoverer(src, out, stats)
+    ranges: list[list[int]] = []
+    try:
+        index = _load_summary(src, rec, footer)
+        indexed = {c[0] for c in index}
+        off = src.data_start
+        while off < limit:
+            left = limit - off
             if left < 9:
-                src.f.seek(off)
-                if src.f.read(8) != b"\x89MCAP0\r\n":
-                    stats.tail_bytes_lost += left
+                if not (left == 8 and src._magic_at(off)):
+                    ranges.append([off, limit])
                 break
             src.f.seek(off)
             op, length = struct.unpack("<BQ", src.f.read(9))
-            broken = (op == 0 or (op > 15 and op < 0x80))
-            if broken or length > left - 9:
-                nxt = _resync(src, off + 1)
+            value = _valid(src, off, op, length, strict=False) if op not in (OP_HEADER, OP_FOOTER) else None
+            if value is None or isinstance(value, str):
+                fixed = _repair_chunk(src, off)
+                if fixed is not None:
+                    op, (length, value) = OP_CHUNK, fixed
+                elif isinstance(value, str) or off in indexed:
+                    # a chunk whose layout is right but whose data is not (or one the index names)
+                    rec.lose_chunk(off, 9 + length if isinstance(value, str) else None,
+                                   "CRC mismatch or bad compressed data" if value else "damaged chunk header")
+                    value = None
+            if value is None:
+                nxt = _resync(src, off + 1, limit)
+                end = limit if nxt is None else nxt
+                ranges.append([off, end])
                 if nxt is None:
-                    stats.tail_bytes_lost += src.size - off
                     break
-                stats.bytes_skipped += nxt - off
                 off = nxt
                 continue
-            if op in (OP_DATA_END, OP_FOOTER):
+            if op == OP_DATA_END and (limit == footer.summary_start or _data_crc_ok(src, off)):
                 break
-            try:
-                rec.handle(off, op, src._body(off, length))
-            except McapError:
-                # a record whose framing is fine but whose content is not
-                stats.bytes_skipped += 9 + length
+            rec.handle(off, op, length, value)
             off += 9 + length
+        _chunks_not_reached(src, rec, index, ranges)
         out.finish()
     except BaseException:
         out.abandon()
         raise
-    finally:
-        src.close()
+    _account(stats, rec, ranges)
     if not quiet:
         print(stats.line())
     return stats
+
+
+def _chunks_not_reached(src: McapFile, rec: _Recoverer, index: list, ranges: list) -> None:
+    """Chunks of a verified chunk index inside a lost byte range: keep the intact ones,
+    report the others with the index's facts."""
+    for coff, clen, t0, t1, mi_offsets in index:
+        if coff in rec.kept_chunks:
+            continue
+        inside = next((r for r in ranges if r[0] <= coff < r[1]), None)
+        if inside is None and coff not in rec.lost:
+            continue
+        value = _valid(src, coff, OP_CHUNK, clen - 9, strict=False) if coff + clen <= src.size else None
+        src.f.seek(coff)
+        head = src.f.read(9)
+        if value is not None and not isinstance(value, str) and head[0] == OP_CHUNK:
+            rec.chunk(coff, value)
+            if coff in rec.kept_chunks:
+                rec.lost.pop(coff, None)
+                _carve(ranges, coff, coff + clen)
+                continue
+        lc = rec.lost.get(coff) or rec.lose_chunk(coff, clen, "damaged (found by the chunk index)")
+        lc.length, lc.start_time, lc.end_time = clen, t0, t1
+        if lc.messages is None:
+            n = 0
+            for mo in mi_offsets:
+                if mo + 15 > src.size:
+                    n = None
+                    break
+                src.f.seek(mo)
+                op, length = struct.unpack("<BQ", src.f.read(9))
+                cnt = _message_index_ok(src._body(mo, length)) if op == OP_MESSAGE_INDEX and \
+                    length <= src.size - mo - 9 else None
+                if cnt is None:
+                    n = None
+                    break
+                n += cnt
+            lc.messages = n
+
+
+def _carve(ranges: list, a: int, b: int) -> None:
+    """Remove [a, b) from the lost ranges (a chunk kept after all)."""
+    out = []
+    for s, e in ranges:
+        if e <= a or s >= b:
+            out.append([s, e])
+            continue
+        if s < a:
+            out.append([s, a])
+        if e > b:
+            out.append([b, e])
+    ranges[:] = out
+
+
+def _account(stats: RecoverStats, rec: _Recoverer, ranges: list) -> None:
+    merged: list[list[int]] = []
+    for s, e in sorted(ranges):
+        if e <= s:
+            continue
+        if merged and s <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], e)
+        else:
+            merged.append([s, e])
+    stats.lost_ranges = merged
+    if merged and merged[-1][1] == rec.src.size:     # nothing validates after it: a cut tail
+        stats.tail_bytes_lost = merged[-1][1] - merged[-1][0]
+        stats.bytes_skipped = sum(e - s for s, e in merged[:-1])
+    else:
+        stats.bytes_skipped = sum(e - s for s, e in merged)
+    lost = sorted(rec.lost.values(), key=lambda c: c.offset)
+    stats.lost_chunks = [asdict(c) for c in lost]
+    stats.chunks_damaged = len(lost)
+    stats.messages_lost = sum(c.messages or 0 for c in lost)

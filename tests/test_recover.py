@@ -113,11 +113,9 @@ def test_corrupt_length_field_resyncs(tmp_path):
     st = recover(bad, out)
     assert_doctor_ok(out)
     got = read_blocks(out)
-    after = ref.t_ns >= chunks[4].message_start_time
-    assert set(ref.seq[after].tolist()) <= set(got.seq.tolist())        # everything after resync
-    before = ref.t_ns <= chunks[2].message_end_time
-    assert set(ref.seq[before].tolist()) <= set(got.seq.tolist())
-    assert st.bytes_skipped >= c.chunk_length
+    # the chunk's own header gives its true length and its CRC matches: nothing is lost
+    assert np.array_equal(got.seq, ref.seq) and np.array_equal(bits(got.values), bits(ref.values))
+    assert st.bytes_skipped == 0 and st.lost_chunks == [] and st.chunks_kept == len(chunks)
 
 
 @pytest.mark.parametrize("content", [b"", b"not an mcap file at all" * 10, b"\x89MCAP0\r\n\x01"])
