@@ -324,6 +324,11 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
         raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
 
 
+#: Fewest rows `hil report` accepts: the shortest Allan curve (τ0, 2τ0, 4τ0)
+#: needs 9 samples for one pair of averages at 4τ0.
+REPORT_MIN_ROWS = 9
+
+
 def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="fit", draws=3):
     """Read the log (replay), build the report (fusion), check the spec, write the files."""
     from fusion.report import build_report, check_spec, load_spec, write_report
@@ -348,6 +353,9 @@ def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coe
     if array not in arrays:
         raise BadInput(f"{run}: no array {array!r} (arrays: {', '.join(arrays)})")
     a = arrays[array]
+    if not a.get("rate_hz") or a["rows"] < REPORT_MIN_ROWS:
+        raise BadInput(f"{run}: array {array!r} has {a['rows']} row(s); a report (Allan deviation, "
+                       f"noise fit) needs at least {REPORT_MIN_ROWS} samples at a known rate")
     fused = [f for f in info.get("fused", []) if f.get("array") == array]
     if fused_method is None and fused:
         fused_method = fused[0]["method"]
@@ -478,6 +486,9 @@ def sweep(scenario, ns, runs, duration, methods, rho, seed, workers, dask_addr, 
                      tuple(m.strip() for m in methods.split(",")) if methods else SWEEP_METHODS, rho)
     spec.validate()
     sc = spec.load()
+    if (duration - sc.settle) * sc.sample_rate < 2:
+        raise BadInput(f"--duration {duration:g}s: the scenario {sc.name!r} leaves out its first {sc.settle:g} s "
+                       f"([analysis].settle); give a duration with samples after that")
     # each task holds its whole run in memory (N gyros × duration × rate)
     sc.check_fits(max(ns), int(duration * sc.sample_rate) + 1,
                   f"--n {max(ns)} --duration {duration:g}s ({sc.name} at {sc.sample_rate:g} Hz)")

@@ -21,6 +21,12 @@ from hil.log import (MAGIC, OP_ATTACHMENT, OP_ATTACHMENT_INDEX, OP_CHANNEL, OP_C
 
 #: Largest chunk we decompress (a bound on memory for a hostile file).
 MAX_CHUNK_BYTES = 1 << 30
+#: Chunks larger than this (uncompressed) are never held whole: their CRC is
+#: checked and their records are parsed while decompressing piece by piece.
+STREAM_CHUNK_BYTES = 64 << 20
+_STREAM_PIECE = 1 << 20
+#: Records a chunk may hold (MCAP spec, Chunk: Schema, Channel, Message).
+_CHUNK_OPS = (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE)
 _FOOTER_LEN = 9 + 20
 _VALID_OPS = set(range(1, 16))
 
@@ -341,20 +347,125 @@ class McapFile:
         _, b = self.record(offset, OP_CHUNK, length)
         return self.decode_chunk(b, offset)
 
-    def decode_chunk(self, b: _Buf, offset: int) -> tuple[bytes, int, int]:
+    def _chunk_head(self, b: _Buf, offset: int, trust_size: bool = True):
+        """Chunk header fields and payload. ``trust_size=False`` (recovery) takes the
+        payload to the end of the record and the uncompressed size from the zstd frame
+        when it has one: the size fields are outside the CRC, and a damaged one must
+        not lose data the CRC vouches for."""
         t0, t1, usize, ucrc = b.u64(), b.u64(), b.u64(), b.u32()
         comp = b.string()
         n = b.u64()
+        if not trust_size and b.end - b.o <= STREAM_CHUNK_BYTES:
+            n = b.end - b.o         # the record's own length bounds the payload
         payload = b.raw(n, "chunk records")
+        if not trust_size and comp == "zstd":
+            import zstandard
+            try:
+                size = zstandard.frame_content_size(payload)
+            except zstandard.ZstdError:
+                size = -1
+            if size >= 0:
+                usize = size
         if usize > MAX_CHUNK_BYTES:
             raise McapError(self.path, offset, f"chunk claims {usize} uncompressed bytes (limit {MAX_CHUNK_BYTES})")
+        return t0, t1, usize, ucrc, comp, payload
+
+    def _zstd_pieces(self, payload, usize: int, offset: int):
+        """Decompressed pieces of a zstd chunk payload, at most ``usize`` bytes in all."""
+        import io
+
+        import zstandard
+        try:
+            size = zstandard.frame_content_size(payload)
+            if size not in (-1, usize):
+                raise McapError(self.path, offset, f"zstd frame size {size} != chunk size {usize}")
+            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(payload)) as r:
+                got = 0
+                while True:
+                    piece = r.read(_STREAM_PIECE)
+                    if not piece:
+                        break
+                    got += len(piece)
+                    if got > usize:
+                        raise McapError(self.path, offset, f"chunk decompresses past its {usize} bytes")
+                    yield piece
+        except zstandard.ZstdError as e:
+            raise McapError(self.path, offset, f"chunk does not decompress (zstd: {e})") from None
+
+    def verify_chunk(self, b: _Buf, offset: int, trust_size: bool = True):
+        """Check a chunk (size and CRC); its decompressed bytes when small, else None
+        (a large chunk is checked piece by piece and never held whole)."""
+        start = b.o
+        t0, t1, usize, ucrc, comp, payload = self._chunk_head(b, offset, trust_size)
+        if usize <= STREAM_CHUNK_BYTES or comp != "zstd":
+            b.o = start
+            return self.decode_chunk(b, offset, trust_size)[0]
+        crc = got = 0
+        for piece in self._zstd_pieces(payload, usize, offset):
+            crc = zlib.crc32(piece, crc)
+            got += len(piece)
+        if got != usize:
+            raise McapError(self.path, offset, f"chunk decompresses to {got} bytes, header says {usize}")
+        if self.verify_crc and ucrc and crc != ucrc:
+            raise McapError(self.path, offset, "chunk CRC mismatch (damaged chunk)")
+        return None
+
+    def iter_chunk(self, b: _Buf, offset: int, data=None, trust_size: bool = True):
+        """``(opcode, _Buf)`` of the records of a chunk, CRC checked first; memory stays
+        bounded by :data:`STREAM_CHUNK_BYTES` plus one record whatever the chunk size.
+        ``data``: what :meth:`verify_chunk` returned, if it was called already."""
+        start = b.o
+        if data is None:
+            data = self.verify_chunk(b, offset, trust_size)
+            b.o = start
+        if data is not None:
+            yield from self.chunk_records(data, offset)
+            return
+        *_, usize, _ucrc, _comp, payload = self._chunk_head(b, offset, trust_size)
+        buf = bytearray()
+        pos = 0                      # offset of buf[0] in the chunk's records
+        pieces = self._zstd_pieces(payload, usize, offset)
+        for piece in pieces:
+            buf += piece
+            while len(buf) >= 9:
+                op, n = _REC.unpack_from(buf, 0)
+                self._check_chunk_record(op, n, usize - pos, pos, offset)
+                if len(buf) < 9 + n:
+                    break
+                body = bytes(buf[9:9 + n])
+                del buf[:9 + n]
+                pos += 9 + n
+                yield op, _Buf(body, 0, n, 0, self.path)
+        if buf:
+            raise McapError(self.path, offset, f"chunk record at +{pos} truncated")
+
+    def _check_chunk_record(self, op: int, n: int, left: int, at: int, offset: int) -> None:
+        if op not in _CHUNK_OPS:
+            raise McapError(self.path, offset, f"chunk record at +{at}: opcode 0x{op:02x} is not "
+                            "a schema, channel or message (damaged chunk)")
+        if n > left - 9:
+            raise McapError(self.path, offset, f"chunk record at +{at} claims {n} bytes")
+
+    def chunk_at(self, offset: int, length: int | None = None):
+        """The records of the chunk record at ``offset`` (see :meth:`iter_chunk`)."""
+        _, b = self.record(offset, OP_CHUNK, length)
+        return self.iter_chunk(b, offset)
+
+    def decode_chunk(self, b: _Buf, offset: int, trust_size: bool = True) -> tuple[bytes, int, int]:
+        t0, t1, usize, ucrc, comp, payload = self._chunk_head(b, offset, trust_size)
         if comp == "zstd":
             import zstandard
             try:
                 size = zstandard.frame_content_size(payload)
                 if size not in (-1, usize):
                     raise McapError(self.path, offset, f"zstd frame size {size} != chunk size {usize}")
-                data = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+                if trust_size or size == -1:
+                    data = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+                else:   # the payload must be exactly one frame: no bytes of the next record
+                    dobj = zstandard.ZstdDecompressor().decompressobj()
+                    data = dobj.decompress(payload)
+                    if dobj.unused_data or not dobj.eof:
+                        raise McapError(self.path, offset, "chunk payload is not exactly one zstd frame")
             except zstandard.ZstdError as e:
                 raise McapError(self.path, offset, f"chunk does not decompress (zstd: {e})") from None
         elif comp == "lz4":
@@ -367,7 +478,7 @@ class McapFile:
             data = bytes(payload)
         else:
             raise McapError(self.path, offset, f"unknown chunk compression {comp!r}")
-        if len(data) != usize:
+        if trust_size and len(data) != usize:
             raise McapError(self.path, offset, f"chunk decompresses to {len(data)} bytes, header says {usize}")
         if self.verify_crc and ucrc and zlib.crc32(data) != ucrc:
             raise McapError(self.path, offset, "chunk CRC mismatch (damaged chunk)")
@@ -382,8 +493,7 @@ class McapFile:
             if end - o < 9:
                 raise McapError(self.path, offset, f"chunk record at +{o} truncated")
             op, n = _REC.unpack_from(data, o)
-            if n > end - o - 9:
-                raise McapError(self.path, offset, f"chunk record at +{o} claims {n} bytes")
+            self._check_chunk_record(op, n, end - o, o, offset)
             yield op, _Buf(mv, o + 9, o + 9 + n, 0, self.path)
             o += 9 + n
 

@@ -94,10 +94,10 @@ class LogReader:
         if not channels:  # definitions inside chunks (other writers)
             for off in chunk_offsets:
                 try:
-                    data, _, _ = self._f.chunk_data(off)
+                    records = list((op, b) for op, b in self._f.chunk_at(off) if op != OP_MESSAGE)
                 except McapError:
                     break
-                for op, b in self._f.chunk_records(data, off):
+                for op, b in records:
                     if op == OP_SCHEMA:
                         s = parse_schema(b)
                         schemas[s.id] = s
@@ -198,9 +198,8 @@ class LogReader:
                 continue
             while heap and heap[0][0] < c.start_time:
                 yield heapq.heappop(heap)[3]
-            data, _, _ = self._f.chunk_data(c.offset, c.length)
             i = 0
-            for op, b in self._f.chunk_records(data, c.offset):
+            for op, b in self._f.chunk_at(c.offset, c.length):
                 if op != OP_MESSAGE:
                     continue
                 cid, seq, lt, pt, payload = parse_message(b)
@@ -235,8 +234,7 @@ class LogReader:
                 if keep(cid, lt):
                     yield self._mk(cid, seq, lt, pt, payload)
             elif op == OP_CHUNK:
-                data, _, _ = f.decode_chunk(f._body(off, n), off)
-                for op2, b in f.chunk_records(data, off):
+                for op2, b in f.iter_chunk(f._body(off, n), off):
                     if op2 == OP_SCHEMA:
                         s = parse_schema(b)
                         self._schemas[s.id] = s
@@ -267,6 +265,13 @@ class LogReader:
             raise BadInput(f"{self.path}: message on {m.channel.topic} at log time {m.log_time} ns "
                            f"does not decode as {m.schema_name}: {e}") from None
 
+    def _block(self, s: StoredSamples, m: RawMessage) -> SampleBlock:
+        try:
+            return s.to_block(m.publish_time)
+        except ValueError as e:   # a block that decodes but is not a valid one (units '', shapes)
+            raise BadInput(f"{self.path}: message on {m.channel.topic} at log time {m.log_time} ns "
+                           f"is not a valid sample block: {e}") from None
+
     def stored_blocks(self, array: str | None = None, t0: int | None = None,
                       t1: int | None = None) -> Iterator[tuple[StoredSamples, RawMessage]]:
         """Sample-block messages as stored (units as written), with their raw message."""
@@ -290,7 +295,7 @@ class LogReader:
         if channels is not None and array is None and len(self.arrays()) > 1:
             raise BadInput(f"{self.path}: name the array to select channels from "
                            f"(arrays: {', '.join(self.arrays())})")
-        it = (s.to_block(m.publish_time) for s, m in self.stored_blocks(array, t0, t1))
+        it = (self._block(s, m) for s, m in self.stored_blocks(array, t0, t1))
         it = _window(it, t0, t1)
         if channels is not None:
             channels = tuple(channels)

@@ -161,8 +161,11 @@ def _summary_records(src: McapFile, start: int, end: int):
 
 # -- validation of one record ------------------------------------------------------
 
-def _chunk_header(b: _Buf):
-    """Header fields of a chunk body if its layout is self-consistent, else None."""
+def _chunk_header(b: _Buf, strict: bool = False):
+    """Header fields of a chunk body if its layout is self-consistent, else None.
+
+    ``strict`` (resync) also wants start time <= end time; the times are outside
+    the CRC, so a chunk reached in order is kept whatever they say."""
     try:
         t0, t1, usize, ucrc = b.u64(), b.u64(), b.u64(), b.u32()
         n = b.u32()
@@ -172,9 +175,9 @@ def _chunk_header(b: _Buf):
         rlen = b.u64()
     except (McapError, UnicodeError):
         return None
-    if comp not in _COMPRESSIONS or rlen != b.end - b.o or t0 > t1 or usize > MAX_CHUNK_BYTES:
+    if comp not in _COMPRESSIONS:
         return None
-    if comp == "" and usize != rlen:
+    if strict and (rlen != b.end - b.o or t0 > t1 or usize > MAX_CHUNK_BYTES or (comp == "" and usize != rlen)):
         return None
     return t0, t1, usize, ucrc, comp
 
@@ -183,14 +186,15 @@ def _printable(*texts: str) -> bool:
     return all(t.isprintable() and "\ufffd" not in t for t in texts)
 
 
-def _message_index_ok(b: _Buf) -> int | None:
-    """Number of entries of a well-formed message index body, else None."""
+def _message_index_ok(b: _Buf, strict: bool = True) -> int | None:
+    """Number of entries of a well-formed message index body, else None (``strict``: the
+    entries must also be in time order with offsets inside a chunk)."""
     if b.end - b.o < 6:
         return None
     _cid, n = struct.unpack_from("<HI", b.d, b.o)
     if n != b.end - b.o - 6 or n % 16:
         return None
-    if n:
+    if n and strict:
         e = np.frombuffer(bytes(b.d[b.o + 6:b.end]), "<u8").reshape(-1, 2)
         if np.any(np.diff(e[:, 0].astype(np.float64)) < 0) or np.any(e[:, 1] >= MAX_CHUNK_BYTES):
             return None
@@ -201,8 +205,10 @@ def _valid(src: McapFile, off: int, op: int, length: int, strict: bool) -> objec
     """The parsed content if the record at ``off`` validates, else None.
 
     ``strict`` (resync): only records whose check is strong are accepted.
-    Chunks return their decompressed data (CRC checked) or the string "crc"
-    when the layout is right but the content is damaged.
+    Chunks return ``(body, data)`` once their CRC is checked (``data``: the
+    decompressed bytes of a small chunk, None for a large one, which is
+    streamed), or the string "crc" when the layout is right but the content
+    is damaged.
     """
     if length > src.size - off - 9:
         return None
@@ -219,16 +225,17 @@ def _valid(src: McapFile, off: int, op: int, length: int, strict: bool) -> objec
     b = src._body(off, length)
     try:
         if op == OP_CHUNK:
-            if _chunk_header(b) is None:
+            if _chunk_header(b, strict) is None:
                 return None
             b.o = 0
             try:
-                data, _, _ = src.decode_chunk(b, off)
+                data = src.verify_chunk(b, off, trust_size=False)
             except McapError:
                 return "crc"
-            return data
+            b.o = 0
+            return b, data
         if op == OP_MESSAGE_INDEX:
-            return _message_index_ok(b)
+            return _message_index_ok(b, strict)
         if op == OP_SCHEMA:
             s = parse_schema(b)
             ok = b.o == b.end and s.id > 0 and s.encoding in _ENCODINGS and _printable(s.name) and s.name
@@ -335,25 +342,26 @@ class _Recoverer:
                 pass
 
     # records ------------------------------------------------------------
-    def chunk(self, off: int, data: bytes) -> None:
-        records = []
+    def chunk(self, off: int, value) -> None:
+        body, data = value
+        kept = self.stats.messages_kept
         try:
-            for op2, b2 in self.src.chunk_records(data, off):
-                records.append((op2, b2))
-        except McapError:
+            for op2, b2 in self.src.iter_chunk(body, off, data, trust_size=False):
+                if op2 == OP_SCHEMA:
+                    self.schema(parse_schema(b2))
+                elif op2 == OP_CHANNEL:
+                    self.channel(parse_channel(b2))
+                elif op2 == OP_MESSAGE:
+                    self.message(b2)
+        except McapError as e:
             # the CRC matched the writer's bytes: a chunk the writer framed badly
-            self.lose_chunk(off, None, "records inside do not parse")
+            lc = self.lose_chunk(off, None, f"records inside do not parse ({e.what}); "
+                                 f"{self.stats.messages_kept - kept} messages before that kept")
+            lc.messages = None
             return
         self.last_lost = None
         self.kept_chunks.add(off)
         self.stats.chunks_kept += 1
-        for op2, b2 in records:
-            if op2 == OP_SCHEMA:
-                self.schema(parse_schema(b2))
-            elif op2 == OP_CHANNEL:
-                self.channel(parse_channel(b2))
-            elif op2 == OP_MESSAGE:
-                self.message(b2)
 
     def lose_chunk(self, off: int, length: int | None, reason: str) -> LostChunk:
         lc = self.lost.get(off)
@@ -364,10 +372,9 @@ class _Recoverer:
                 src.f.seek(off + 1)
                 claim = struct.unpack("<Q", src.f.read(8))[0]
                 length = 9 + claim if claim <= src.size - off - 9 else None
-            if length is not None:
-                h = _chunk_header(src._body(off, length - 9))
-                if h is not None:
-                    t0, t1 = h[0], h[1]
+            if src.size - off >= 25:    # the chunk's first fields: start and end time
+                src.f.seek(off + 9)
+                t0, t1 = struct.unpack("<QQ", src.f.read(16))
             lc = LostChunk(off, length, t0, t1, None, reason)
             self.lost[off] = lc
         self.last_lost = lc
@@ -511,10 +518,15 @@ def _recover(src: McapFile, in_path: str, out_path: str, quiet: bool) -> Recover
             src.f.seek(off)
             op, length = struct.unpack("<BQ", src.f.read(9))
             value = _valid(src, off, op, length, strict=False) if op not in (OP_HEADER, OP_FOOTER) else None
+            if op == OP_MESSAGE and (index or rec.kept_chunks or rec.lost):
+                # a chunked file has no top-level messages: this is a damaged opcode
+                value = None
             if value is None or isinstance(value, str):
                 fixed = _repair_chunk(src, off)
                 if fixed is not None:
                     op, (length, value) = OP_CHUNK, fixed
+                elif op == OP_CHUNK and length > left - 9 and limit == src.size:
+                    rec.lose_chunk(off, 9 + length, "cut off by the end of the file")
                 elif isinstance(value, str) or off in indexed:
                     # a chunk whose layout is right but whose data is not (or one the index names)
                     rec.lose_chunk(off, 9 + length if isinstance(value, str) else None,
@@ -553,9 +565,7 @@ def _chunks_not_reached(src: McapFile, rec: _Recoverer, index: list, ranges: lis
         if inside is None and coff not in rec.lost:
             continue
         value = _valid(src, coff, OP_CHUNK, clen - 9, strict=False) if coff + clen <= src.size else None
-        src.f.seek(coff)
-        head = src.f.read(9)
-        if value is not None and not isinstance(value, str) and head[0] == OP_CHUNK:
+        if value is not None and not isinstance(value, str):
             rec.chunk(coff, value)
             if coff in rec.kept_chunks:
                 rec.lost.pop(coff, None)

@@ -215,3 +215,162 @@ def test_sigint_sigterm_finalize(tmp_path, sig):
         got = concat(list(r.blocks()))
     assert got.n >= int(rep[-1, 0]) + 1                  # everything written is there
     assert np.array_equal(got.seq, np.arange(got.n))
+
+
+# -- mutants of a multi-chunk log: what recover keeps and what it says it lost ------------
+
+import io
+import zlib
+
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
+
+_REC_HEAD = struct.Struct("<BQ")
+
+
+def _top_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of the top-level records of a valid MCAP file (spec layout)."""
+    out, off = [], 8
+    while off + 9 <= len(data) - 8:
+        op, n = _REC_HEAD.unpack_from(data, off)
+        out.append((off, op, 9 + n))
+        if op == 0x02:          # footer
+            break
+        off += 9 + n
+    return out
+
+
+def _chunk_messages(data: bytes, off: int, length: int):
+    """Messages of the chunk record at ``off`` (``length`` bytes in the original layout) when
+    its uncompressed data matches its CRC, else None. Independent of the project: the zstd
+    library, zlib and mcap-python's own chunk parser; the chunk's size and time fields,
+    which the CRC does not cover, are not trusted."""
+    if off + length > len(data):
+        return None
+    try:
+        c = Chunk.read(ReadDataStream(io.BytesIO(data[off + 9:off + length])))
+        if c.compression != "zstd":
+            return None
+        raw = zstandard.ZstdDecompressor().decompressobj().decompress(c.data)
+    except Exception:
+        return None
+    if zlib.crc32(raw) != c.uncompressed_crc:
+        return None
+    c.uncompressed_size = len(raw)
+    try:
+        recs = breakup_chunk(c, validate_crc=True)
+    except Exception:
+        return None
+    return [(m.channel_id, m.log_time, m.sequence, bytes(m.data)) for m in recs if isinstance(m, Message)]
+
+
+def _messages_of(path) -> list:
+    with open(path, "rb") as f:
+        return [(ch.id, m.log_time, m.sequence, bytes(m.data))
+                for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+@pytest.fixture(scope="module")
+def multichunk(tmp_path_factory):
+    """A finalized log of 16 chunks, two arrays and an event stream, with its layout."""
+    d = tmp_path_factory.mktemp("mutants")
+    p = d / "orig.mcap"
+    a = make_blocks(16, 30, 3, seed=1, array="arrA")
+    b = make_blocks(16, 30, 2, seed=2, array="arrB")
+    with LogWriter(p, autoflush=False, chunk_bytes=1500, min_block_rows=1, config_toml="k = 1\n",
+                   metadata={"bench": {"clock": "virtual"}}) as w:
+        for x, y in zip(a, b):
+            w.write_block(x)
+            w.write_block(y)
+            w.write_event(int(x.t_ns[0]), "tick", "block written", level="info")
+    data = p.read_bytes()
+    recs = _top_records(data)
+    chunks = [(o, n) for o, op, n in recs if op == 0x06]
+    msgs = {o: _chunk_messages(data, o, n) for o, n in chunks}
+    assert len(chunks) >= 16 and all(v for v in msgs.values())
+    rows = {}
+    from hil.log import decode_sample_block
+    for o, ms in msgs.items():
+        rows[o] = sum(decode_sample_block(m[3]).t_ns.shape[0] for m in ms if len(m[3]) > 200
+                      and m[0] in _sample_channels(p))
+    return {"dir": d, "data": data, "records": recs, "chunks": chunks, "messages": msgs, "rows": rows}
+
+
+def _sample_channels(p) -> set:
+    with open(p, "rb") as f:
+        s = make_reader(f).get_summary()
+    return {cid for cid, c in s.channels.items() if c.topic.startswith("/gyro/")}
+
+
+def _mutants(orig: bytes, recs, n_trunc=104, n_flip=104, n_head=104, seed=12):
+    rng = np.random.default_rng(seed)
+    size = len(orig)
+    for cut in np.sort(rng.choice(np.arange(9, size), n_trunc, replace=False)):
+        yield f"cut@{cut}", orig[:int(cut)]
+    for pos in rng.choice(np.arange(8, size), n_flip, replace=False):
+        m = bytearray(orig)
+        m[int(pos)] ^= 1 << int(rng.integers(8))
+        yield f"flip@{pos}", bytes(m)
+    for i in rng.choice(len(recs), n_head):
+        off, _, _ = recs[int(i)]
+        pos = off + int(rng.integers(9))
+        m = bytearray(orig)
+        m[pos] ^= 1 << int(rng.integers(8))
+        yield f"head@{pos}", bytes(m)
+
+
+def test_mutants_keep_every_chunk_whose_crc_verifies(multichunk, tmp_path):
+    """312 mutants (truncations, random bit flips, flips in record headers) of a finalized
+    multi-chunk log: recover keeps every message of every chunk whose data still matches its
+    CRC, invents none, names every other chunk present as lost with its true message count
+    when it reports one, and never reports an intact chunk's bytes as lost."""
+    orig, recs = multichunk["data"], multichunk["records"]
+    chunks, msgs = multichunk["chunks"], multichunk["messages"]
+    every = set().union(*map(set, msgs.values()))
+    n_cases = rows_intact = rows_kept = 0
+    worst = []
+    for name, mutant in _mutants(orig, recs):
+        n_cases += 1
+        src, out = tmp_path / "m.mcap", tmp_path / "r.mcap"
+        src.write_bytes(mutant)
+        # a chunk whose bytes are those of the original is intact (its CRC verified above)
+        intact = {o for o, n in chunks if mutant[o:o + n] == orig[o:o + n]
+                  or _chunk_messages(mutant, o, n) is not None}
+        try:
+            st = recover(src, out)
+        except BadInput:
+            # only a damaged header record with nothing after it may be refused
+            assert mutant[:8] == orig[:8] and not intact, name
+            continue
+        assert src.read_bytes() == mutant, name                         # the input is untouched
+        got = set(_messages_of(out))                                    # mcap-python reads the output
+        want = set().union(*(set(msgs[o]) for o in intact)) if intact else set()
+        assert want <= got, (name, len(want - got))
+        assert got <= every, name                                       # nothing invented
+        rows_intact += sum(multichunk["rows"][o] for o in intact)
+        rows_kept += sum(multichunk["rows"][o] for o in intact if set(msgs[o]) <= got)
+        # the report: lost chunks are exactly the damaged chunks whose header is in the file
+        lost = {c["offset"]: c for c in st.lost_chunks}
+        present = {o for o, n in chunks if o + 9 <= len(mutant)}
+        assert not (set(lost) & intact), name
+        damaged = present - intact
+        missing = {o for o in damaged if o not in lost}
+        for o in missing:     # not named as a chunk: then its bytes are inside a lost range
+            assert any(s <= o < e for s, e in st.lost_ranges), (name, o)
+        for o, c in lost.items():
+            if c["messages"] is not None:
+                assert c["messages"] == len(msgs[o]), (name, o, c)
+        for o in intact:
+            n = dict(chunks)[o]
+            assert not any(s < o + n and o < e for s, e in st.lost_ranges), (name, o, st.lost_ranges)
+        ranges = st.lost_ranges
+        assert all(0 <= s < e <= len(mutant) for s, e in ranges)
+        assert all(a[1] < b[0] for a, b in zip(ranges, ranges[1:]))
+        assert st.bytes_skipped + st.tail_bytes_lost == sum(e - s for s, e in ranges)
+        if not damaged and len(mutant) == len(orig) and name.startswith("flip"):
+            worst.append(name)
+    print(f"\n{n_cases} mutants: kept {rows_kept} of {rows_intact} rows of CRC-intact chunks")
+    assert n_cases >= 300
+    assert rows_kept == rows_intact
