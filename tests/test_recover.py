@@ -219,6 +219,7 @@ def test_sigint_sigterm_finalize(tmp_path, sig):
 
 # -- mutants of a multi-chunk log: what recover keeps and what it says it lost ------------
 
+import contextlib
 import io
 import zlib
 
@@ -374,3 +375,156 @@ def test_mutants_keep_every_chunk_whose_crc_verifies(multichunk, tmp_path):
     print(f"\n{n_cases} mutants: kept {rows_kept} of {rows_intact} rows of CRC-intact chunks")
     assert n_cases >= 300
     assert rows_kept == rows_intact
+
+
+# -- the damage cases of issue 12, one by one -------------------------------------------
+
+def _recover_bytes(tmp_path, data: bytes, name="bad.mcap"):
+    src, out = tmp_path / name, tmp_path / f"fixed-{name}"
+    src.write_bytes(data)
+    st = recover(src, out)
+    assert src.read_bytes() == data
+    return st, out
+
+
+def _rec(multichunk, op, k=0):
+    return [r for r in multichunk["records"] if r[1] == op][k]
+
+
+@pytest.mark.parametrize("finalized", [True, False])
+def test_chunk_opcode_flipped_to_footer_keeps_every_chunk(multichunk, tmp_path, finalized):
+    """0x06 -> 0x02 in the middle chunk used to end the scan with 'lost: nothing'."""
+    orig = multichunk["data"]
+    off, n = multichunk["chunks"][len(multichunk["chunks"]) // 2]
+    data = bytearray(orig)
+    data[off] ^= 0x04                                          # chunk 0x06 -> footer 0x02
+    if not finalized:                                          # and no summary to lean on
+        last, ln = multichunk["chunks"][-1]
+        data = data[:last + ln]
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every                    # mcap-python: all of them
+    assert st.lost_chunks == [] and st.lost_ranges == [] and "lost: nothing" in st.line()
+
+
+def test_damaged_schema_is_taken_from_the_summary(multichunk, tmp_path):
+    orig = multichunk["data"]
+    sample_schema = next((o, n) for o, op, n in multichunk["records"]
+                         if op == 0x03 and b"SampleBlock" in orig[o:o + n])
+    data = bytearray(orig)
+    i = orig.index(b"SampleBlock", sample_schema[0])
+    data[i] ^= 0x20                                            # 'S' -> 's' in the data-section copy
+    struct.pack_into("<H", data, sample_schema[0] + 9, 0)     # and an invalid schema id
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every
+    with open(out, "rb") as f:
+        names = {s.name for s in make_reader(f).get_summary().schemas.values()}
+    assert "gyrobench_msgs/msg/SampleBlock" in names
+    assert st.samples_kept == sum(multichunk["rows"].values()) and st.definitions_from_summary > 0
+    assert st.lost_ranges == [[sample_schema[0], sample_schema[0] + sample_schema[1]]]
+
+
+@pytest.mark.parametrize("finalized", [True, False])
+def test_damaged_metadata_length_loses_only_that_record(multichunk, tmp_path, finalized):
+    orig = multichunk["data"]
+    off, _, n = _rec(multichunk, 0x0C)
+    data = bytearray(orig)
+    struct.pack_into("<Q", data, off + 1, n + 1000)            # claims 1000 bytes too many
+    if not finalized:
+        last, ln = multichunk["chunks"][-1]
+        data = data[:last + ln]
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    assert st.samples_kept == sum(multichunk["rows"].values())
+    assert st.lost_ranges == [[off, off + n]] and st.bytes_skipped == n and st.lost_chunks == []
+
+
+def test_inflated_message_index_length_does_not_hide_the_next_chunk(multichunk, tmp_path):
+    orig = multichunk["data"]
+    chunks = multichunk["chunks"]
+    k = len(chunks) // 3
+    after = [r for r in multichunk["records"] if r[1] == 0x07 and chunks[k][0] < r[0] < chunks[k + 1][0]]
+    off, _, n = after[-1]
+    data = bytearray(orig)
+    struct.pack_into("<Q", data, off + 1, n - 9 + 4096)        # swallows the next chunk
+    last, ln = chunks[-1]
+    st, out = _recover_bytes(tmp_path, bytes(data[:last + ln]))   # without the summary
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every
+    assert st.lost_ranges == [[off, off + n]] and st.chunks_kept == len(chunks)
+
+
+def _crafted_huge_chunk(path, usize=1 << 30):
+    """A 40 KB file with one chunk of ``usize`` zero bytes (valid CRC) and no summary."""
+    from hil.log import MAGIC
+    comp = zstandard.ZstdCompressor(level=1).compressobj(size=usize)
+    crc, piece = 0, bytes(16 << 20)
+    payload = []
+    for _ in range(usize // len(piece)):
+        crc = zlib.crc32(piece, crc)
+        payload.append(comp.compress(piece))
+    payload.append(comp.flush())
+    payload = b"".join(payload)
+    body = struct.pack("<QQQI", 1, 2, usize, crc) + struct.pack("<I", 4) + b"zstd" + \
+        struct.pack("<Q", len(payload)) + payload
+    hdr = struct.pack("<I", 4) + b"ros2" + struct.pack("<I", 0)
+    data = MAGIC + _REC_HEAD.pack(0x01, len(hdr)) + hdr + _REC_HEAD.pack(0x06, len(body)) + body
+    path.write_bytes(data)
+    return data
+
+
+PEAK = textwrap.dedent("""
+    import resource, sys
+    sys.argv = ["hil"] + sys.argv[1:]
+    import cli
+    try:
+        cli.main(sys.argv[1:])
+    except SystemExit as e:
+        code = e.code
+    print("PEAK", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024, "CODE", code)
+""")
+
+
+def test_a_1gib_zero_chunk_is_streamed_not_held(tmp_path):
+    """recover (3.1 GB peak) and replay (2.1 GB) held the whole chunk; both stream it now."""
+    bad = tmp_path / "zero.mcap"
+    data = _crafted_huge_chunk(bad)
+    assert len(data) < 100_000
+    script = tmp_path / "peak.py"
+    script.write_text(PEAK)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for args in (["recover", str(bad), "-o", str(tmp_path / "out.mcap")], ["replay", str(bad), "--max"]):
+        r = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, env=env,
+                           timeout=300)
+        peak = int(r.stdout.split("PEAK")[1].split()[0])
+        code = int(r.stdout.split("CODE")[1].split()[0])
+        print(f"\n{args[0]} of a 1 GiB zero chunk: peak RSS {peak} MB, exit {code}: {r.stderr.strip()}")
+        assert peak < 400, peak
+        assert "Traceback" not in r.stderr
+        if args[0] == "recover":
+            assert code == 0 and "1 chunk(s)" in r.stdout
+        else:
+            assert code == 2 and len(r.stderr.strip().splitlines()) == 1 and "opcode 0x00" in r.stderr
+    assert bad.read_bytes() == data
+
+
+def test_a_block_with_empty_units_is_one_line_exit_2(tmp_path):
+    """replay and fuse crashed with `SampleBlock.units: ''` on a block of zeros."""
+    import cli
+    from hil.log import SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE, McapFileWriter
+    p = tmp_path / "units.mcap"
+    w = McapFileWriter(p)
+    sid = w.add_schema(SAMPLE_BLOCK_TYPE, "ros2msg", SAMPLE_BLOCK_MSG.encode())
+    cid = w.add_channel("/gyro/a", sid, metadata={"array": "a"})
+    w.add_message(cid, 1000, 1000, b"\x00\x01\x00\x00" + bytes(64))
+    w.finish()
+    before = p.read_bytes()
+    for args in (["replay", str(p), "--max"], ["fuse", str(p), "--method", "average", "-o",
+                                                 str(tmp_path / "f.mcap")]):
+        err = io.StringIO()
+        with pytest.raises(SystemExit) as e, contextlib.redirect_stderr(err):
+            cli.main(args)
+        lines = err.getvalue().strip().splitlines()
+        assert e.value.code == 2 and len(lines) == 1 and "not a valid sample block" in lines[0], lines
+        assert str(p) in lines[0]
+    assert p.read_bytes() == before
