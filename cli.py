@@ -301,7 +301,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json) -> None:
               help="Method of the fused series (default: the first found in the log).")
 @click.option("--method", "coeff_method", type=click.Choice(["fit", "slope"]), default="fit", show_default=True,
               help="How coefficients are read from the Allan curve.")
-@click.option("--draws", type=int, default=3, show_default=True, help="Random subsets per k for the improvement.")
+@click.option("--draws", type=click.IntRange(1, 10_000), default=3, show_default=True, help="Random subsets per k for the improvement.")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec."""
@@ -465,13 +465,13 @@ def _int_list(ctx, param, value):
 @click.option("--scenario", required=True, help="Built-in scenario name or a scenario .toml.")
 @click.option("--n", "ns", default="1,2,4,8,16,32,64", show_default=True, callback=_int_list,
               help="Numbers of gyros, comma separated.")
-@click.option("--runs", type=int, default=10, show_default=True, help="Runs (independent seeds) per N.")
+@click.option("--runs", type=click.IntRange(1, 100_000), default=10, show_default=True, help="Runs (independent seeds) per N.")
 @click.option("--duration", default="1s", show_default=True, callback=_duration, help="Simulated time per run.")
 @click.option("--methods", default=None, help="Comma-separated subset of raw,average,ivw,ekf,ekf_x8,ratekf.")
 @click.option("--rho", type=float, default=None, help="Override the scenario's common-mode correlation ρ.")
 @click.option("--seed", type=click.IntRange(0, 2**63 - 1), default=0, show_default=True,
               help="Base seed; each task derives its own.")
-@click.option("--workers", type=int, default=None, help="Local worker processes (default: all cores).")
+@click.option("--workers", type=click.IntRange(1, 1024), default=None, help="Local worker processes (default: all cores).")
 @click.option("--dask", "dask_addr", default=None, help="tcp://HOST:PORT of a Dask scheduler, or 'local'.")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--json", "as_json", is_flag=True, help="Print sweep.json to stdout.")
@@ -700,6 +700,17 @@ def init(bus: int | None, emulate: str | None, out: str, force: bool) -> None:
     click.echo(f"{out}: {gyros} gyro(s), {muxes} mux(es)")
 
 
+def _output_arg(argv) -> str | None:
+    """The ``-o``/``--out`` value of a command line: the file a failed write was writing."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    for i, a in enumerate(args):
+        if a in ("-o", "--out") and i + 1 < len(args):
+            return args[i + 1]
+        if a.startswith("--out="):
+            return a.split("=", 1)[1]
+    return None
+
+
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
@@ -735,7 +746,8 @@ def main(argv: list[str] | None = None) -> None:
             click.echo(f"hil: error: {_one_line(e)}", err=True)
             code = e.exit_code
         except OSError as e:
-            where = f"{e.filename}: " if e.filename is not None else ""
+            name = e.filename if e.filename is not None else _output_arg(argv)
+            where = f"{name}: " if name is not None else ""
             click.echo(f"hil: error: {where}{_one_line(e.strerror or e)}", err=True)
             # a full disk or an I/O error is a device failure; a path that cannot be used is bad usage
             code = 3 if e.errno in DISK_ERRNOS or e.filename is None else 2

@@ -16,13 +16,17 @@ else:  # pragma: no cover - Python 3.10
 
 def load_toml(path: str | Path) -> dict:
     """Parse a TOML file; a missing file or a syntax error is one BadInput line."""
-    path = Path(path)
+    from hil.paths import input_file
+
+    path = Path(input_file(path, "config"))
     try:
         data = path.read_bytes()
     except OSError as e:
         raise BadInput(f"{path}: cannot read ({e.strerror})") from None
+    if data.startswith(b"\x89MCAP"):
+        raise BadInput(f"{path}: is an MCAP log, not a TOML config")
     try:
-        return tomllib.loads(data.decode("utf-8"))
+        return tomllib.loads(data.decode("utf-8-sig"))
     except UnicodeDecodeError as e:
         raise BadInput(f"{path}: not UTF-8 text (byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
@@ -51,10 +55,16 @@ def check_memory(nbytes: float, what: str) -> None:
     """Refuse up front a job whose estimated memory (``nbytes``) exceeds what is available."""
     avail = available_memory()
     if nbytes > avail:
+        try:
+            nbytes = float(nbytes)
+        except OverflowError:           # an integer past float range: more than any machine
+            nbytes = math.inf
         raise BadInput(f"{what}: needs about {_gib(nbytes)} of memory, {_gib(avail)} is available")
 
 
 def _gib(n: float) -> str:
+    if not math.isfinite(n):
+        return "more than 1e300 bytes"
     return f"{n / 2**30:.3g} GiB" if n >= 2**30 else f"{n / 2**20:.3g} MiB"
 
 

@@ -114,7 +114,7 @@ class Scenario:
             errors=ErrorModel.from_config(top.data.get("errors", {}), f"{where}.errors"),
             params=params,
             spread=spreads,
-            settle=analysis.number("settle", 0.0, minimum=0.0),
+            settle=_settle(analysis),
             faults=tuple(ChannelFault.from_dict(f, f"{where}.faults[{i}]") for i, f in enumerate(faults)),
             source=where,
             text=text,
@@ -134,6 +134,15 @@ class Scenario:
         n = self.gyros if gyros is None else int(gyros)
         check_memory(self.memory_bytes(n, rows),
                      what or f"{self.source or self.name}: {n} gyros × {len(self.axes)} axes, {rows} samples a block")
+
+
+def _settle(sec: Section) -> float:
+    from hil.units import MAX_DURATION
+
+    v = sec.number("settle", 0.0, minimum=0.0)
+    if v > MAX_DURATION:
+        raise BadInput(f"{sec.where}.settle: must be <= {MAX_DURATION:.0f} s, got {v!r}")
+    return v
 
 
 def _rate(sec: Section, key: str, default: float, limit: float) -> float:

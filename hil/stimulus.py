@@ -107,12 +107,16 @@ def load_table(path: str | Path, column: str | int = 1, units: str = "rad/s") ->
     Bad content (a text cell, NaN, a ragged row, time not strictly increasing)
     is BadInput naming the file and line.
     """
-    path = Path(path)
+    from hil.paths import input_file
+
+    path = Path(input_file(path, "stimulus table"))
     scale = _unit_scale(units, f"{path}: units")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as e:
         raise BadInput(f"{path}: cannot read stimulus table ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise BadInput(f"{path}: byte {e.start}: not UTF-8 text") from None
     lines = text.splitlines()
     if not lines:
         raise BadInput(f"{path}: empty stimulus table")

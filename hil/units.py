@@ -23,6 +23,8 @@ def parse_duration(text: str, what: str = "duration") -> float:
     value = float(m.group(1)) * _SECONDS[m.group(2)]
     if not math.isfinite(value) or value <= 0:
         raise BadInput(f"{what} {text!r}: must be a positive time")
+    if value < 1e-9:
+        raise BadInput(f"{what} {text!r}: shorter than 1 ns, the resolution of a log's times")
     if value > MAX_DURATION:
         raise BadInput(f"{what} {text!r}: longer than {MAX_DURATION:.0f} s, the longest time a log holds")
     return value
