@@ -89,8 +89,9 @@ def test_faults_do_not_depend_on_block_sizes():
 
 
 def test_zero_scale_factor_is_bad_input():
-    with pytest.raises(BadInput, match="scale factor"):
-        EmulatedArray(Scenario.from_dict({"model": {"A": 0.0}}, "nocoriolis.toml"))
+    # A = 0 (no Coriolis coupling) gives S = 0: refused at the key, before any emulation
+    with pytest.raises(BadInput, match=r"nocoriolis.toml.model.A: must be > 0"):
+        Scenario.from_dict({"model": {"A": 0.0}}, "nocoriolis.toml")
 
 
 def test_interrupted_recording_keeps_every_estimate(tmp_path):
