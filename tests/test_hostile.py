@@ -61,6 +61,7 @@ def bench(tmp_path_factory):
     code, _, err = run_cli(["export", "e.mcap", "-o", "data.csv"], d)
     assert code == 0, err
     shutil.copy(ROOT / "examples" / "emulated-16.toml", d / "bench.toml")
+    shutil.copy(ROOT / "examples" / "emulated-16.toml", d / "benchcfg.mcap")   # a config named .mcap
     shutil.copy(ROOT / "examples" / "serial-16.toml", d / "serial.toml")
     shutil.copy(ROOT / "hil" / "scenarios" / "static.toml", d / "scen.toml")
     shutil.copy(ROOT / "examples" / "spec-board.toml", d / "spec.toml")
@@ -143,6 +144,7 @@ LISTED = [
     (["import", "data.csv", "-o", "sym.csv"], "is the input file"),
     (["fuse", "e.mcap", "--method", "average", "-o", "hard.mcap"], "is the input file"),
     (["record", "bench.toml", "--duration", "1s", "-o", "bench.toml"], "bench.toml"),
+    (["record", "benchcfg.mcap", "--duration", "1s", "-o", "benchcfg.mcap"], "is the input file"),
     (["simulate", "--scenario", "scen.toml", "--duration", "1s", "-o", "scen.toml"], "scen.toml"),
     (["emulate", "serial", "serial.toml", "--link", "keep.txt"], "keep.txt"),
     # tracebacks that must be one line
