@@ -354,8 +354,8 @@ def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coe
         raise BadInput(f"{run}: no array {array!r} (arrays: {', '.join(arrays)})")
     a = arrays[array]
     if not a.get("rate_hz") or a["rows"] < REPORT_MIN_ROWS:
-        raise BadInput(f"{run}: array {array!r} has {a['rows']} row(s); a report (Allan deviation, "
-                       f"noise fit) needs at least {REPORT_MIN_ROWS} samples at a known rate")
+        raise BadInput(f"{run}: array {array!r}: too few rows ({a['rows']}) for a report; the Allan "
+                       f"deviation and noise fit need at least {REPORT_MIN_ROWS} samples at a known rate")
     fused = [f for f in info.get("fused", []) if f.get("array") == array]
     if fused_method is None and fused:
         fused_method = fused[0]["method"]
