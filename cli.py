@@ -724,8 +724,6 @@ def main(argv: list[str] | None = None) -> None:
     """
     import warnings
 
-    from hil.paths import DISK_ERRNOS
-
     code = 0
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("default", RuntimeWarning)
@@ -746,6 +744,8 @@ def main(argv: list[str] | None = None) -> None:
             click.echo(f"hil: error: {_one_line(e)}", err=True)
             code = e.exit_code
         except OSError as e:
+            from hil.paths import DISK_ERRNOS
+
             name = e.filename if e.filename is not None else _output_arg(argv)
             where = f"{name}: " if name is not None else ""
             click.echo(f"hil: error: {where}{_one_line(e.strerror or e)}", err=True)
