@@ -135,7 +135,7 @@ def test_sweep_cli_outputs(tmp_path):
     (["--dask", "tcp://127.0.0.1:9"], "cannot reach the scheduler"),
 ])
 def test_sweep_bad_input(tmp_path, args, needle):
-    base = {"--scenario": "seed", "--n": "1", "--runs": "1", "--duration": "50ms"}
+    base = {"--scenario": "seed", "--n": "1", "--runs": "1", "--duration": "100ms"}   # past the 50 ms settle
     for k, v in zip(args[::2], args[1::2]):
         base[k] = v
     t0 = time.monotonic()
