@@ -113,11 +113,9 @@ def test_corrupt_length_field_resyncs(tmp_path):
     st = recover(bad, out)
     assert_doctor_ok(out)
     got = read_blocks(out)
-    after = ref.t_ns >= chunks[4].message_start_time
-    assert set(ref.seq[after].tolist()) <= set(got.seq.tolist())        # everything after resync
-    before = ref.t_ns <= chunks[2].message_end_time
-    assert set(ref.seq[before].tolist()) <= set(got.seq.tolist())
-    assert st.bytes_skipped >= c.chunk_length
+    # the chunk's own header gives its true length and its CRC matches: nothing is lost
+    assert np.array_equal(got.seq, ref.seq) and np.array_equal(bits(got.values), bits(ref.values))
+    assert st.bytes_skipped == 0 and st.lost_chunks == [] and st.chunks_kept == len(chunks)
 
 
 @pytest.mark.parametrize("content", [b"", b"not an mcap file at all" * 10, b"\x89MCAP0\r\n\x01"])
@@ -217,3 +215,316 @@ def test_sigint_sigterm_finalize(tmp_path, sig):
         got = concat(list(r.blocks()))
     assert got.n >= int(rep[-1, 0]) + 1                  # everything written is there
     assert np.array_equal(got.seq, np.arange(got.n))
+
+
+# -- mutants of a multi-chunk log: what recover keeps and what it says it lost ------------
+
+import contextlib
+import io
+import zlib
+
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
+
+_REC_HEAD = struct.Struct("<BQ")
+
+
+def _top_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of the top-level records of a valid MCAP file (spec layout)."""
+    out, off = [], 8
+    while off + 9 <= len(data) - 8:
+        op, n = _REC_HEAD.unpack_from(data, off)
+        out.append((off, op, 9 + n))
+        if op == 0x02:          # footer
+            break
+        off += 9 + n
+    return out
+
+
+def _chunk_messages(data: bytes, off: int, length: int):
+    """Messages of the chunk record at ``off`` (``length`` bytes in the original layout) when
+    its uncompressed data matches its CRC, else None. Independent of the project: the zstd
+    library, zlib and mcap-python's own chunk parser; the chunk's size and time fields,
+    which the CRC does not cover, are not trusted."""
+    if off + length > len(data):
+        return None
+    try:
+        c = Chunk.read(ReadDataStream(io.BytesIO(data[off + 9:off + length])))
+        if c.compression != "zstd":
+            return None
+        raw = zstandard.ZstdDecompressor().decompressobj().decompress(c.data)
+    except Exception:
+        return None
+    if zlib.crc32(raw) != c.uncompressed_crc:
+        return None
+    c.uncompressed_size = len(raw)
+    try:
+        recs = breakup_chunk(c, validate_crc=True)
+    except Exception:
+        return None
+    return [(m.channel_id, m.log_time, m.sequence, bytes(m.data)) for m in recs if isinstance(m, Message)]
+
+
+def _messages_of(path) -> list:
+    with open(path, "rb") as f:
+        return [(ch.id, m.log_time, m.sequence, bytes(m.data))
+                for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+@pytest.fixture(scope="module")
+def multichunk(tmp_path_factory):
+    """A finalized log of 16 chunks, two arrays and an event stream, with its layout."""
+    d = tmp_path_factory.mktemp("mutants")
+    p = d / "orig.mcap"
+    a = make_blocks(16, 30, 3, seed=1, array="arrA")
+    b = make_blocks(16, 30, 2, seed=2, array="arrB")
+    with LogWriter(p, autoflush=False, chunk_bytes=1500, min_block_rows=1, config_toml="k = 1\n",
+                   metadata={"bench": {"clock": "virtual"}}) as w:
+        for x, y in zip(a, b):
+            w.write_block(x)
+            w.write_block(y)
+            w.write_event(int(x.t_ns[0]), "tick", "block written", level="info")
+    data = p.read_bytes()
+    recs = _top_records(data)
+    chunks = [(o, n) for o, op, n in recs if op == 0x06]
+    msgs = {o: _chunk_messages(data, o, n) for o, n in chunks}
+    assert len(chunks) >= 16 and all(v for v in msgs.values())
+    rows = {}
+    from hil.log import decode_sample_block
+    for o, ms in msgs.items():
+        rows[o] = sum(decode_sample_block(m[3]).t_ns.shape[0] for m in ms if len(m[3]) > 200
+                      and m[0] in _sample_channels(p))
+    return {"dir": d, "data": data, "records": recs, "chunks": chunks, "messages": msgs, "rows": rows}
+
+
+def _sample_channels(p) -> set:
+    with open(p, "rb") as f:
+        s = make_reader(f).get_summary()
+    return {cid for cid, c in s.channels.items() if c.topic.startswith("/gyro/")}
+
+
+def _mutants(orig: bytes, recs, n_trunc=104, n_flip=104, n_head=104, seed=12):
+    rng = np.random.default_rng(seed)
+    size = len(orig)
+    for cut in np.sort(rng.choice(np.arange(9, size), n_trunc, replace=False)):
+        yield f"cut@{cut}", orig[:int(cut)]
+    for pos in rng.choice(np.arange(8, size), n_flip, replace=False):
+        m = bytearray(orig)
+        m[int(pos)] ^= 1 << int(rng.integers(8))
+        yield f"flip@{pos}", bytes(m)
+    for i in rng.choice(len(recs), n_head):
+        off, _, _ = recs[int(i)]
+        pos = off + int(rng.integers(9))
+        m = bytearray(orig)
+        m[pos] ^= 1 << int(rng.integers(8))
+        yield f"head@{pos}", bytes(m)
+
+
+def test_mutants_keep_every_chunk_whose_crc_verifies(multichunk, tmp_path):
+    """312 mutants (truncations, random bit flips, flips in record headers) of a finalized
+    multi-chunk log: recover keeps every message of every chunk whose data still matches its
+    CRC, invents none, names every other chunk present as lost with its true message count
+    when it reports one, and never reports an intact chunk's bytes as lost."""
+    orig, recs = multichunk["data"], multichunk["records"]
+    chunks, msgs = multichunk["chunks"], multichunk["messages"]
+    every = set().union(*map(set, msgs.values()))
+    n_cases = rows_intact = rows_kept = 0
+    worst = []
+    for name, mutant in _mutants(orig, recs):
+        n_cases += 1
+        src, out = tmp_path / "m.mcap", tmp_path / "r.mcap"
+        src.write_bytes(mutant)
+        # a chunk whose bytes are those of the original is intact (its CRC verified above)
+        intact = {o for o, n in chunks if mutant[o:o + n] == orig[o:o + n]
+                  or _chunk_messages(mutant, o, n) is not None}
+        try:
+            st = recover(src, out)
+        except BadInput:
+            # only a damaged header record with nothing after it may be refused
+            assert mutant[:8] == orig[:8] and not intact, name
+            continue
+        assert src.read_bytes() == mutant, name                         # the input is untouched
+        got = set(_messages_of(out))                                    # mcap-python reads the output
+        want = set().union(*(set(msgs[o]) for o in intact)) if intact else set()
+        assert want <= got, (name, len(want - got))
+        assert got <= every, name                                       # nothing invented
+        rows_intact += sum(multichunk["rows"][o] for o in intact)
+        rows_kept += sum(multichunk["rows"][o] for o in intact if set(msgs[o]) <= got)
+        # the report: lost chunks are exactly the damaged chunks whose header is in the file
+        lost = {c["offset"]: c for c in st.lost_chunks}
+        present = {o for o, n in chunks if o + 9 <= len(mutant)}
+        assert not (set(lost) & intact), name
+        damaged = present - intact
+        missing = {o for o in damaged if o not in lost}
+        for o in missing:     # not named as a chunk: then its bytes are inside a lost range
+            assert any(s <= o < e for s, e in st.lost_ranges), (name, o)
+        for o, c in lost.items():
+            if c["messages"] is not None:
+                assert c["messages"] == len(msgs[o]), (name, o, c)
+        for o in intact:
+            n = dict(chunks)[o]
+            assert not any(s < o + n and o < e for s, e in st.lost_ranges), (name, o, st.lost_ranges)
+        ranges = st.lost_ranges
+        assert all(0 <= s < e <= len(mutant) for s, e in ranges)
+        assert all(a[1] < b[0] for a, b in zip(ranges, ranges[1:]))
+        assert st.bytes_skipped + st.tail_bytes_lost == sum(e - s for s, e in ranges)
+        if not damaged and len(mutant) == len(orig) and name.startswith("flip"):
+            worst.append(name)
+    print(f"\n{n_cases} mutants: kept {rows_kept} of {rows_intact} rows of CRC-intact chunks")
+    assert n_cases >= 300
+    assert rows_kept == rows_intact
+
+
+# -- the damage cases of issue 12, one by one -------------------------------------------
+
+def _recover_bytes(tmp_path, data: bytes, name="bad.mcap"):
+    src, out = tmp_path / name, tmp_path / f"fixed-{name}"
+    src.write_bytes(data)
+    st = recover(src, out)
+    assert src.read_bytes() == data
+    return st, out
+
+
+def _rec(multichunk, op, k=0):
+    return [r for r in multichunk["records"] if r[1] == op][k]
+
+
+@pytest.mark.parametrize("finalized", [True, False])
+def test_chunk_opcode_flipped_to_footer_keeps_every_chunk(multichunk, tmp_path, finalized):
+    """0x06 -> 0x02 in the middle chunk used to end the scan with 'lost: nothing'."""
+    orig = multichunk["data"]
+    off, n = multichunk["chunks"][len(multichunk["chunks"]) // 2]
+    data = bytearray(orig)
+    data[off] ^= 0x04                                          # chunk 0x06 -> footer 0x02
+    if not finalized:                                          # and no summary to lean on
+        last, ln = multichunk["chunks"][-1]
+        data = data[:last + ln]
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every                    # mcap-python: all of them
+    assert st.lost_chunks == [] and st.lost_ranges == [] and "lost: nothing" in st.line()
+
+
+def test_damaged_schema_is_taken_from_the_summary(multichunk, tmp_path):
+    orig = multichunk["data"]
+    sample_schema = next((o, n) for o, op, n in multichunk["records"]
+                         if op == 0x03 and b"SampleBlock" in orig[o:o + n])
+    data = bytearray(orig)
+    i = orig.index(b"SampleBlock", sample_schema[0])
+    data[i] ^= 0x20                                            # 'S' -> 's' in the data-section copy
+    struct.pack_into("<H", data, sample_schema[0] + 9, 0)     # and an invalid schema id
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every
+    with open(out, "rb") as f:
+        names = {s.name for s in make_reader(f).get_summary().schemas.values()}
+    assert "gyrobench_msgs/msg/SampleBlock" in names
+    assert st.samples_kept == sum(multichunk["rows"].values()) and st.definitions_from_summary > 0
+    assert st.lost_ranges == [[sample_schema[0], sample_schema[0] + sample_schema[1]]]
+
+
+@pytest.mark.parametrize("finalized", [True, False])
+def test_damaged_metadata_length_loses_only_that_record(multichunk, tmp_path, finalized):
+    orig = multichunk["data"]
+    off, _, n = _rec(multichunk, 0x0C)
+    data = bytearray(orig)
+    struct.pack_into("<Q", data, off + 1, n + 1000)            # claims 1000 bytes too many
+    if not finalized:
+        last, ln = multichunk["chunks"][-1]
+        data = data[:last + ln]
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    assert st.samples_kept == sum(multichunk["rows"].values())
+    assert st.lost_ranges == [[off, off + n]] and st.bytes_skipped == n and st.lost_chunks == []
+
+
+def test_inflated_message_index_length_does_not_hide_the_next_chunk(multichunk, tmp_path):
+    orig = multichunk["data"]
+    chunks = multichunk["chunks"]
+    k = len(chunks) // 3
+    after = [r for r in multichunk["records"] if r[1] == 0x07 and chunks[k][0] < r[0] < chunks[k + 1][0]]
+    off, _, n = after[-1]
+    data = bytearray(orig)
+    struct.pack_into("<Q", data, off + 1, n - 9 + 4096)        # swallows the next chunk
+    last, ln = chunks[-1]
+    st, out = _recover_bytes(tmp_path, bytes(data[:last + ln]))   # without the summary
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every
+    assert st.lost_ranges == [[off, off + n]] and st.chunks_kept == len(chunks)
+
+
+def _crafted_huge_chunk(path, usize=1 << 30):
+    """A 40 KB file with one chunk of ``usize`` zero bytes (valid CRC) and no summary."""
+    from hil.log import MAGIC
+    comp = zstandard.ZstdCompressor(level=1).compressobj(size=usize)
+    crc, piece = 0, bytes(16 << 20)
+    payload = []
+    for _ in range(usize // len(piece)):
+        crc = zlib.crc32(piece, crc)
+        payload.append(comp.compress(piece))
+    payload.append(comp.flush())
+    payload = b"".join(payload)
+    body = struct.pack("<QQQI", 1, 2, usize, crc) + struct.pack("<I", 4) + b"zstd" + \
+        struct.pack("<Q", len(payload)) + payload
+    hdr = struct.pack("<I", 4) + b"ros2" + struct.pack("<I", 0)
+    data = MAGIC + _REC_HEAD.pack(0x01, len(hdr)) + hdr + _REC_HEAD.pack(0x06, len(body)) + body
+    path.write_bytes(data)
+    return data
+
+
+PEAK = textwrap.dedent("""
+    import resource, sys
+    sys.argv = ["hil"] + sys.argv[1:]
+    import cli
+    try:
+        cli.main(sys.argv[1:])
+    except SystemExit as e:
+        code = e.code
+    print("PEAK", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024, "CODE", code)
+""")
+
+
+def test_a_1gib_zero_chunk_is_streamed_not_held(tmp_path):
+    """recover (3.1 GB peak) and replay (2.1 GB) held the whole chunk; both stream it now."""
+    bad = tmp_path / "zero.mcap"
+    data = _crafted_huge_chunk(bad)
+    assert len(data) < 100_000
+    script = tmp_path / "peak.py"
+    script.write_text(PEAK)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for args in (["recover", str(bad), "-o", str(tmp_path / "out.mcap")], ["replay", str(bad), "--max"]):
+        r = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, env=env,
+                           timeout=300)
+        peak = int(r.stdout.split("PEAK")[1].split()[0])
+        code = int(r.stdout.split("CODE")[1].split()[0])
+        print(f"\n{args[0]} of a 1 GiB zero chunk: peak RSS {peak} MB, exit {code}: {r.stderr.strip()}")
+        assert peak < 400, peak
+        assert "Traceback" not in r.stderr
+        if args[0] == "recover":
+            assert code == 0 and "1 chunk(s)" in r.stdout
+        else:
+            assert code == 2 and len(r.stderr.strip().splitlines()) == 1 and "opcode 0x00" in r.stderr
+    assert bad.read_bytes() == data
+
+
+def test_a_block_with_empty_units_is_one_line_exit_2(tmp_path):
+    """replay and fuse crashed with `SampleBlock.units: ''` on a block of zeros."""
+    import cli
+    from hil.log import SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE, McapFileWriter
+    p = tmp_path / "units.mcap"
+    w = McapFileWriter(p)
+    sid = w.add_schema(SAMPLE_BLOCK_TYPE, "ros2msg", SAMPLE_BLOCK_MSG.encode())
+    cid = w.add_channel("/gyro/a", sid, metadata={"array": "a"})
+    w.add_message(cid, 1000, 1000, b"\x00\x01\x00\x00" + bytes(64))
+    w.finish()
+    before = p.read_bytes()
+    for args in (["replay", str(p), "--max"], ["fuse", str(p), "--method", "average", "-o",
+                                                 str(tmp_path / "f.mcap")]):
+        err = io.StringIO()
+        with pytest.raises(SystemExit) as e, contextlib.redirect_stderr(err):
+            cli.main(args)
+        lines = err.getvalue().strip().splitlines()
+        assert e.value.code == 2 and len(lines) == 1 and "not a valid sample block" in lines[0], lines
+        assert str(p) in lines[0]
+    assert p.read_bytes() == before
