@@ -186,8 +186,13 @@ def export_cmd(run: str, out: str, array, units, channels) -> None:
 @click.option("--channels", default=None, help="Comma-separated channel subset (with --array).")
 @click.option("--from", "t_from", default=None, callback=_duration, help="Start after the log start: 10s, 5m.")
 @click.option("--to", "t_to", default=None, callback=_duration, help="End after the log start.")
+@click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
+              help="Serve the blocks to Foxglove on a WebSocket (default 127.0.0.1:8765; docs/live.md).")
+@click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
+@click.option("--live-wait", default=None, callback=_duration, help="With --live: wait this long for a client first.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
-def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, as_json: bool) -> None:
+def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, as_json: bool,
+           live: str | None = None, live_allow_remote: bool = False, live_wait: float | None = None) -> None:
     """Re-emit a log's SampleBlocks in log-time order, paced at --speed (or --max)."""
     import time
 
@@ -205,13 +210,23 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
         chans = [c.strip() for c in channels.split(",")] if channels else None
         blocks = samples = 0
         span = [None, None]
+        view = _live_view(live, live_allow_remote)
+        if view is not None:
+            view.announce([array] if array else r.arrays())
+            if live_wait:
+                time.sleep(live_wait)
         wall = time.monotonic()
-        for b in r.blocks(array, chans, t0, t1, speed=None if as_fast else speed):
+        it = r.blocks(array, chans, t0, t1, speed=None if as_fast else speed)
+        if view is not None:
+            it = view.tee(it, r.events(t0, t1))
+        for b in it:
             blocks += 1
             samples += b.n * len(b.channels)
             span[0] = int(b.t_ns[0]) if span[0] is None else span[0]
             span[1] = int(b.t_ns[-1])
         wall = time.monotonic() - wall
+        if view is not None:
+            view.close()
     log_s = (span[1] - span[0]) / 1e9 if blocks else 0.0
     summary = {"version": 1, "path": run, "blocks": blocks, "channel_samples": samples,
                "log_seconds": log_s, "wall_seconds": wall, "finalized": r.finalized}
@@ -522,9 +537,12 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
                    "(default: [emulation].clock; hardware and serial arrays are always real).")
 @click.option("--fuse", "fuse_method", default=None,
               help="Fuse online with this method (average, ivw, ekf, ratekf, raw); estimates go to the log.")
+@click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
+              help="Serve decimated rates, average, estimates and events to Foxglove (default 127.0.0.1:8765).")
+@click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
-           fuse_method: str | None, as_json: bool) -> None:
+           fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False) -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
     from pathlib import Path
 
@@ -552,13 +570,19 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         from fusion.online import FusionSink
 
         sinks.append(FusionSink(fuse_method))  # the recorder logs its estimates beside the samples
+    view = _live_view(live, live_allow_remote)
+    if view is not None:
+        sinks = [view.sink(sinks[0] if sinks else None)]
     meter = BenchMeter(duration, f"record -> {out}")
+    watched = meter.wrap(sources) if view is None else view.watch(meter.wrap(sources))
     try:
-        res = run(meter.wrap(sources), out, duration, clock=VirtualClock() if kind == "virtual" else RealClock(),
+        res = run(watched, out, duration, clock=VirtualClock() if kind == "virtual" else RealClock(),
                   sinks=sinks, config_text=bench.text, config_name=Path(config).name, progress=False,
                   metadata=_record_metadata(sources, kind))
     finally:
         meter.close()
+        if view is not None:
+            view.close()
     serial = {s.name: s.counters for s in sources if hasattr(s, "counters")}
     i2c = {s.name: s.stats() for s in sources if hasattr(s, "stats")}
     iio = {s.name: s.iio_counters() for s in sources if hasattr(s, "iio_counters")}
@@ -578,6 +602,20 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         click.echo(f"{res.path}: {name}: {n} samples × {res.channels[name]} channels{extra}")
     if res.interrupted:
         click.echo(f"{res.path}: interrupted after {res.duration_s:.3f} s; the log is finalized", err=True)
+
+
+def _live_view(address: str | None, allow_remote: bool):
+    """The live view of ``--live`` (None without it); a remote address needs ``--live-allow-remote``."""
+    if address is None:
+        return None
+    from fusion.live import LiveView, bind_address
+
+    host, port, warning = bind_address(address, allow_remote)
+    if warning:
+        click.echo(warning, err=True)
+    view = LiveView(host, port)
+    click.echo(f"live view: {view.url} (Foxglove: open connection, Foxglove WebSocket)", err=True)
+    return view
 
 
 def _record_clock(option: str | None, bench, i2c) -> str:
