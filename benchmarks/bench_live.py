@@ -9,6 +9,8 @@ best wall time of each is kept; the ratio is the overhead. Every sample must
 be in the log in both runs.
 
     python benchmarks/bench_live.py [SECONDS] [REPEATS]
+
+On a busy machine the wall times move; the ratio of one process is what counts.
 """
 
 from __future__ import annotations
@@ -121,5 +123,10 @@ def main(seconds: float = 10.0, repeats: int = 3) -> float:
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    main(float(args[0]) if args else 10.0, int(args[1]) if len(args) > 1 else 3)
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("seconds", nargs="?", type=float, default=10.0, help="recorded seconds per run")
+    ap.add_argument("repeats", nargs="?", type=int, default=3, help="runs of each kind; the best is reported")
+    a = ap.parse_args()
+    main(a.seconds, a.repeats)
