@@ -189,7 +189,8 @@ def export_cmd(run: str, out: str, array, units, channels) -> None:
 @click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
               help="Serve the blocks to Foxglove on a WebSocket (default 127.0.0.1:8765; docs/live.md).")
 @click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
-@click.option("--live-wait", default=None, callback=_duration, help="With --live: wait this long for a client first.")
+@click.option("--live-wait", default=None, callback=_duration,
+              help="With --live: wait up to this long for a client to subscribe before streaming.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, as_json: bool,
            live: str | None = None, live_allow_remote: bool = False, live_wait: float | None = None) -> None:
@@ -214,7 +215,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
         if view is not None:
             view.announce([array] if array else r.arrays())
             if live_wait:
-                time.sleep(live_wait)
+                view.wait_for_client(live_wait)
         wall = time.monotonic()
         it = r.blocks(array, chans, t0, t1, speed=None if as_fast else speed)
         if view is not None:

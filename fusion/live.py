@@ -25,8 +25,9 @@ The server binds loopback unless told otherwise (:func:`bind_address`).
 from __future__ import annotations
 
 import ipaddress
-import json
 import math
+import threading
+import time
 
 import numba
 import numpy as np
@@ -276,8 +277,10 @@ class LiveView:
         self.bucket_ns = int(bucket_ns)
         self._ctx = foxglove.Context()
         self._foxglove = foxglove
+        self._subscribed = threading.Event()
         try:
-            self._server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx)
+            self._server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
+                                                 server_listener=_Listener(self._subscribed))
         except Exception as e:  # the SDK raises its own error type for bind failures
             raise BadInput(f"--live {host}:{port}: cannot serve the live view: {e}") from None
         self.host = host
@@ -315,6 +318,14 @@ class LiveView:
                 s.flush()
             s = self._streams[topic] = _Stream(self, topic, columns)
         return s
+
+    def wait_for_client(self, timeout_s: float, settle_s: float = 0.2) -> bool:
+        """Wait up to ``timeout_s`` for a client's first subscription (then ``settle_s`` for the
+        rest of its subscriptions); True if one came."""
+        if not self._subscribed.wait(timeout_s):
+            return False
+        time.sleep(settle_s)
+        return True
 
     def announce(self, arrays, methods=()) -> list[str]:
         """Advertise the topics of ``arrays`` (and their fused estimates by ``methods``) and the
@@ -397,6 +408,16 @@ class LiveView:
         for ch in self._channels.values():
             ch.close()
         self._server.stop()
+
+
+class _Listener:
+    """Server callbacks (foxglove.websocket.ServerListener): notes the first subscription."""
+
+    def __init__(self, subscribed: threading.Event) -> None:
+        self.subscribed = subscribed
+
+    def on_subscribe(self, client, channel) -> None:
+        self.subscribed.set()
 
 
 class LiveSink:

@@ -241,6 +241,7 @@ def test_client_receives_decimated_channels_within_100ms_of_arrival():
                 assert payload["channels"] == list(channels)
                 # the row's bucket was completed by the arrival of the next block
                 lags.append(wall - arrivals[log_time // BUCKET_NS + 1])
+            print(f"LAG max {max(lags) * 1e3:.1f} ms median {sorted(lags)[len(lags) // 2] * 1e3:.1f} ms over {len(lags)} rows")
             assert max(lags) < 0.100, f"max lag {max(lags) * 1e3:.1f} ms"
             # the values are the min/max reference of the samples (all buckets but the open one)
             all_v[0] = first_v
@@ -417,7 +418,7 @@ def test_cli_replay_serves_the_log_paced(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     proc = subprocess.Popen([sys.executable, "-c", "import cli; cli.main()", "replay", str(run), "--speed", "1",
-                             "--live", f"127.0.0.1:{port}", "--live-wait", "1.0"],
+                             "--live", f"127.0.0.1:{port}", "--live-wait", "30s"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         client = None
