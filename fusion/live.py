@@ -280,7 +280,7 @@ class LiveView:
         self._subscribed = threading.Event()
         try:
             self._server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
-                                                 server_listener=_Listener(self._subscribed))
+                                                 server_listener=_listener(self._subscribed))
         except Exception as e:  # the SDK raises its own error type for bind failures
             raise BadInput(f"--live {host}:{port}: cannot serve the live view: {e}") from None
         self.host = host
@@ -410,14 +410,16 @@ class LiveView:
         self._server.stop()
 
 
-class _Listener:
-    """Server callbacks (foxglove.websocket.ServerListener): notes the first subscription."""
+def _listener(subscribed: threading.Event):
+    """Server callbacks (foxglove.websocket.ServerListener, whose other callbacks do nothing):
+    notes the first subscription."""
+    from foxglove.websocket import ServerListener
 
-    def __init__(self, subscribed: threading.Event) -> None:
-        self.subscribed = subscribed
+    class Listener(ServerListener):
+        def on_subscribe(self, client, channel) -> None:
+            subscribed.set()
 
-    def on_subscribe(self, client, channel) -> None:
-        self.subscribed.set()
+    return Listener()
 
 
 class LiveSink:

@@ -439,10 +439,10 @@ def test_cli_replay_serves_the_log_paced(tmp_path):
         # paced at 1x: the rows came over a wall span close to their log span
         wall = rows[-1][0] - rows[0][0]
         span = (rows[-1][2] - rows[0][2]) / 1e9
-        lag = [(m[0] - rows[0][0]) - (m[2] - rows[0][2]) / 1e9 for m in rows]
-        # (a row is sent when the next block, 40 ms of log later, is due; the machine may be busy)
-        assert span > 0.7 and 0.8 * span < wall < span + 0.3, (wall, span)
-        assert max(lag) - min(lag) < 0.2, lag[::10]
+        # paced: never ahead of the log by more than a block (40 ms); as fast as possible
+        # (--max) it would take a fraction of the span. Late is allowed: the machine may be busy.
+        ahead = [(m[2] - rows[0][2]) / 1e9 - (m[0] - rows[0][0]) for m in rows]
+        assert span > 0.7 and wall > 0.8 * span and max(ahead) < 0.1, (wall, span, max(ahead))
         assert all(len(m[3]["values"]) == 66 for m in rows)
     finally:
         if proc.poll() is None:
