@@ -13,7 +13,7 @@ gyrobench in its test environment gets, with no conftest:
     records an emulated I2C bench on the virtual clock, like ``hil record
     CONFIG --clock virtual``, and returns the finalized log's path. Same config
     and seed give the same bits, whatever ``block`` (the recorder's poll step).
-``gyro_report(log, spec=None, array=None, fused=None, method="fit")``
+``gyro_report(log, spec=None, array=None, fused=None, method="slope")``
     the report of ``hil report`` (``GyroReport``: ``.data`` is report.json) and
     the checks of ``spec``; ``assert_spec()`` fails naming every broken limit.
     Without ``spec`` it takes the test's ``@pytest.mark.gyro_spec("file.toml")``
@@ -145,7 +145,7 @@ class GyroReport:
 
     def coefficient(self, name: str, key: str, axis: str | None = None) -> float | None:
         """One IEEE 952 coefficient (e.g. ``N_deg_per_sqrt_h``) of a series; None if not identified."""
-        method = self.data.get("coefficient_method", "fit")
+        method = self.data.get("coefficient_method", "slope")
         return self.series(name, axis)["coefficients"][method].get(key)
 
     def __repr__(self) -> str:
@@ -176,7 +176,7 @@ class GyroReport:
         return v
 
 
-def build_gyro_report(log, folder: Path, spec=None, *, array=None, fused=None, method="fit") -> GyroReport:
+def build_gyro_report(log, folder: Path, spec=None, *, array=None, fused=None, method="slope") -> GyroReport:
     """``hil report LOG -o FOLDER`` and, with ``spec``, its checks (fusion.junit.report_checks)."""
     import json
 
@@ -196,7 +196,7 @@ def build_gyro_report(log, folder: Path, spec=None, *, array=None, fused=None, m
     if spec is not None:
         spec_text = str(spec)
         limits = load_spec(load_toml(spec_text), spec_text)
-        if method != "fit" and "method" not in limits:
+        if method != "slope" and "method" not in limits:
             limits = {**limits, "method": method}
         rep.spec_path, rep.checks = spec_text, report_checks(data, limits, spec_text)
     return rep
@@ -253,11 +253,11 @@ def recorded_log(tmp_path):
 
 @pytest.fixture
 def gyro_report(tmp_path, request):
-    """Factory: ``gyro_report(log, spec=None, array=None, fused=None, method="fit")`` → GyroReport.
+    """Factory: ``gyro_report(log, spec=None, array=None, fused=None, method="slope")`` → GyroReport.
 
     Without ``spec``, the test's ``gyro_spec`` marker names it."""
 
-    def make(log, spec=None, *, array=None, fused=None, method="fit") -> GyroReport:
+    def make(log, spec=None, *, array=None, fused=None, method="slope") -> GyroReport:
         if spec is None:
             marker = request.node.get_closest_marker(MARKER)
             if marker is not None:

@@ -109,7 +109,7 @@ def report_checks(report: dict, spec: dict, where: str) -> list[Check]:
 def report_suite(report: dict, spec: dict, spec_path: str) -> Suite:
     """The test suite of one array's report against a spec."""
     props = (("log", str(report.get("log", ""))), ("array", str(report["array"])), ("spec", str(spec_path)),
-             ("coefficient_method", str(spec.get("method", report.get("coefficient_method", "fit")))))
+             ("coefficient_method", str(spec.get("method", report.get("coefficient_method", "slope")))))
     return Suite(str(report["array"]), tuple(report_checks(report, spec, spec_path)), props)
 
 

@@ -67,7 +67,7 @@ def test_readme_spec_on_the_demo_log_passes_as_junit(demo_log, tmp_path, capsys)
     props = {p.name: p.value for p in suites[0].properties()}
     assert props["spec"] == str(spec) and props["array"] == "static" and props["log"] == str(demo_log)
     avg = next(s for s in rep["series"] if s["kind"] == "average")
-    v = avg["coefficients"]["fit"]["N_deg_per_sqrt_h"]
+    v = avg["coefficients"][rep["coefficient_method"]]["N_deg_per_sqrt_h"]
     case = cases["average.z.N_deg_per_sqrt_h"]
     assert case.is_passed and case.classname == "static"
     assert f"value = {v!r}\n" in case.system_out and "limits = [max 0.12]" in case.system_out
@@ -86,7 +86,7 @@ def test_failing_spec_gives_failures_with_values_and_exit_1(demo_log, tmp_path, 
     assert code == 1
     validate(tmp_path / "results.xml")
     rep = json.loads((tmp_path / "r" / "report.json").read_text())
-    arw = {s["name"]: s["coefficients"]["fit"]["N_deg_per_sqrt_h"] for s in rep["series"] if s["kind"] == "channel"}
+    arw = {s["name"]: s["coefficients"][rep["coefficient_method"]]["N_deg_per_sqrt_h"] for s in rep["series"] if s["kind"] == "channel"}
     too_noisy = sorted(n for n, v in arw.items() if v > 0.298)
     assert 0 < len(too_noisy) < 16  # the limit splits the channels
     xml, suites, cases = cases_of(tmp_path / "results.xml")
