@@ -405,6 +405,18 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
         raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
 
 
+def _check_junit_option(junit_path, spec_path, *inputs) -> None:
+    from hil.errors import BadInput
+    from hil.paths import distinct_output
+
+    if junit_path is None:
+        return
+    if spec_path is None:
+        raise BadInput("--junit: needs --spec SPEC.toml (each limit of the spec is one test case)")
+    for src in (spec_path, *inputs):
+        distinct_output(src, junit_path)
+
+
 #: Fewest rows `hil report` accepts: the shortest Allan curve (τ0, 2τ0, 4τ0)
 #: needs 9 samples for one pair of averages at 4τ0.
 REPORT_MIN_ROWS = 9
