@@ -481,7 +481,11 @@ PEAK = textwrap.dedent("""
         cli.main(sys.argv[1:])
     except SystemExit as e:
         code = e.code
-    print("PEAK", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024, "CODE", code)
+    # VmHWM is this process's own peak: ru_maxrss survives execve(2) and so can
+    # report the parent's size (the test runner's) instead of the command's
+    hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")]
+    peak = int(hwm[0].split()[1]) // 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024
+    print("PEAK", peak, "CODE", code)
 """)
 
 
