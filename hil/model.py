@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hil.errors import BadInput
+from hil.stimulus import Constant
 
 #: Names of the nine states, in order (seed §11).
 STATE_NAMES = ("x1", "x2", "x3", "x4", "x5", "x6", "x7", "x8", "x9")
@@ -223,6 +224,9 @@ def _kernels():
     return rk4_vector, rk4_scalar
 
 
+#: Internal steps per chunk when a resting group's drive is integrated late.
+CATCH_UP_STEPS = 1 << 20
+
 #: Below this many channels in a group the scalar loop order is faster.
 SCALAR_BELOW = 8
 
@@ -302,6 +306,7 @@ class TruthModel:
             self._groups.append((idx, float(key[lo, 0]), int(axis[idx[0]]), Pg, xg))
         self.P = P
         self.step = 0  # internal steps done
+        self._stale_from = {}  # resting group -> the step its drive was last integrated to
 
     @property
     def channels(self) -> int:
@@ -324,29 +329,75 @@ class TruthModel:
         or an array float64[X, 2·n_out·nsub + 1] at :meth:`half_step_times`.
         Returns z float64[n_out, C] (and states float64[n_out, 9, C] if asked).
         """
-        t = self.half_step_times(n_out)
-        rows = self._omega_rows(omega, t)
         C = self.channels
         z = np.empty((n_out, C))
         xs = np.empty((n_out, 9, C)) if states else None
-        vector, scalar = _kernels()
-        sins = {}
-        for idx, w0, ax, Pg, xg in self._groups:
-            kernel = scalar if idx.size < SCALAR_BELOW else vector
-            zg = np.empty((n_out, idx.size))
-            xsg = np.empty((n_out if states else 0, 9, idx.size))
-            kernel(xg, Pg, sins.setdefault(w0, np.sin(w0 * t)), rows[ax], self.h, self.nsub, n_out, zg, xsg, states)
-            z[:, idx] = zg
-            if states:
-                xs[:, :, idx] = xsg
+        resting = [] if states else self._resting_groups(omega)
+        for g in resting:
+            z[:, self._groups[g][0]] = 0.0
+        live = [g for g in range(len(self._groups)) if g not in resting]
+        if live:
+            self._catch_up(live)
+            t = self.half_step_times(n_out)
+            rows = self._omega_rows(omega, t)
+            for g in live:
+                zg, xsg = self._integrate(g, t, rows, n_out, states)
+                z[:, self._groups[g][0]] = zg
+                if states:
+                    xs[:, :, self._groups[g][0]] = xsg
+        for g in resting:
+            self._stale_from.setdefault(g, self.step)
         self.step += n_out * self.nsub
         return (z, xs) if states else z
+
+    def _integrate(self, g: int, t: np.ndarray, rows: dict, n_out: int, states: bool):
+        idx, w0, ax, Pg, xg = self._groups[g]
+        vector, scalar = _kernels()
+        kernel = scalar if idx.size < SCALAR_BELOW else vector
+        zg = np.empty((n_out, idx.size))
+        xsg = np.empty((n_out if states else 0, 9, idx.size))
+        kernel(xg, Pg, np.sin(w0 * t), rows[ax], self.h, self.nsub, n_out, zg, xsg, states)
+        return zg, xsg
+
+    def _resting_groups(self, omega) -> list[int]:
+        """Groups whose output is exactly zero whatever the drive does: Ω ≡ 0 on their
+        axis for all time (a constant-zero profile of a Stimulus) and platform, sense
+        and demodulator states exactly zero. Every term of x3' … x9' is then a product
+        with a zero state or Ω (DESIGN.md §3), so RK4 keeps them at exactly 0 and z = 0:
+        such groups are not integrated. Only the drive (x1, x2) would move; it is
+        integrated later, from where it was left, if anything asks for it."""
+        if not hasattr(omega, "axis_profile"):
+            return []
+        out = []
+        for g, (_idx, _w0, ax, _Pg, xg) in enumerate(self._groups):
+            prof = omega.axis_profile(ax)
+            if isinstance(prof, Constant) and prof.value == 0.0 and not xg[2:].any():
+                out.append(g)
+        return out
+
+    def _catch_up(self, groups) -> None:
+        """Integrate the drive of resting groups over the steps they skipped (Ω = 0),
+        in the same chunks-independent way, so their state is what it would have been."""
+        for g in groups:
+            start = self._stale_from.pop(g, None)
+            if start is None:
+                continue
+            now, self.step = self.step, start
+            left = (now - start) // self.nsub
+            while left:
+                n = min(left, max(1, CATCH_UP_STEPS // self.nsub))
+                t = self.half_step_times(n)
+                self._integrate(g, t, {self._groups[g][2]: np.zeros_like(t)}, n, False)
+                self.step += n * self.nsub
+                left -= n
+            self.step = now
 
     def set_states(self, x: np.ndarray) -> None:
         """Set the state float64[9, C] in the seed's variables (x7, not u)."""
         x = np.asarray(x, np.float64)
         if x.shape != (9, self.channels):
             raise ValueError(f"TruthModel.set_states: expected shape (9, {self.channels}), got {x.shape}")
+        self._stale_from.clear()  # every state is given: nothing left to catch up
         for idx, _w0, _ax, Pg, xg in self._groups:
             xg[:] = x[:, idx]
             xg[6] = x[6, idx] - Pg[_P["b0"]] * x[4, idx]
@@ -368,6 +419,7 @@ class TruthModel:
 
     def states(self) -> np.ndarray:
         """Current state as float64[9, C] in the seed's variables (x7 restored)."""
+        self._catch_up(list(self._stale_from))
         x = np.empty((9, self.channels))
         for idx, _w0, _ax, Pg, xg in self._groups:
             x[:, idx] = xg

@@ -147,3 +147,30 @@ def test_scale_factor_does_not_depend_on_the_output_rate():
     assert scale_factor(P, 100.0) == scale_factor(P, 20_000.0)
     # 833 Hz has a slightly different step (97 steps per sample): S agrees to 1e-6.
     assert abs(scale_factor(P, 833.0) / scale_factor(P, 20_000.0) - 1) < 1e-6
+
+
+def test_resting_channels_skip_the_integration_bit_exactly(monkeypatch):
+    """Ω ≡ 0 (a constant-zero Stimulus) leaves the sense, platform and demodulator at exactly
+    zero, so those channels are not integrated. The output, and the drive state integrated
+    late when it is asked for, are the same bits as a run given Ω as a table (never skipped)."""
+    import hil.model
+    from hil.stimulus import Constant, Stimulus
+
+    monkeypatch.setattr(hil.model, "CATCH_UP_STEPS", 300)  # the late drive in several chunks
+    p = [GyroParams(), GyroParams().replace(w0=2 * math.pi * 2900.0)]  # two groups
+    stim = Stimulus(z=Constant(0.0))
+    fast = TruthModel(p, 1000.0, internal_rate=40_000.0, axis=np.array([2, 2]))
+    slow = TruthModel(p, 1000.0, internal_rate=40_000.0, axis=np.array([2, 2]))
+    z_fast = np.vstack([fast.advance(n, stim) for n in (3, 250, 1)])
+    z_slow = np.vstack([slow.advance(n, lambda t: np.zeros((3, t.size))) for n in (254,)])
+    assert np.array_equal(z_fast, z_slow) and not np.signbit(z_fast).any()
+    assert np.array_equal(fast.states(), slow.states())  # the drive caught up, bit for bit
+    # after a late catch-up the model carries on like the other one, states included
+    zf, xf = fast.advance(7, stim, states=True)
+    zs, xs = slow.advance(7, lambda t: np.zeros((3, t.size)), states=True)
+    assert np.array_equal(zf, zs) and np.array_equal(xf, xs)
+    # a non-zero rate afterwards needs the drive: it is integrated first, the same bits again
+    fast.advance(5, stim)
+    slow.advance(5, lambda t: np.zeros((3, t.size)))
+    step = Stimulus(z=Constant(0.1))
+    assert np.array_equal(fast.advance(20, step), slow.advance(20, lambda t: np.full((3, t.size), 0.1)))
