@@ -4,6 +4,7 @@ import csv
 import json
 import math
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -24,14 +25,17 @@ def test_help_is_fast_and_imports_nothing_heavy():
             "try:\n    cli.main(['--help'])\nexcept SystemExit:\n    pass\n"
             "heavy = [m for m in ('numpy', 'numba', 'scipy', 'matplotlib', 'dask') if m in sys.modules]\n"
             "print(repr(heavy))")
+    # CPU time of the child (user + system), not wall time: on a busy host the
+    # wall time measures the other jobs; the work --help does is what is asserted.
     best = math.inf
     for _ in range(3):
-        t0 = time.perf_counter()
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-        best = min(best, time.perf_counter() - t0)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        best = min(best, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
     assert out.returncode == 0
     assert out.stdout.strip().splitlines()[-1] == "[]"
-    assert best < 0.5, f"hil --help took {best:.2f} s"
+    assert best < 0.5, f"hil --help took {best:.2f} s of CPU"
 
 
 def test_model_json_and_plots(tmp_path):
