@@ -40,11 +40,9 @@ def cases_of(path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def demo_log(tmp_path_factory):
-    d = tmp_path_factory.mktemp("demo")
-    with pytest.raises(SystemExit) as e:
-        cli.main(["demo", "--out", str(d)])
-    assert e.value.code == 0
+def demo_log(demo_run):
+    d, r, _ = demo_run
+    assert r.returncode == 0, r.stderr
     return d / "demo.mcap"
 
 

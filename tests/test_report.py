@@ -158,10 +158,8 @@ def test_short_record_gives_fewer_taus(tmp_path):
     assert 1 <= len(rep["series"][0]["tau"]) <= 5
 
 
-def test_demo_runs_end_to_end_within_a_minute(tmp_path):
-    t0 = time.monotonic()
-    r = hil("demo", "--out", str(tmp_path / "demo"))
-    elapsed = time.monotonic() - t0
+def test_demo_runs_end_to_end_within_a_minute(demo_run, tmp_path):
+    demo, r, elapsed = demo_run
     assert r.returncode == 0, r.stderr
     assert elapsed <= 60.0, elapsed
     lines = r.stdout.splitlines()
@@ -184,16 +182,16 @@ def test_demo_runs_end_to_end_within_a_minute(tmp_path):
     assert table[16][3] >= 10.0
     dyn = next(line for line in lines if line.startswith("dynamic gain"))
     assert float(dyn.split("×")[1].split()[0]) == pytest.approx(table[16][3], rel=0.01)
-    page = (tmp_path / "demo" / "report" / "report.html").read_text()
+    page = (demo / "report" / "report.html").read_text()
     for png in ("seed-estimate.png", "seed-mse-vs-n.png"):
         assert f'src="{png}"' in page
-        assert (tmp_path / "demo" / "report" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    rep = json.loads((tmp_path / "demo" / "report" / "report.json").read_text())
+        assert (demo / "report" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rep = json.loads((demo / "report" / "report.json").read_text())
     jsonschema.validate(rep, SCHEMA)
     avg = next(s for s in rep["series"] if s["kind"] == "average")
     chans = [s for s in rep["series"] if s["kind"] == "channel"]
     # The README's example spec passes on the demo's log.
-    r = hil("report", str(tmp_path / "demo" / "demo.mcap"), "-o", str(tmp_path / "spec-report"),
+    r = hil("report", str(demo / "demo.mcap"), "-o", str(tmp_path / "spec-report"),
             "--spec", str(ROOT / "examples" / "spec-board.toml"))
     assert r.returncode == 0, r.stderr
     # 16 independent channels: the average's ARW is ~1/4 of a channel's.
