@@ -26,8 +26,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hil.block import SampleBlock  # noqa: E402
-from hil.log import (SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE, LogWriter, decode_sample_block,  # noqa: E402
+from hil.cdr import (SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE, decode_sample_block,  # noqa: E402
                      encode_sample_block)
+from hil.log import LogWriter  # noqa: E402
 from replay.reader import iter_blocks  # noqa: E402
 
 CHANNELS = 192

@@ -20,9 +20,9 @@ import json
 import numpy as np
 
 from hil.block import Status
-from hil.log import (ESTIMATE_BLOCK_TYPE, EVENTS_TOPIC, LOG_TYPE, RATE_BLOCK_TYPE,
-                     SAMPLE_BLOCK_TYPE, decode_estimate_block, decode_event, decode_rate_block,
-                     decode_sample_block)
+from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE,
+                     decode_estimate_block, decode_event, decode_rate_block, decode_sample_block)
+from hil.log import EVENTS_TOPIC
 from replay.reader import LogReader
 
 #: Version of the ``hil info --json`` schema.
@@ -164,7 +164,7 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
             t_max = m.log_time if t_max is None else max(t_max, m.log_time)
             kind = m.schema_name
             if kind == SAMPLE_BLOCK_TYPE:
-                s = r._decode(decode_sample_block, m)
+                s = r.decode(decode_sample_block, m)
                 st = arrays.get(s.array) or arrays.setdefault(s.array, _ArrayStats(s.array, m.channel.topic))
                 ro = order.get(m.channel.id)
                 if ro is None:
@@ -172,19 +172,19 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
                 ro.add(m.sequence, s)
                 t_max = max(t_max, int(s.t_ns[-1])) if s.t_ns.size else t_max
             elif kind == RATE_BLOCK_TYPE:
-                b = r._decode(decode_rate_block, m)
+                b = r.decode(decode_rate_block, m)
                 truth["blocks"] += 1
                 truth["samples"] += b.n
                 truth["axes"] = list(b.axes)
             elif kind == ESTIMATE_BLOCK_TYPE:
-                b = r._decode(decode_estimate_block, m)
+                b = r.decode(decode_estimate_block, m)
                 f = fused.setdefault(m.channel.topic, {"topic": m.channel.topic, "array": b.array,
                                                        "method": b.method, "axes": list(b.axes),
                                                        "blocks": 0, "samples": 0})
                 f["blocks"] += 1
                 f["samples"] += b.n
             elif kind == LOG_TYPE or m.channel.topic == EVENTS_TOPIC:
-                ev = r._decode(decode_event, m)
+                ev = r.decode(decode_event, m)
                 events["count"] += 1
                 events["by_kind"][ev.kind] = events["by_kind"].get(ev.kind, 0) + 1
                 if len(events["list"]) < MAX_LISTED:
@@ -198,7 +198,7 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
                                                if k != "array" and v.lstrip("-").isdigit()}
         messages = getattr(r, "source_messages", None) or messages  # a ROS 2 bag: its Imu messages
         finalized = r.finalized
-        reason = "" if finalized else r._f.not_finalized_reason
+        reason = "" if finalized else r.not_finalized_reason
         truncated = r.truncated_at
     return {
         "version": INFO_VERSION,

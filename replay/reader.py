@@ -24,15 +24,24 @@ from typing import Iterator
 import numpy as np
 
 from hil.block import EstimateBlock, SampleBlock, concat
+from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE, CdrError, Event,
+                     RateBlock, StoredSamples, decode_estimate_block, decode_event, decode_rate_block,
+                     decode_sample_block)
 from hil.errors import BadInput
-from hil.log import (ESTIMATE_BLOCK_TYPE, EVENTS_TOPIC, LOG_TYPE, RATE_BLOCK_TYPE,
-                     SAMPLE_BLOCK_TYPE, TRUTH_TOPIC, CdrError, Event, RateBlock,
-                     StoredSamples, decode_estimate_block, decode_event, decode_rate_block,
-                     decode_sample_block, sample_topic)
-from replay._mcap import (OP_CHANNEL, OP_CHUNK, OP_MESSAGE, OP_SCHEMA, Channel, McapError,
-                          McapFile, parse_channel, parse_message, parse_schema)
+from hil.log import EVENTS_TOPIC, TRUTH_TOPIC, sample_topic
+from hil.mcap import Channel, McapError, McapFile, Op, parse_channel, parse_message, parse_schema
 
 _DEFAULT_MARGIN_NS = 1_000_000_000
+
+
+def _define(op: int, b, schemas: dict, channels: dict) -> None:
+    """Add a Schema or Channel record's definition to ``schemas``/``channels``."""
+    if op == Op.SCHEMA:
+        s = parse_schema(b)
+        schemas[s.id] = s
+    elif op == Op.CHANNEL:
+        c = parse_channel(b)
+        channels[c.id] = c
 
 
 @dataclass(frozen=True)
@@ -57,19 +66,22 @@ class LogReader:
 
     def __init__(self, path, *, verify_crc: bool = True):
         self.path = str(path)
-        self._f = McapFile(self.path, verify_crc=verify_crc)
-        self.finalized = self._f.finalized
-        self.profile = self._f.profile
-        self.library = self._f.library
+        #: the open :class:`hil.mcap.McapFile`
+        self.container = McapFile(self.path, verify_crc=verify_crc)
+        self.finalized = self.container.finalized
+        self.profile = self.container.profile
+        self.library = self.container.library
         self.truncated_at: int | None = None
+        #: why the file counts as not finalized ("" when it is)
+        self.not_finalized_reason = self.container.not_finalized_reason
         if self.finalized:
-            self._schemas = dict(self._f.summary.schemas)
-            self._channels = dict(self._f.summary.channels)
+            self._schemas = dict(self.container.summary.schemas)
+            self._channels = dict(self.container.summary.channels)
         else:
             self._schemas, self._channels = self._linear_definitions()
 
     def close(self) -> None:
-        self._f.close()
+        self.container.close()
 
     def __enter__(self) -> "LogReader":
         return self
@@ -81,29 +93,20 @@ class LogReader:
     def _linear_definitions(self):
         schemas, channels = {}, {}
         chunk_offsets = []
-        for off, op, n in self._f.scan():
-            if op == OP_SCHEMA:
-                s = parse_schema(self._f._body(off, n))
-                schemas[s.id] = s
-            elif op == OP_CHANNEL:
-                c = parse_channel(self._f._body(off, n))
-                channels[c.id] = c
-            elif op == OP_CHUNK and not channels:
+        for off, op, n in self.container.scan():
+            if op in (Op.SCHEMA, Op.CHANNEL):
+                _define(op, self.container.body(off, n), schemas, channels)
+            elif op == Op.CHUNK and not channels:
                 chunk_offsets.append(off)
-        self.truncated_at = self._f.truncated_at
+        self.truncated_at = self.container.truncated_at
         if not channels:  # definitions inside chunks (other writers)
             for off in chunk_offsets:
                 try:
-                    records = list((op, b) for op, b in self._f.chunk_at(off) if op != OP_MESSAGE)
+                    records = list((op, b) for op, b in self.container.chunk_at(off) if op != Op.MESSAGE)
                 except McapError:
                     break
                 for op, b in records:
-                    if op == OP_SCHEMA:
-                        s = parse_schema(b)
-                        schemas[s.id] = s
-                    elif op == OP_CHANNEL:
-                        c = parse_channel(b)
-                        channels[c.id] = c
+                    _define(op, b, schemas, channels)
         return schemas, channels
 
     @property
@@ -138,7 +141,7 @@ class LogReader:
 
     def metadata(self) -> list[tuple[str, dict]]:
         """All metadata records as ``(name, {key: value})``, in file order."""
-        return self._f.metadata()
+        return self.container.metadata()
 
     def devices(self) -> list[dict]:
         """Device identity records (metadata named ``device``)."""
@@ -146,7 +149,7 @@ class LogReader:
 
     def attachments(self) -> list[dict]:
         """Attachments: dicts with name, media_type, log_time, create_time, data."""
-        return self._f.attachments()
+        return self.container.attachments()
 
     def config_toml(self) -> str | None:
         """The bench config attached to the log (first ``application/toml`` attachment)."""
@@ -171,8 +174,8 @@ class LogReader:
         """
         lo = None if t0 is None else t0 - margin_ns
         try:
-            if self.finalized and (self._f.summary.chunks or not self._f.summary.statistics
-                                   or not self._f.summary.statistics["message_count"]):
+            if self.finalized and (self.container.summary.chunks or not self.container.summary.statistics
+                                   or not self.container.summary.statistics["message_count"]):
                 yield from self._indexed(topics, lo, t1)
             else:
                 yield from self._linear(topics, lo, t1)
@@ -187,7 +190,7 @@ class LogReader:
 
     def _indexed(self, topics, lo, hi):
         wanted = self._wanted(topics)
-        chunks = sorted(self._f.summary.chunks, key=lambda c: (c.start_time, c.offset))
+        chunks = sorted(self.container.summary.chunks, key=lambda c: (c.start_time, c.offset))
         heap: list = []
         for c in chunks:
             if wanted is not None and c.channels and not wanted.intersection(c.channels):
@@ -199,8 +202,8 @@ class LogReader:
             while heap and heap[0][0] < c.start_time:
                 yield heapq.heappop(heap)[3]
             i = 0
-            for op, b in self._f.chunk_at(c.offset, c.length):
-                if op != OP_MESSAGE:
+            for op, b in self.container.chunk_at(c.offset, c.length):
+                if op != Op.MESSAGE:
                     continue
                 cid, seq, lt, pt, payload = parse_message(b)
                 if (wanted is not None and cid not in wanted) or (lo is not None and lt < lo) \
@@ -215,7 +218,7 @@ class LogReader:
 
     def _linear(self, topics, lo, hi):
         topics = None if topics is None else set(topics)
-        f = self._f
+        f = self.container
 
         def keep(cid, lt):
             ch = self._channels.get(cid)
@@ -223,28 +226,14 @@ class LogReader:
                 (lo is None or lt >= lo) and (hi is None or lt < hi)
 
         for off, op, n in f.scan():
-            if op == OP_SCHEMA:
-                s = parse_schema(f._body(off, n))
-                self._schemas[s.id] = s
-            elif op == OP_CHANNEL:
-                c = parse_channel(f._body(off, n))
-                self._channels[c.id] = c
-            elif op == OP_MESSAGE:
-                cid, seq, lt, pt, payload = parse_message(f._body(off, n))
-                if keep(cid, lt):
-                    yield self._mk(cid, seq, lt, pt, payload)
-            elif op == OP_CHUNK:
-                for op2, b in f.iter_chunk(f._body(off, n), off):
-                    if op2 == OP_SCHEMA:
-                        s = parse_schema(b)
-                        self._schemas[s.id] = s
-                    elif op2 == OP_CHANNEL:
-                        c = parse_channel(b)
-                        self._channels[c.id] = c
-                    elif op2 == OP_MESSAGE:
-                        cid, seq, lt, pt, payload = parse_message(b)
-                        if keep(cid, lt):
-                            yield self._mk(cid, seq, lt, pt, payload)
+            records = f.iter_chunk(f.body(off, n), off) if op == Op.CHUNK else ((op, f.body(off, n)),)
+            for op2, b in records:
+                if op2 == Op.MESSAGE:
+                    cid, seq, lt, pt, payload = parse_message(b)
+                    if keep(cid, lt):
+                        yield self._mk(cid, seq, lt, pt, payload)
+                else:
+                    _define(op2, b, self._schemas, self._channels)
         self.truncated_at = f.truncated_at
 
     # -- typed iterators ------------------------------------------------------
@@ -258,7 +247,9 @@ class LogReader:
                     m = _DEFAULT_MARGIN_NS
         return m or _DEFAULT_MARGIN_NS
 
-    def _decode(self, fn, m: RawMessage):
+    def decode(self, fn, m: RawMessage):
+        """``fn(m.data)`` (a :mod:`hil.cdr` decoder); a message that does not decode is a
+        :class:`BadInput` naming the file, topic and log time."""
         try:
             return fn(m.data)
         except CdrError as e:
@@ -282,7 +273,7 @@ class LogReader:
         topics = [sample_topic(a) for a in arrays]
         for m in self.messages(topics, t0, t1, self._margin(topics)):
             if m.schema_name == SAMPLE_BLOCK_TYPE:
-                yield self._decode(decode_sample_block, m), m
+                yield self.decode(decode_sample_block, m), m
 
     def blocks(self, array: str | None = None, channels=None, t0: int | None = None,
                t1: int | None = None, speed: float | None = None) -> Iterator[SampleBlock]:
@@ -292,23 +283,15 @@ class LogReader:
         a time window in ns; blocks are cut to it. ``speed``: pace the
         blocks at ``speed`` x real time (None: as fast as possible).
         """
-        if channels is not None and array is None and len(self.arrays()) > 1:
-            raise BadInput(f"{self.path}: name the array to select channels from "
-                           f"(arrays: {', '.join(self.arrays())})")
+        check_channel_pick(self.path, self.arrays(), array, channels)
         it = (self._block(s, m) for s, m in self.stored_blocks(array, t0, t1))
-        it = _window(it, t0, t1)
-        if channels is not None:
-            channels = tuple(channels)
-            it = (b.select(channels) for b in it)
-        if speed is not None:
-            it = pace(it, speed)
-        return it
+        return shape_blocks(_window(it, t0, t1), channels, speed)
 
     def truth(self, t0: int | None = None, t1: int | None = None) -> Iterator[RateBlock]:
         """Blocks of the true rate Ω (``/truth``), in log-time order."""
         for m in self.messages([TRUTH_TOPIC], t0, t1, self._margin([TRUTH_TOPIC])):
             if m.schema_name == RATE_BLOCK_TYPE:
-                b = self._decode(decode_rate_block, m)
+                b = self.decode(decode_rate_block, m)
                 yield from _window((RateBlock(b.axes, b.t_ns, b.values, m.publish_time, b.units),), t0, t1)
 
     def estimates(self, array: str | None = None, method: str | None = None,
@@ -321,7 +304,7 @@ class LogReader:
         if not topics:
             return
         for m in self.messages(topics, t0, t1, self._margin(topics)):
-            b = self._decode(decode_estimate_block, m)
+            b = self.decode(decode_estimate_block, m)
             b = EstimateBlock(b.array, b.method, b.axes, b.t_ns, b.value, b.var, m.publish_time)
             yield from _window((b,), t0, t1)
 
@@ -329,7 +312,21 @@ class LogReader:
         """Events (``/events``), in log-time order."""
         topics = [c.topic for c in self._channels.values() if self.schema_name(c) == LOG_TYPE]
         for m in self.messages(topics or [EVENTS_TOPIC], t0, t1):
-            yield self._decode(decode_event, m)
+            yield self.decode(decode_event, m)
+
+
+def check_channel_pick(path, arrays, array, channels) -> None:
+    """A channel selection needs the array named when the log has several."""
+    if channels is not None and array is None and len(arrays) > 1:
+        raise BadInput(f"{path}: name the array to select channels from (arrays: {', '.join(arrays)})")
+
+
+def shape_blocks(blocks, channels=None, speed: float | None = None):
+    """``blocks`` cut to ``channels`` (names, in that order) and paced at ``speed`` x real time."""
+    if channels is not None:
+        channels = tuple(channels)
+        blocks = (b.select(channels) for b in blocks)
+    return blocks if speed is None else pace(blocks, speed)
 
 
 def _window(it, t0, t1):

@@ -35,20 +35,17 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from hil.errors import BadInput
-from hil.log import (MAGIC, OP_ATTACHMENT_INDEX, OP_CHUNK_INDEX, OP_DATA_END, OP_FOOTER, OP_HEADER,
-                     OP_MESSAGE_INDEX, OP_METADATA_INDEX, OP_STATISTICS, OP_SUMMARY_OFFSET,
-                     SAMPLE_BLOCK_TYPE, CdrError, McapFileWriter, decode_sample_block)
-from replay._mcap import (MAX_CHUNK_BYTES, OP_ATTACHMENT, OP_CHANNEL, OP_CHUNK, OP_MESSAGE, OP_METADATA,
-                          OP_SCHEMA, McapError, McapFile, _Buf, parse_attachment, parse_channel,
-                          parse_message, parse_metadata, parse_schema)
+from hil.cdr import SAMPLE_BLOCK_TYPE, CdrError, decode_sample_block
+from hil.mcap import (MAX_CHUNK_BYTES, Fields, McapError, McapFile, McapFileWriter, Op,
+                      parse_attachment, parse_channel, parse_message, parse_metadata, parse_schema)
 
 _WINDOW = 8 << 20
 #: Records the resync may land on: each has a check strong enough that a
 #: random byte pattern (compressed data) does not pass it.
-_RESYNC_OPS = np.array([OP_SCHEMA, OP_CHANNEL, OP_CHUNK, OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA,
-                        OP_DATA_END], np.uint8)
+_RESYNC_OPS = np.array([Op.SCHEMA, Op.CHANNEL, Op.CHUNK, Op.MESSAGE_INDEX, Op.ATTACHMENT, Op.METADATA,
+                        Op.DATA_END], np.uint8)
 #: Summary-section records: valid framing is enough to step over them.
-_INDEX_OPS = {OP_CHUNK_INDEX, OP_ATTACHMENT_INDEX, OP_METADATA_INDEX, OP_STATISTICS, OP_SUMMARY_OFFSET}
+_INDEX_OPS = {Op.CHUNK_INDEX, Op.ATTACHMENT_INDEX, Op.METADATA_INDEX, Op.STATISTICS, Op.SUMMARY_OFFSET}
 _ENCODINGS = ("ros2msg", "ros2idl", "protobuf", "jsonschema", "flatbuffer", "ros1msg", "omgidl", "")
 _COMPRESSIONS = ("zstd", "lz4", "")
 _FOOTER_BYTES = 9 + 20 + 8
@@ -135,19 +132,19 @@ class _Footer:
 
     def __init__(self, src: McapFile):
         self.summary_start = None
-        if src.size < src.data_start + _FOOTER_BYTES or not src._magic_at(src.size - 8):
+        if src.size < src.data_start + _FOOTER_BYTES or not src.magic_at(src.size - 8):
             return
         src.f.seek(src.size - _FOOTER_BYTES)
         raw = src.f.read(29)
         op, length = struct.unpack_from("<BQ", raw)
         s_start = struct.unpack_from("<Q", raw, 9)[0]
-        if op == OP_FOOTER and length == 20 and src.data_start <= s_start <= src.size - _FOOTER_BYTES:
+        if op == Op.FOOTER and length == 20 and src.data_start <= s_start <= src.size - _FOOTER_BYTES:
             self.summary_start = s_start
             self.offset = src.size - _FOOTER_BYTES
 
 
 def _summary_records(src: McapFile, start: int, end: int):
-    """``(op, _Buf)`` of the summary records that frame correctly (best effort, no CRC)."""
+    """``(op, Fields)`` of the summary records that frame correctly (best effort, no CRC)."""
     src.f.seek(start)
     body = src.f.read(end - start)
     o = 0
@@ -155,13 +152,13 @@ def _summary_records(src: McapFile, start: int, end: int):
         op, n = struct.unpack_from("<BQ", body, o)
         if n > len(body) - o - 9:
             return
-        yield op, _Buf(body, o + 9, o + 9 + n, start, src.path)
+        yield op, Fields(body, o + 9, o + 9 + n, start, src.path)
         o += 9 + n
 
 
 # -- validation of one record ------------------------------------------------------
 
-def _chunk_header(b: _Buf, strict: bool = False):
+def _chunk_header(b: Fields, strict: bool = False):
     """Header fields of a chunk body if its layout is self-consistent, else None.
 
     ``strict`` (resync) also wants start time <= end time; the times are outside
@@ -186,7 +183,7 @@ def _printable(*texts: str) -> bool:
     return all(t.isprintable() and "\ufffd" not in t for t in texts)
 
 
-def _message_index_ok(b: _Buf, strict: bool = True) -> int | None:
+def _message_index_ok(b: Fields, strict: bool = True) -> int | None:
     """Number of entries of a well-formed message index body, else None (``strict``: the
     entries must also be in time order with offsets inside a chunk)."""
     if b.end - b.o < 6:
@@ -212,19 +209,19 @@ def _valid(src: McapFile, off: int, op: int, length: int, strict: bool) -> objec
     """
     if length > src.size - off - 9:
         return None
-    if op == OP_DATA_END:
+    if op == Op.DATA_END:
         return True if length == 4 else None
     if op in _INDEX_OPS:
         return None if strict else True
-    if op == OP_MESSAGE and not strict:
+    if op == Op.MESSAGE and not strict:
         return True if length >= 22 else None
-    if op not in (OP_SCHEMA, OP_CHANNEL, OP_CHUNK, OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA):
+    if op not in (Op.SCHEMA, Op.CHANNEL, Op.CHUNK, Op.MESSAGE_INDEX, Op.ATTACHMENT, Op.METADATA):
         return None
-    if op == OP_CHUNK and length > MAX_CHUNK_BYTES + 64:
+    if op == Op.CHUNK and length > MAX_CHUNK_BYTES + 64:
         return None
-    b = src._body(off, length)
+    b = src.body(off, length)
     try:
-        if op == OP_CHUNK:
+        if op == Op.CHUNK:
             if _chunk_header(b, strict) is None:
                 return None
             b.o = 0
@@ -234,22 +231,22 @@ def _valid(src: McapFile, off: int, op: int, length: int, strict: bool) -> objec
                 return "crc"
             b.o = 0
             return b, data
-        if op == OP_MESSAGE_INDEX:
+        if op == Op.MESSAGE_INDEX:
             return _message_index_ok(b, strict)
-        if op == OP_SCHEMA:
+        if op == Op.SCHEMA:
             s = parse_schema(b)
             ok = b.o == b.end and s.id > 0 and s.encoding in _ENCODINGS and _printable(s.name) and s.name
             return s if ok else None
-        if op == OP_CHANNEL:
+        if op == Op.CHANNEL:
             c = parse_channel(b)
             ok = (b.o == b.end and c.topic and _printable(c.topic, c.message_encoding)
                   and len(c.message_encoding) < 32 and all(_printable(k, v) for k, v in c.metadata.items()))
             return c if ok else None
-        if op == OP_METADATA:
+        if op == Op.METADATA:
             name, md = parse_metadata(b)
             ok = b.o == b.end and _printable(name) and all(_printable(k) for k in md)
             return (name, md) if ok else None
-        if op == OP_ATTACHMENT:
+        if op == Op.ATTACHMENT:
             a = parse_attachment(b)
             if b.end - b.o != 4:
                 return None
@@ -325,7 +322,7 @@ class _Recoverer:
         if s is not None and s.name == SAMPLE_BLOCK_TYPE:
             self.sample_cids.add(c.id)
 
-    def message(self, b: _Buf) -> None:
+    def message(self, b: Fields) -> None:
         cid, seq, lt, pt, data = parse_message(b)
         if cid not in self.channels and cid in self.spare_channels:
             self.channel(self.spare_channels[cid])
@@ -347,11 +344,11 @@ class _Recoverer:
         kept = self.stats.messages_kept
         try:
             for op2, b2 in self.src.iter_chunk(body, off, data, trust_size=False):
-                if op2 == OP_SCHEMA:
+                if op2 == Op.SCHEMA:
                     self.schema(parse_schema(b2))
-                elif op2 == OP_CHANNEL:
+                elif op2 == Op.CHANNEL:
                     self.channel(parse_channel(b2))
-                elif op2 == OP_MESSAGE:
+                elif op2 == Op.MESSAGE:
                     self.message(b2)
         except McapError as e:
             # the CRC matched the writer's bytes: a chunk the writer framed badly
@@ -381,23 +378,23 @@ class _Recoverer:
         return lc
 
     def handle(self, off: int, op: int, length: int, value) -> None:
-        if op != OP_MESSAGE_INDEX:
+        if op != Op.MESSAGE_INDEX:
             self.last_lost = None
-        if op == OP_SCHEMA:
+        if op == Op.SCHEMA:
             self.schema(value)
-        elif op == OP_CHANNEL:
+        elif op == Op.CHANNEL:
             self.channel(value)
-        elif op == OP_MESSAGE:
-            self.message(self.src._body(off, length))
-        elif op == OP_CHUNK:
+        elif op == Op.MESSAGE:
+            self.message(self.src.body(off, length))
+        elif op == Op.CHUNK:
             self.chunk(off, value)
-        elif op == OP_MESSAGE_INDEX:
+        elif op == Op.MESSAGE_INDEX:
             if self.last_lost is not None:
                 self.last_lost.messages = (self.last_lost.messages or 0) + int(value)
-        elif op == OP_METADATA:
+        elif op == Op.METADATA:
             self.out.add_metadata(*value)
             self.stats.metadata_kept += 1
-        elif op == OP_ATTACHMENT:
+        elif op == Op.ATTACHMENT:
             a = value
             self.out.add_attachment(a["name"], a["data"], a["media_type"], a["log_time"], a["create_time"])
             self.stats.attachments_kept += 1
@@ -412,15 +409,15 @@ def _load_summary(src: McapFile, rec: _Recoverer, footer: _Footer) -> list:
     verified = src.summary is not None
     for op, b in _summary_records(src, footer.summary_start, footer.offset):
         try:
-            if op == OP_SCHEMA:
+            if op == Op.SCHEMA:
                 s = parse_schema(b)
                 if s.id > 0 and s.encoding in _ENCODINGS and _printable(s.name):
                     (rec.schema(s) if verified else rec.spare_schemas.setdefault(s.id, s))
-            elif op == OP_CHANNEL:
+            elif op == Op.CHANNEL:
                 c = parse_channel(b)
                 if c.topic and _printable(c.topic, c.message_encoding):
                     (rec.channel(c) if verified else rec.spare_channels.setdefault(c.id, c))
-            elif op == OP_CHUNK_INDEX and verified:
+            elif op == Op.CHUNK_INDEX and verified:
                 t0, t1, coff, clen = b.u64(), b.u64(), b.u64(), b.u64()
                 mlen = b.u32()
                 mend = b.o + mlen
@@ -459,7 +456,7 @@ def _data_limit(src: McapFile, footer: _Footer) -> int:
     s = footer.summary_start
     if s is not None and s - 13 >= src.data_start:
         src.f.seek(s - 13)
-        if struct.unpack("<BQ", src.f.read(9)) == (OP_DATA_END, 4):
+        if struct.unpack("<BQ", src.f.read(9)) == (Op.DATA_END, 4):
             return s
     return src.size
 
@@ -476,7 +473,7 @@ def _repair_chunk(src: McapFile, off: int):
         return None
     rlen = struct.unpack_from("<Q", head, 32 + n)[0]
     length = 28 + 4 + n + 8 + rlen
-    v = _valid(src, off, OP_CHUNK, length, strict=False)
+    v = _valid(src, off, Op.CHUNK, length, strict=False)
     return (length, v) if v is not None and not isinstance(v, str) else None
 
 
@@ -512,20 +509,20 @@ def _recover(src: McapFile, in_path: str, out_path: str, quiet: bool) -> Recover
         while off < limit:
             left = limit - off
             if left < 9:
-                if not (left == 8 and src._magic_at(off)):
+                if not (left == 8 and src.magic_at(off)):
                     ranges.append([off, limit])
                 break
             src.f.seek(off)
             op, length = struct.unpack("<BQ", src.f.read(9))
-            value = _valid(src, off, op, length, strict=False) if op not in (OP_HEADER, OP_FOOTER) else None
-            if op == OP_MESSAGE and (index or rec.kept_chunks or rec.lost):
+            value = _valid(src, off, op, length, strict=False) if op not in (Op.HEADER, Op.FOOTER) else None
+            if op == Op.MESSAGE and (index or rec.kept_chunks or rec.lost):
                 # a chunked file has no top-level messages: this is a damaged opcode
                 value = None
             if value is None or isinstance(value, str):
                 fixed = _repair_chunk(src, off)
                 if fixed is not None:
-                    op, (length, value) = OP_CHUNK, fixed
-                elif op == OP_CHUNK and length > left - 9 and limit == src.size:
+                    op, (length, value) = Op.CHUNK, fixed
+                elif op == Op.CHUNK and length > left - 9 and limit == src.size:
                     rec.lose_chunk(off, 9 + length, "cut off by the end of the file")
                 elif isinstance(value, str) or off in indexed:
                     # a chunk whose layout is right but whose data is not (or one the index names)
@@ -540,7 +537,7 @@ def _recover(src: McapFile, in_path: str, out_path: str, quiet: bool) -> Recover
                     break
                 off = nxt
                 continue
-            if op == OP_DATA_END and (limit == footer.summary_start or _data_crc_ok(src, off)):
+            if op == Op.DATA_END and (limit == footer.summary_start or _data_crc_ok(src, off)):
                 break
             rec.handle(off, op, length, value)
             off += 9 + length
@@ -564,7 +561,7 @@ def _chunks_not_reached(src: McapFile, rec: _Recoverer, index: list, ranges: lis
         inside = next((r for r in ranges if r[0] <= coff < r[1]), None)
         if inside is None and coff not in rec.lost:
             continue
-        value = _valid(src, coff, OP_CHUNK, clen - 9, strict=False) if coff + clen <= src.size else None
+        value = _valid(src, coff, Op.CHUNK, clen - 9, strict=False) if coff + clen <= src.size else None
         if value is not None and not isinstance(value, str):
             rec.chunk(coff, value)
             if coff in rec.kept_chunks:
@@ -581,7 +578,7 @@ def _chunks_not_reached(src: McapFile, rec: _Recoverer, index: list, ranges: lis
                     break
                 src.f.seek(mo)
                 op, length = struct.unpack("<BQ", src.f.read(9))
-                cnt = _message_index_ok(src._body(mo, length)) if op == OP_MESSAGE_INDEX and \
+                cnt = _message_index_ok(src.body(mo, length)) if op == Op.MESSAGE_INDEX and \
                     length <= src.size - mo - 9 else None
                 if cnt is None:
                     n = None

@@ -20,7 +20,7 @@ Messages are built a whole sample block at a time: the CDR layout of an Imu
 message is fixed once the frame id is known, so a topic's messages are rows of
 one numpy record array (a template row plus the stamp, the rates and the
 covariance diagonal written as columns), merged in log-time order and handed to
-:meth:`hil.log.McapFileWriter.add_message_records`. Memory is bounded by a
+:meth:`hil.mcap.McapFileWriter.add_message_records`. Memory is bounded by a
 block; no Python runs per sample.
 """
 
@@ -33,8 +33,10 @@ import numba
 import numpy as np
 
 from hil.block import STATES_SUFFIX, Status
+from hil.cdr import ros2msg_text
 from hil.errors import BadInput
-from hil.log import LIBRARY, McapFileWriter, OP_MESSAGE
+from hil.log import LIBRARY, PROFILE
+from hil.mcap import MESSAGE_HEAD_LEN, McapFileWriter, Op
 
 # ---------------------------------------------------------------------------
 # The message type, as data
@@ -51,12 +53,10 @@ ROSBAG2_VERSION = 9
 #: it against rosbags' own ``hash_rihs01``.
 IMU_RIHS01 = "RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b"
 
-_SEP = "=" * 80
-
 # The .msg files of ROS 2 Jazzy (common_interfaces sensor_msgs, std_msgs,
-# geometry_msgs; rcl_interfaces builtin_interfaces), concatenated with the
-# '=' separator and 'MSG:' lines the way rosbag2 stores a ros2msg schema.
-IMU_MSG = f"""\
+# geometry_msgs; rcl_interfaces builtin_interfaces), joined the way rosbag2
+# stores a ros2msg schema (hil.cdr.ros2msg_text).
+IMU_MSG = ros2msg_text("""\
 # This is a message to hold data from an IMU (Inertial Measurement Unit)
 #
 # Accelerations should be in m/s^2 (not in g's), and rotational velocity should be in rad/sec
@@ -82,8 +82,8 @@ float64[9] angular_velocity_covariance # Row major about x, y, z axes
 geometry_msgs/Vector3 linear_acceleration
 float64[9] linear_acceleration_covariance # Row major x, y z
 
-{_SEP}
-MSG: std_msgs/Header
+""", [
+    ("std_msgs/Header", """\
 # Standard metadata for higher-level stamped data types.
 # This is generally used to communicate timestamped data
 # in a particular coordinate frame.
@@ -94,8 +94,8 @@ builtin_interfaces/Time stamp
 # Transform frame with which this data is associated.
 string frame_id
 
-{_SEP}
-MSG: builtin_interfaces/Time
+"""),
+    ("builtin_interfaces/Time", """\
 # This message communicates ROS Time defined here:
 # https://design.ros2.org/articles/clock_and_time.html
 
@@ -104,12 +104,12 @@ int32 sec
 
 # The nanoseconds component, valid in the range [0, 1e9), to be added to the seconds component.
 # e.g.
-# The time -1.7 seconds is represented as {{sec: -2, nanosec: 3e8}}
-# The time 1.7 seconds is represented as {{sec: 1, nanosec: 7e8}}
+# The time -1.7 seconds is represented as {sec: -2, nanosec: 3e8}
+# The time 1.7 seconds is represented as {sec: 1, nanosec: 7e8}
 uint32 nanosec
 
-{_SEP}
-MSG: geometry_msgs/Quaternion
+"""),
+    ("geometry_msgs/Quaternion", """\
 # This represents an orientation in free space in quaternion form.
 
 float64 x 0
@@ -117,8 +117,8 @@ float64 y 0
 float64 z 0
 float64 w 1
 
-{_SEP}
-MSG: geometry_msgs/Vector3
+"""),
+    ("geometry_msgs/Vector3", """\
 # This represents a vector in free space.
 
 # This is semantically different than a point.
@@ -128,7 +128,8 @@ MSG: geometry_msgs/Vector3
 float64 x
 float64 y
 float64 z
-"""
+"""),
+])
 
 AXES = ("x", "y", "z")
 
@@ -136,7 +137,7 @@ AXES = ("x", "y", "z")
 #: 8-aligned end of the header): orientation (4 f8), its covariance (9 f8),
 #: angular_velocity (3 f8), covariance, linear_acceleration, covariance.
 _ORI, _ORI_COV, _AV, _AV_COV, _LA, _LA_COV, _BODY_END = 0, 32, 104, 128, 200, 224, 296
-_MSG_HEAD = 31  # MCAP Message record: opcode u8, length u64, channel u16, sequence u32, log/publish u64
+_MSG_HEAD = MESSAGE_HEAD_LEN  # MCAP Message record: opcode u8, length u64, channel u16, sequence u32, log/publish u64
 _CDR_HEAD = 4   # encapsulation 00 01 00 00 (CDR little endian)
 
 
@@ -186,7 +187,7 @@ class ImuLayout:
             "offsets": [11, 15, 23, 35, 39, b + _AV, b + _AV_COV, b + _AV_COV + 32, b + _AV_COV + 64],
             "itemsize": self.size})
         t = bytearray(self.size)
-        t[0] = OP_MESSAGE
+        t[0] = Op.MESSAGE
         t[1:9] = int(22 + payload).to_bytes(8, "little")
         t[9:11] = self.channel_id.to_bytes(2, "little")
         t[31:35] = b"\x00\x01\x00\x00"
@@ -292,7 +293,7 @@ class Ros2ImuBag:
                            "(a rosbag2 export writes a new directory)")
         self.path.mkdir(parents=True, exist_ok=True)
         self.file = f"{self.path.name}_0.mcap"
-        self._w = McapFileWriter(self.path / self.file, library=f"{LIBRARY} ros2-imu",
+        self._w = McapFileWriter(self.path / self.file, profile=PROFILE, library=f"{LIBRARY} ros2-imu",
                                  compression=self.compression, level=1)
         self._sid = self._w.add_schema(IMU_TYPE, "ros2msg", IMU_MSG.encode())
         self.t_min: int | None = None

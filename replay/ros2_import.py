@@ -35,10 +35,11 @@ import numba
 import numpy as np
 
 from hil.block import SampleBlock, Status
+from hil.cdr import SAMPLE_BLOCK_TYPE, decode_sample_block, encode_sample_block
 from hil.errors import BadInput
-from hil.log import SAMPLE_BLOCK_TYPE, encode_sample_block, sample_topic
-from replay._mcap import Channel, McapFile
-from replay.reader import LogReader, RawMessage, pace
+from hil.log import sample_topic
+from hil.mcap import Channel
+from replay.reader import LogReader, RawMessage, check_channel_pick, shape_blocks
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
@@ -243,10 +244,6 @@ def _decode_imu(d, off, ln, stamp, rate, cov0):  # pragma: no cover - compiled
 # ---------------------------------------------------------------------------
 
 
-class _NoFooter:
-    not_finalized_reason = ""
-
-
 class ImuBagReader:
     """A ROS 2 IMU bag read as a gyrobench log (the :class:`LogReader` interface).
 
@@ -255,6 +252,7 @@ class ImuBagReader:
     """
 
     finalized = True
+    not_finalized_reason = ""
     truncated_at = None
     #: Imu messages decoded by the last pass over the samples.
     source_messages = 0
@@ -271,7 +269,6 @@ class ImuBagReader:
             raise BadInput(f"{self.path}: no sensor_msgs/msg/Imu topics (and no gyrobench arrays)")
         with LogReader(self.files[0]) as r:
             self.profile, self.library = r.profile, r.library
-        self._f = _NoFooter()
         self._axes: dict[str, tuple[int, ...]] = {}
         self._zero_stamps: dict[str, bool] = {}
         self._probe()
@@ -377,22 +374,19 @@ class ImuBagReader:
                 yield from self._file_rows(r, f, cids, want)
 
     def _file_rows(self, r: LogReader, f: Path, cids: dict, want: np.ndarray):
-        mf = McapFile(f)
-        try:
-            chunks = sorted(mf.summary.chunks, key=lambda c: (c.start_time, c.offset)) if mf.finalized else []
-            if mf.finalized and chunks:
-                for c in chunks:
-                    if c.channels and not any(ch in cids for ch in c.channels):
-                        continue
-                    data, _, _ = mf.chunk_data(c.offset, c.length)
-                    d = np.frombuffer(data, np.uint8)
-                    cid, lt, off, ln, bad = _scan_chunk(d, want)
-                    if bad >= 0:
-                        raise BadInput(f"{f}: chunk at byte {c.offset}: record at +{bad} is malformed")
-                    yield from self._decoded(f, d, cids, cid, lt, off, ln)
-                return
-        finally:
-            mf.close()
+        mf = r.container
+        chunks = sorted(mf.summary.chunks, key=lambda c: (c.start_time, c.offset)) if mf.finalized else []
+        if mf.finalized and chunks:
+            for c in chunks:
+                if c.channels and not any(ch in cids for ch in c.channels):
+                    continue
+                data, _, _ = mf.chunk_data(c.offset, c.length)
+                d = np.frombuffer(data, np.uint8)
+                cid, lt, off, ln, bad = _scan_chunk(d, want)
+                if bad >= 0:
+                    raise BadInput(f"{f}: chunk at byte {c.offset}: record at +{bad} is malformed")
+                yield from self._decoded(f, d, cids, cid, lt, off, ln)
+            return
         # not finalized or not chunked: messages one by one, decoded in batches
         batch: list = []
         for m in r.messages(list(set(cids.values()))):
@@ -507,16 +501,9 @@ class ImuBagReader:
     def blocks(self, array: str | None = None, channels=None, t0: int | None = None,
                t1: int | None = None, speed: float | None = None) -> Iterator[SampleBlock]:
         """As :meth:`LogReader.blocks`."""
-        if channels is not None and array is None and len(self.arrays()) > 1:
-            raise BadInput(f"{self.path}: name the array to select channels from "
-                           f"(arrays: {', '.join(self.arrays())})")
+        check_channel_pick(self.path, self.arrays(), array, channels)
         it = (b for b in (_cut(b, t0, t1) for b in self.sample_blocks(array)) if b is not None)
-        if channels is not None:
-            channels = tuple(channels)
-            it = (b.select(channels) for b in it)
-        if speed is not None:
-            it = pace(it, speed)
-        return it
+        return shape_blocks(it, channels, speed)
 
     def messages(self, topics=None, t0: int | None = None, t1: int | None = None,
                  margin_ns: int = 0) -> Iterator[RawMessage]:
@@ -530,13 +517,11 @@ class ImuBagReader:
                              memoryview(encode_sample_block(b)))
 
     def stored_blocks(self, array: str | None = None, t0: int | None = None, t1: int | None = None):
-        from hil.log import decode_sample_block
-
         topics = None if array is None else [sample_topic(array)]
         for m in self.messages(topics, t0, t1):
             yield decode_sample_block(m.data), m
 
-    def _decode(self, fn, m: RawMessage):
+    def decode(self, fn, m: RawMessage):
         return fn(m.data)
 
     def truth(self, t0=None, t1=None):

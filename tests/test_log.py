@@ -13,12 +13,13 @@ from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 from hil.block import EstimateBlock, SampleBlock, concat
+from hil import cdr as C
 from hil import log as L
 from loghelpers import assert_doctor_ok, bits, make_blocks
 
 
 def _ros_decode(type_name, data):
-    return generate_dynamic(type_name, L.SCHEMAS[type_name])[type_name](data)
+    return generate_dynamic(type_name, C.SCHEMAS[type_name])[type_name](data)
 
 
 @pytest.mark.parametrize("names", [("a",), ("bb", "c"), ("abc", "defg", "h"), ("g00.x", "g00.y", "g00.z", "g01.x"),
@@ -34,8 +35,8 @@ def test_sample_block_cdr_decodes_with_mcap_ros2(names, array, n):
                     rng.integers(-2**31, 2**31 - 1, size=(n, c), dtype=np.int32),
                     rng.integers(0, 256, size=(n, c), dtype=np.uint8),
                     np.arange(5, 5 + n, dtype=np.int64), 0, "rad/s")
-    data = L.encode_sample_block(b)
-    m = _ros_decode(L.SAMPLE_BLOCK_TYPE, data)
+    data = C.encode_sample_block(b)
+    m = _ros_decode(C.SAMPLE_BLOCK_TYPE, data)
     assert m.header.stamp.sec == 1_700_000_000 and m.header.stamp.nanosec == 123_456_789
     assert m.header.frame_id == array and m.array == array
     assert tuple(m.channels) == names and m.units == "rad/s"
@@ -47,36 +48,36 @@ def test_sample_block_cdr_decodes_with_mcap_ros2(names, array, n):
         else np.array_equal(np.array(m.status, np.uint8), b.status.ravel())
     assert np.array_equal(np.array(m.seq, np.int64), b.seq)
     # and the other way: mcap_ros2's encoding decodes with ours, bit for bit
-    enc = serialize_dynamic(L.SAMPLE_BLOCK_TYPE, L.SAMPLE_BLOCK_MSG)[L.SAMPLE_BLOCK_TYPE]
+    enc = serialize_dynamic(C.SAMPLE_BLOCK_TYPE, C.SAMPLE_BLOCK_MSG)[C.SAMPLE_BLOCK_TYPE]
     theirs = enc({"header": {"stamp": {"sec": 1_700_000_000, "nanosec": 123_456_789}, "frame_id": array},
                   "array": array, "channels": list(names), "units": "rad/s", "n_samples": n,
                   "n_channels": c, "t_ns": t.tolist(), "values": b.values.ravel().tolist(),
                   "raw": b.raw.ravel().tolist(), "status": b.status.ravel().tolist(),
                   "seq": b.seq.tolist()})
     assert bytes(theirs) == data
-    s = L.decode_sample_block(theirs)
+    s = C.decode_sample_block(theirs)
     assert np.array_equal(bits(s.values), bits(b.values)) and s.channels == names
 
 
 def test_rate_estimate_and_log_cdr_match_mcap_ros2():
     rng = np.random.default_rng(3)
     t = np.arange(11, dtype=np.int64) * 50_000 + 7
-    rb = L.RateBlock(("z",), t, rng.normal(size=(11, 1)))
-    m = _ros_decode(L.RATE_BLOCK_TYPE, L.encode_rate_block(rb))
+    rb = C.RateBlock(("z",), t, rng.normal(size=(11, 1)))
+    m = _ros_decode(C.RATE_BLOCK_TYPE, C.encode_rate_block(rb))
     assert m.axes == ["z"] and np.array_equal(np.array(m.values), rb.values.ravel())
     assert np.array_equal(np.array(m.t_ns), t)
     eb = EstimateBlock("arr0", "ekf", ("x", "y", "z"), t, rng.normal(size=(11, 3)), rng.random((11, 3)))
-    m = _ros_decode(L.ESTIMATE_BLOCK_TYPE, L.encode_estimate_block(eb))
+    m = _ros_decode(C.ESTIMATE_BLOCK_TYPE, C.encode_estimate_block(eb))
     assert (m.array, m.method, list(m.axes)) == ("arr0", "ekf", ["x", "y", "z"])
     assert np.array_equal(np.array(m.values), eb.value.ravel())
     assert np.array_equal(np.array(m.variance), eb.var.ravel())
-    back = L.decode_estimate_block(L.encode_estimate_block(eb))
+    back = C.decode_estimate_block(C.encode_estimate_block(eb))
     assert np.array_equal(back.var, eb.var) and back.axes == eb.axes
-    ev = L.Event(3_000_000_001, "fifo_overflow", "g03 FIFO overflow, 12 samples lost", "error", "arr0/g03")
-    m = _ros_decode(L.LOG_TYPE, L.encode_event(ev))
+    ev = C.Event(3_000_000_001, "fifo_overflow", "g03 FIFO overflow, 12 samples lost", "error", "arr0/g03")
+    m = _ros_decode(C.LOG_TYPE, C.encode_event(ev))
     assert (m.stamp.sec, m.stamp.nanosec, m.level) == (3, 1, 40)
     assert (m.name, m.msg, m.function, m.file, m.line) == ("arr0/g03", ev.text, "fifo_overflow", "", 0)
-    assert L.decode_event(L.encode_event(ev)) == ev
+    assert C.decode_event(C.encode_event(ev)) == ev
 
 
 def _write_full(path, blocks, **kw):

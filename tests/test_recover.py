@@ -292,7 +292,7 @@ def multichunk(tmp_path_factory):
     msgs = {o: _chunk_messages(data, o, n) for o, n in chunks}
     assert len(chunks) >= 16 and all(v for v in msgs.values())
     rows = {}
-    from hil.log import decode_sample_block
+    from hil.cdr import decode_sample_block
     for o, ms in msgs.items():
         rows[o] = sum(decode_sample_block(m[3]).t_ns.shape[0] for m in ms if len(m[3]) > 200
                       and m[0] in _sample_channels(p))
@@ -456,7 +456,7 @@ def test_inflated_message_index_length_does_not_hide_the_next_chunk(multichunk, 
 
 def _crafted_huge_chunk(path, usize=1 << 30):
     """A 40 KB file with one chunk of ``usize`` zero bytes (valid CRC) and no summary."""
-    from hil.log import MAGIC
+    from hil.mcap import MAGIC
     comp = zstandard.ZstdCompressor(level=1).compressobj(size=usize)
     crc, piece = 0, bytes(16 << 20)
     payload = []
@@ -515,7 +515,8 @@ def test_a_1gib_zero_chunk_is_streamed_not_held(tmp_path):
 def test_a_block_with_empty_units_is_one_line_exit_2(tmp_path):
     """replay and fuse crashed with `SampleBlock.units: ''` on a block of zeros."""
     import cli
-    from hil.log import SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE, McapFileWriter
+    from hil.cdr import SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE
+    from hil.mcap import McapFileWriter
     p = tmp_path / "units.mcap"
     w = McapFileWriter(p)
     sid = w.add_schema(SAMPLE_BLOCK_TYPE, "ros2msg", SAMPLE_BLOCK_MSG.encode())
