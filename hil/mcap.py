@@ -68,6 +68,7 @@ FOOTER_LEN = 9 + 20
 #: Bytes of a Message record before its payload (opcode, length, channel, sequence, times).
 MESSAGE_HEAD_LEN = 31
 
+_U8 = struct.Struct("<B")
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
@@ -107,11 +108,6 @@ def record(op: int, body: bytes) -> bytes:
     return _REC.pack(op, len(body)) + body
 
 
-def record_head(data, offset: int = 0) -> tuple[int, int]:
-    """``(opcode, length)`` of the record that starts at ``offset`` of ``data``."""
-    return _REC.unpack_from(data, offset)
-
-
 class Fields:
     """Bounds-checked little-endian field reader over a record body.
 
@@ -133,29 +129,23 @@ class Fields:
             raise McapError(self.path, self.base + self.o,
                             f"{what} needs {n} bytes but the record has {self.end - self.o} left")
 
-    def u8(self) -> int:
-        self._need(1, "u8")
-        v = self.d[self.o]
-        self.o += 1
+    def _num(self, st: struct.Struct, what: str) -> int:
+        self._need(st.size, what)
+        v = st.unpack_from(self.d, self.o)[0]
+        self.o += st.size
         return v
+
+    def u8(self) -> int:
+        return self._num(_U8, "u8")
 
     def u16(self) -> int:
-        self._need(2, "u16")
-        v = _U16.unpack_from(self.d, self.o)[0]
-        self.o += 2
-        return v
+        return self._num(_U16, "u16")
 
     def u32(self) -> int:
-        self._need(4, "u32")
-        v = _U32.unpack_from(self.d, self.o)[0]
-        self.o += 4
-        return v
+        return self._num(_U32, "u32")
 
     def u64(self) -> int:
-        self._need(8, "u64")
-        v = _U64.unpack_from(self.d, self.o)[0]
-        self.o += 8
-        return v
+        return self._num(_U64, "u64")
 
     def raw(self, n: int, what: str = "bytes"):
         self._need(n, what)
@@ -995,29 +985,27 @@ class McapFile:
             o += 9 + n
 
     # -- metadata and attachments -------------------------------------------
+    def _indexed_records(self, op: int, index: list, parse) -> list:
+        """``parse`` of every ``op`` record: through the summary's index when the file
+        has one, else by a scan of the data section."""
+        if self.summary is not None and (index or self.summary.statistics):
+            return [parse(self.record(o, op, n)[1]) for o, n in index]
+        return [parse(self.body(off, n)) for off, op2, n in self.scan() if op2 == op]
+
     def metadata(self) -> list[tuple[str, dict]]:
-        if self.summary is not None and (self.summary.metadata or self.summary.statistics):
-            return [parse_metadata(self.record(o, Op.METADATA, n)[1]) for o, n in self.summary.metadata]
-        out = []
-        for off, op, n in self.scan():
-            if op == Op.METADATA:
-                out.append(parse_metadata(self.body(off, n)))
-        return out
+        """Every Metadata record as ``(name, {key: value})``, in file order."""
+        return self._indexed_records(Op.METADATA, self.summary.metadata if self.summary else [],
+                                     parse_metadata)
 
     def attachments(self) -> list[dict]:
-        if self.summary is not None and (self.summary.attachments or self.summary.statistics):
-            return [parse_attachment(self.record(o, Op.ATTACHMENT, n)[1]) for o, n in self.summary.attachments]
-        out = []
-        for off, op, n in self.scan():
-            if op == Op.ATTACHMENT:
-                out.append(parse_attachment(self.body(off, n)))
-        return out
-
+        """Every Attachment (see :func:`parse_attachment`), in file order."""
+        return self._indexed_records(Op.ATTACHMENT, self.summary.attachments if self.summary else [],
+                                     parse_attachment)
 
 
 
 __all__ = ["MAGIC", "Op", "McapFileWriter", "McapFile", "McapError", "Fields", "Schema", "Channel",
-           "ChunkInfo", "Summary", "record", "record_head", "pack_string", "pack_map",
+           "ChunkInfo", "Summary", "record", "pack_string", "pack_map",
            "message_head", "parse_message", "parse_schema", "parse_channel", "parse_metadata",
            "parse_attachment", "parse_chunk_head", "parse_chunk_index", "parse_statistics",
            "MAX_CHUNK_BYTES", "STREAM_CHUNK_BYTES", "CHUNK_OPS", "FOOTER_LEN", "MESSAGE_HEAD_LEN"]

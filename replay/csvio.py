@@ -21,16 +21,18 @@ rad/s when read as SampleBlocks, so exporting in deg/s is exact too.
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import math
 import re
+import warnings
 
 import numpy as np
 
 from hil.block import Status
 from hil.errors import BadInput
 from hil.log import DEFAULT_BLOCK_NS, LogWriter
-from hil.paths import csv_rows
+from hil.paths import check_output, csv_rows, input_file, writing
 from replay.reader import LogReader
 
 CSV_UNITS = ("deg/s", "rad/s")
@@ -44,8 +46,6 @@ CSV_ENCODING = "utf-8-sig"
 
 def _check_text(path: str) -> None:
     """One line for a file that is not UTF-8 text (an MCAP log, a Latin-1 export)."""
-    import codecs
-
     with open(path, "rb") as f:
         head = f.read(8)
         if head == b"\x89MCAP0\r\n":
@@ -114,7 +114,6 @@ def _locate_error(path: str, start: int, names: list[str], delimiter: str, tcol:
 def read_csv(csv_path, *, rate: float | None = None, units: str | None = None,
              t0_ns: int = 0, delimiter: str = ","):
     """Parse a CSV in the documented layout: ``(channels, t_ns, values, units, decl)``."""
-    from hil.paths import input_file
 
     path = input_file(csv_path, "CSV")
     _check_text(path)
@@ -148,7 +147,6 @@ def read_csv(csv_path, *, rate: float | None = None, units: str | None = None,
     first = 1 if tcol else 0
     kw = dict(delimiter=delimiter, skiprows=hline + 1, comments="#", ndmin=2, encoding=CSV_ENCODING)
     try:
-        import warnings
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             values = np.loadtxt(path, dtype=np.float64, usecols=range(first, len(names)), **kw)
@@ -212,7 +210,6 @@ def import_csv(csv_path, out_path, *, rate: float | None = None, units: str | No
 
     NaN cells become samples with the MISSING status bit.
     """
-    from hil.paths import check_output
 
     check_output(out_path, [csv_path])
     channels, t_ns, values, units, decl = read_csv(csv_path, rate=rate, units=units,
@@ -238,7 +235,6 @@ def export_csv(log_path, csv_path, *, array: str | None = None, channels=None,
     deg/s import exports as deg/s, bit for bit). ``reader``: an open reader to
     use instead of opening ``log_path`` (e.g. a ROS 2 IMU bag, replay.ros2_import).
     """
-    from hil.paths import check_output, writing
 
     check_output(csv_path, [log_path])
     rows = 0

@@ -28,16 +28,18 @@ whose channel definition was lost.
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from hil.errors import BadInput
 from hil.cdr import SAMPLE_BLOCK_TYPE, CdrError, decode_sample_block
+from hil.errors import BadInput
 from hil.mcap import (MAX_CHUNK_BYTES, Fields, McapError, McapFile, McapFileWriter, Op,
                       parse_attachment, parse_channel, parse_message, parse_metadata, parse_schema)
+from hil.paths import check_output, input_file
 
 _WINDOW = 8 << 20
 #: Records the resync may land on: each has a check strong enough that a
@@ -117,8 +119,6 @@ def _open(path: str) -> McapFile:
             raise
     src = McapFile.__new__(McapFile)    # magic good, header record damaged
     src.path, src.verify_crc = path, True
-    import os
-
     src.size = os.path.getsize(path)
     src.f = open(path, "rb")
     src.profile, src.library = "", ""
@@ -439,7 +439,6 @@ def recover(in_path, out_path, *, quiet: bool = True) -> RecoverStats:
     Raises :class:`BadInput` when the input is not an MCAP file at all
     (empty, bad magic, nothing that validates after the magic).
     """
-    from hil.paths import check_output, input_file
 
     in_path, out_path = input_file(in_path, "log"), str(out_path)
     check_output(out_path, [in_path])

@@ -32,11 +32,14 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from hil.block import STATES_SUFFIX, Status
+from hil.block import STATES_SUFFIX, Status, concat
 from hil.cdr import ros2msg_text
 from hil.errors import BadInput
 from hil.log import LIBRARY, PROFILE
 from hil.mcap import MESSAGE_HEAD_LEN, McapFileWriter, Op
+from hil.model import scale_factor
+from replay.align import follow
+from replay.reader import LogReader
 
 # ---------------------------------------------------------------------------
 # The message type, as data
@@ -438,9 +441,6 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
     ``batch_messages``: messages encoded per step (default BATCH_MESSAGES).
     Returns a summary: output, array, topics with their message counts.
     """
-    from replay.align import follow
-    from replay.reader import LogReader
-
     own = reader is None
     r = LogReader(log_path) if own else reader
     try:
@@ -483,7 +483,6 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
             values = block.values
             if block.units == "z":
                 if scale is None:
-                    from hil.model import scale_factor
                     scale = scale_factor()
                 values = values / scale
             rates = [device_rates(values, block.status, devs[d]) for d in lays]
@@ -525,7 +524,6 @@ BATCH_MESSAGES = 1 << 16
 
 def batched(blocks, rows: int):
     """Join consecutive SampleBlocks into blocks of at least ``rows`` rows."""
-    from hil.block import concat
 
     pend, n = [], 0
     for b in blocks:
