@@ -14,6 +14,7 @@ makes SIGINT/SIGTERM close the file cleanly.
 from __future__ import annotations
 
 import contextlib
+import heapq
 import re
 import signal
 import threading
@@ -45,6 +46,9 @@ MIN_BLOCK_ROWS = 32
 MAX_BLOCK_NS = 500_000_000
 #: Default flush interval (log time and wall time).
 DEFAULT_FLUSH_S = 0.5
+#: Messages held back for log-time order beyond this many bytes are written at once
+#: (a topic that stopped must not make the writer buffer the others without bound).
+MAX_HELD_BYTES = 16 << 20
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -52,6 +56,18 @@ _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 def sample_topic(array: str) -> str:
     """Topic of an array's sample blocks: ``/gyro/<array>``."""
     return SAMPLES_PREFIX + array
+
+
+def metadata_name(kind: str, key: str) -> str:
+    """Name of one of several metadata records of a kind: ``device/g03``, ``losses/arr0``
+    (unique names, so ``mcap get metadata --name`` finds each one)."""
+    return f"{kind}/{key}"
+
+
+def metadata_kind(name: str) -> str:
+    """The kind of a metadata record: ``device`` for ``device/g03`` (and for the plain
+    ``device`` of logs written before the names were unique)."""
+    return name.split("/", 1)[0]
 
 
 def fused_topic(array: str, method: str) -> str:
@@ -69,7 +85,7 @@ def _check_name(kind: str, name: str) -> str:
 class _Stream:
     """Re-blocking state of one topic: pending rows not yet sent as a message."""
 
-    __slots__ = ("cid", "key", "pending", "wall", "recv", "count", "block_ns")
+    __slots__ = ("cid", "key", "pending", "wall", "recv", "count", "block_ns", "horizon", "seen")
 
     def __init__(self, cid: int, key) -> None:
         self.cid = cid
@@ -79,6 +95,8 @@ class _Stream:
         self.wall = 0.0         # monotonic time the oldest pending row arrived
         self.recv = 0
         self.count = 0
+        self.horizon = 0        # no later message of this topic has a log time before this
+        self.seen = 0.0         # monotonic time of the last write to this topic
 
 
 class LogWriter:
@@ -127,17 +145,29 @@ class LogWriter:
         self._streams: dict[str, _Stream] = {}
         self._events_cid: int | None = None
         self._chunk_wall: float | None = None
+        # messages waiting for log-time order: (log_time, order, cid, publish, parts, size, wall)
+        self._held: list[tuple] = []
+        self._held_bytes = 0
+        self._order = 0
+        self._last_log_time = 0
+        self._first: tuple[int, float] | None = None   # first log time written to, its wall time
+        self._newest = 0
         self.samples_written = 0
         self.closed = False
         now = time.time_ns()
         self._mcap.add_metadata("gyrobench", {
             "format": "gyrobench-log", "format_version": str(FORMAT_VERSION),
             "block_ns": str(self.block_ns), "created_unix_ns": str(now)})
-        for dev in devices:
+        names: set[str] = set()
+        for i, dev in enumerate(devices):
             d = {str(k): (",".join(map(str, v)) if isinstance(v, (list, tuple)) else
                           (hex(v) if k in ("address", "who_am_i") and isinstance(v, int) else str(v)))
                  for k, v in dev.items()}
-            self._mcap.add_metadata("device", d)
+            name = metadata_name("device", d.get("name") or str(i))
+            if name in names:
+                name = f"{name}.{i}"
+            names.add(name)
+            self._mcap.add_metadata(name, d)
         for name, md in (metadata or {}).items():
             self._mcap.add_metadata(str(name), {str(k): str(v) for k, v in md.items()})
         if config_toml is not None:
@@ -277,7 +307,11 @@ class LogWriter:
             if self._events_cid is None:
                 self._events_cid = self._mcap.add_channel(EVENTS_TOPIC, self._schema(LOG_TYPE), MESSAGE_ENCODING)
             out = event_parts(ev)
-            self._message(self._events_cid, ev.t_ns, recv_ns or time.time_ns(), out.parts, out.size())
+            # an event reported after later samples were written keeps its time in ``stamp``
+            # and is logged at the latest log time, so that log time never goes back
+            self._message(self._events_cid, max(ev.t_ns, self._last_log_time), recv_ns or time.time_ns(),
+                          out.parts, out.size())
+            self._release()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Add a metadata record (e.g. a device found after the start)."""
@@ -294,29 +328,38 @@ class LogWriter:
         t = cols[0]
         if np.any(t < 0):
             raise ValueError("timestamps must be >= 0 ns")
+        recv = int(recv_ns)
+        old = 0                      # rows that were pending, received at st.recv
         if st.pending:
+            old = sum(p[0].shape[0] for p in st.pending)
             st.pending.append(cols)
             cols = tuple(np.concatenate(parts) for parts in zip(*st.pending))
             st.pending = []
             t = cols[0]
         else:
             st.wall = time.monotonic()
-        st.recv = max(st.recv, int(recv_ns))
+            st.recv = 0
         if st.block_ns is None:
             st.block_ns = self._grid_for(t)
         g = t // (st.block_ns or self.block_ns)
         cuts = np.flatnonzero(g[1:] != g[:-1]) + 1
         start = 0
+        prev = st.recv
         for stop in cuts.tolist():
+            # a message's publish time: when the last of its rows was received
+            st.recv = prev if stop <= old else max(prev, recv) if start < old else recv
             self._send(st, tuple(a[start:stop] for a in cols))
             start = stop
+        st.recv = max(prev, recv) if start < old else recv
         st.pending = [tuple(a[start:] for a in cols)]
+        st.seen = time.monotonic()
         if start:
-            st.wall = time.monotonic()
-        # at least one chunk per flush_s of log time
-        c0 = self._mcap.chunk_start_time
-        if c0 is not None and t[-1] - c0 >= self.flush_ns:
-            self._flush_all(stale_only=True)
+            st.wall = st.seen
+        st.horizon = int(t[start]) if start < t.shape[0] else int(t[-1]) + 1
+        if self._first is None:
+            self._first = (int(t[0]), st.seen)
+        self._newest = max(self._newest, int(t[-1]))
+        self._release()
         self._maybe_flush()
 
     def _grid_for(self, t: np.ndarray) -> int | None:
@@ -340,6 +383,7 @@ class LogWriter:
             st.pending = []
             if cols[0].shape[0]:
                 self._send(st, cols)
+                st.horizon = int(cols[0][-1]) + 1
 
     def _send(self, st: _Stream, cols: tuple) -> None:
         topic_kind = st.key
@@ -360,11 +404,42 @@ class LogWriter:
         return self._mcap.channels[st.cid][3]["array"]
 
     def _message(self, cid: int, log_time: int, publish: int, parts, size) -> None:
-        if self._mcap.chunk_pending == 0:
-            self._chunk_wall = time.monotonic()
-        self._mcap.add_message(cid, log_time, publish, parts, size=size)
-        if self._mcap.chunk_pending == 0:
-            self._chunk_wall = None
+        """Queue a message; :meth:`_release` writes the queue in log-time order."""
+        heapq.heappush(self._held, (log_time, self._order, cid, publish, parts, size, time.monotonic()))
+        self._order += 1
+        self._held_bytes += size
+
+    def _horizon(self) -> int:
+        """Log time before which every topic has sent all its messages: the least
+        ``horizon`` of the topics written to in the last ``flush_s`` of wall time (a
+        stalled topic does not hold the others back). Nothing is released in the
+        first ``flush_s`` of log and wall time, so topics that start one write later
+        (truth after the first block, estimates after the first fused block) are
+        merged in order from their first message."""
+        now = time.monotonic()
+        if self._first is not None and self._newest - self._first[0] < self.flush_ns \
+                and now - self._first[1] < self.flush_s:
+            return -1
+        live = [st.horizon for st in self._streams.values() if now - st.seen < self.flush_s]
+        return min(live) if live else 1 << 63
+
+    def _release(self, everything: bool = False) -> None:
+        """Write the held messages whose log time is before the horizon, in log-time
+        order, starting a new chunk when the open one would span ``flush_s`` of log time."""
+        limit = 1 << 63 if everything else self._horizon()
+        held, m = self._held, self._mcap
+        while held and (held[0][0] < limit or self._held_bytes > MAX_HELD_BYTES):
+            log_time, _, cid, publish, parts, size, wall = heapq.heappop(held)
+            self._held_bytes -= size
+            c0 = m.chunk_start_time
+            if c0 is not None and log_time - c0 >= self.flush_ns:
+                m.flush_chunk()
+            if m.chunk_pending == 0:
+                self._chunk_wall = wall
+            m.add_message(cid, log_time, publish, parts, size=size)
+            if m.chunk_pending == 0:
+                self._chunk_wall = None
+            self._last_log_time = max(self._last_log_time, log_time)
 
     def _maybe_flush(self) -> None:
         m = self._mcap
@@ -379,6 +454,7 @@ class LogWriter:
         for st in self._streams.values():
             if st.pending and (not stale_only or now - st.wall >= self.flush_s):
                 self._emit_pending(st)
+        self._release(everything=not stale_only)
         self._mcap.flush_chunk()
         self._chunk_wall = None
 
@@ -390,6 +466,7 @@ class LogWriter:
                     return
                 now = time.monotonic()
                 stale = any(st.pending and now - st.wall >= self.flush_s for st in self._streams.values())
+                stale = stale or bool(self._held) and now - min(h[6] for h in self._held) >= self.flush_s
                 if stale or (self._chunk_wall is not None and now - self._chunk_wall >= self.flush_s):
                     self._flush_all(stale_only=True)
 

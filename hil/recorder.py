@@ -40,7 +40,7 @@ import time
 from dataclasses import dataclass, field
 
 from hil.errors import DeviceError
-from hil.log import Event, LogWriter, finalize_on_signals
+from hil.log import Event, LogWriter, finalize_on_signals, metadata_name
 from hil.progress import Progress
 
 
@@ -215,7 +215,7 @@ def _log_losses(log: LogWriter, result: RecordResult, sources) -> None:
         c = {k: int(v) for k, v in counters().items()}
         name = getattr(src, "name", "")
         result.losses[name] = c
-        log.add_metadata("losses", {"array": name, **{k: str(v) for k, v in c.items()}})
+        log.add_metadata(metadata_name("losses", name), {"array": name, **{k: str(v) for k, v in c.items()}})
 
 
 def _drops(result: RecordResult) -> str:

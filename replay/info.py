@@ -22,7 +22,7 @@ import numpy as np
 from hil.block import Status
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE,
                      decode_estimate_block, decode_event, decode_rate_block, decode_sample_block)
-from hil.log import EVENTS_TOPIC
+from hil.log import EVENTS_TOPIC, metadata_kind
 from replay.reader import LogReader
 
 #: Version of the ``hil info --json`` schema.
@@ -193,7 +193,7 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
         for ro in order.values():
             ro.close()
         for name, d in meta:
-            if name == "losses" and d.get("array") in arrays:
+            if metadata_kind(name) == "losses" and d.get("array") in arrays:
                 arrays[d["array"]].recorder = {k: int(v) for k, v in d.items()
                                                if k != "array" and v.lstrip("-").isdigit()}
         messages = getattr(r, "source_messages", None) or messages  # a ROS 2 bag: its Imu messages
@@ -218,7 +218,7 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
         "truth": truth if truth["blocks"] else None,
         "fused": list(fused.values()),
         "events": events,
-        "metadata": [{"name": n, "data": d} for n, d in meta if n not in ("device", "losses")],
+        "metadata": [{"name": n, "data": d} for n, d in meta if metadata_kind(n) not in ("device", "losses")],
         "attachments": atts,
     }
 

@@ -28,7 +28,7 @@ from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOC
                      RateBlock, StoredSamples, decode_estimate_block, decode_event, decode_rate_block,
                      decode_sample_block)
 from hil.errors import BadInput
-from hil.log import EVENTS_TOPIC, TRUTH_TOPIC, sample_topic
+from hil.log import EVENTS_TOPIC, TRUTH_TOPIC, metadata_kind, sample_topic
 from hil.mcap import Channel, McapError, McapFile, Op, parse_channel, parse_message, parse_schema
 
 _DEFAULT_MARGIN_NS = 1_000_000_000
@@ -144,8 +144,8 @@ class LogReader:
         return self.container.metadata()
 
     def devices(self) -> list[dict]:
-        """Device identity records (metadata named ``device``)."""
-        return [d for name, d in self.metadata() if name == "device"]
+        """Device identity records (metadata ``device/<name>``)."""
+        return [d for name, d in self.metadata() if metadata_kind(name) == "device"]
 
     def attachments(self) -> list[dict]:
         """Attachments: dicts with name, media_type, log_time, create_time, data."""

@@ -9,7 +9,9 @@ stays bounded: blocks are streamed.
 
 from __future__ import annotations
 
-from hil.log import LogWriter
+import heapq
+
+from hil.log import LogWriter, metadata_kind
 
 
 def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header",
@@ -25,20 +27,32 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
     distinct_output(in_path, out_path)
     counts = {"blocks": 0, "samples": 0, "truth": 0, "events": 0, "estimates": 0}
     with open_log(in_path, topics, stamp=stamp, as_array=as_array) as r:
-        meta = {name: md for name, md in r.metadata() if name not in ("device", "gyrobench")}
+        meta = {name: md for name, md in r.metadata() if metadata_kind(name) not in ("device", "gyrobench")}
         atts = [(a["name"], a["data"], a["media_type"]) for a in r.attachments()]
         with LogWriter(out_path, devices=r.devices(), metadata=meta, attachments=atts) as w:
-            for tb in r.truth():
-                w.write_truth(tb.t_ns, tb.values, axes=tb.axes, recv_ns=tb.recv_ns)
-                counts["truth"] += tb.n
-            for ev in r.events():
-                w.write_event(ev.t_ns, ev.kind, ev.text, level=ev.level, source=ev.source)
-                counts["events"] += 1
-            for eb in r.estimates():
-                if eb.method not in drop_methods:
-                    w.write_estimate_block(eb)
+            def copy(item) -> None:
+                kind, x = item[1], item[2]
+                if kind == 0:
+                    w.write_truth(x.t_ns, x.values, axes=x.axes, recv_ns=x.recv_ns)
+                    counts["truth"] += x.n
+                elif kind == 1:
+                    w.write_event(x.t_ns, x.kind, x.text, level=x.level, source=x.source)
+                    counts["events"] += 1
+                else:
+                    w.write_estimate_block(x)
+
+            # truth, events and kept estimates go in beside the blocks of the same time,
+            # so the new log is written in log-time order (docs/log-format.md)
+            others = heapq.merge(((int(tb.t_ns[0]), 0, tb) for tb in r.truth()),
+                                 ((ev.t_ns, 1, ev) for ev in r.events()),
+                                 ((int(eb.t_ns[0]), 2, eb) for eb in r.estimates()
+                                  if eb.method not in drop_methods), key=lambda x: (x[0], x[1]))
+            nxt = next(others, None)
             info = [(a, len(r.array_channels(a))) for a in r.arrays()]
             for block in r.blocks():
+                while nxt is not None and nxt[0] <= block.t_ns[-1]:
+                    copy(nxt)
+                    nxt = next(others, None)
                 w.write_block(block)
                 counts["blocks"] += 1
                 counts["samples"] += block.n
@@ -46,6 +60,9 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
                     for est in sink.process(block):
                         w.write_estimate_block(est)
                         counts["estimates"] += est.n
+            while nxt is not None:
+                copy(nxt)
+                nxt = next(others, None)
             for sink in sinks:
                 for est in getattr(sink, "flush", lambda: [])():
                     w.write_estimate_block(est)

@@ -122,7 +122,7 @@ def test_written_file_passes_doctor_and_stock_reader(tmp_path):
     assert np.array_equal(bits(np.concatenate(vals)), bits(ref.values))
     assert seqs == ref.seq.tolist()
     assert atts["bench.toml"].data == b"[bench]\nname = 'x'\n" and atts["notes.txt"].data == b"hello"
-    dev = [m.metadata for m in meta if m.name == "device"][0]
+    dev = [m.metadata for m in meta if m.name == "device/g00"][0]
     assert dev["part"] == "mpu6050" and dev["address"] == "0x68" and dev["odr_hz"] == "1000"
     assert len(t) == ref.n
 
