@@ -97,17 +97,10 @@ class Fuser:
             if units != "z":
                 raise BadInput(f"method 'ekf' filters the demodulator output z; array {array!r} has units {units!r}")
             engine = settings.pop("engine", "numba")
-            from fusion.ekf import EKFSettings, SeedEKF
+            from fusion.ekf import EKFSettings, make_ekf
 
             base = EKFSettings().replace(**settings) if settings else EKFSettings()
-            if engine == "numba":
-                self.filters = [SeedEKF(self.sample_rate, base) for _ in self.avg.axes]
-            elif engine == "filterpy":
-                from fusion.ekf_filterpy import SeedEKFReference
-
-                self.filters = [SeedEKFReference(self.sample_rate, base) for _ in self.avg.axes]
-            else:
-                raise BadInput(f"EKF engine {engine!r}: expected 'numba' or 'filterpy'")
+            self.filters = [make_ekf(self.sample_rate, base, engine=engine) for _ in self.avg.axes]
         elif method == "ratekf":
             from fusion.ratekf import RateKF
 

@@ -74,217 +74,20 @@ lag) and ``Ω̂ = x̂6`` (the platform rate state; no lag).
 
 from __future__ import annotations
 
-import dataclasses
-import logging
-import math
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from hil.errors import BadInput
-from hil.model import GyroParams, drive_steady_state, param_matrix, scale_factor
 
-log = logging.getLogger("fusion.ekf")
+from fusion.ekf_common import (DEFAULT_SUBSTEP_RATE, FLAG_GAP, FLAG_NO_UPDATE, EKFOutput, EKFSettings, EKFState,
+                               EKFTiming, check_times, empty_output, from_u, initial_state, log_counts,
+                               output_from_rows, q6_for_rate_psd, transform_matrix)
 
-#: Flag bits of a filtered row (also used by the other filters).
-FLAG_NO_UPDATE = 1  # no measurement update at this row (NaN sample or bad R)
-FLAG_GAP = 2  # a timestamp gap was bridged just before this row
-
-#: Order of the coefficient vector handed to the kernel.
-_COEF = ("a0", "a1", "b1", "b0", "c1", "c0", "A", "w0", "T0", "q2", "q4", "q6", "q8")
-
-#: Default nominal sub-step rate of the propagation, Hz (= hil.model's internal rate).
-DEFAULT_SUBSTEP_RATE = 80_000.0
+__all__ = ["DEFAULT_SUBSTEP_RATE", "ENGINES", "FLAG_GAP", "FLAG_NO_UPDATE", "EKFOutput", "EKFSettings", "EKFState",
+           "SeedEKF", "check_times", "from_u", "initial_state", "make_ekf", "q6_for_rate_psd", "run_ekf",
+           "run_ekf_many", "transform_matrix"]
 
 
-def q6_for_rate_psd(q_omega: float, params: GyroParams = GyroParams()) -> float:
-    """q6 that gives the filter's Ω model a second-derivative PSD of ``q_omega``.
-
-    In the filter model x6 ≈ ∫u and u' = -b0 n6, so Ω̈ is white with PSD b0²·q6:
-    an integrated random walk. ``q_omega`` is in (rad/s³)²/Hz.
-    """
-    return q_omega / params.b0**2
-
-
-@dataclass(frozen=True)
-class EKFSettings:
-    """Tuning of the seed EKF (PSDs of the process noises, continuous time).
-
-    q2, q4:   PSD of n2, n4 (model error of drive and sense accelerations), (rad/s²)²/Hz
-    q_omega:  PSD of Ω̈ in the filter's rate model (sets q6 = q_omega / b0²),
-              (rad/s³)²/Hz; the main bandwidth knob (see docs/fusion.md)
-    q8:       PSD of n8 (demodulator model error)
-    p0:       initial standard deviations of x1..x9 (seed variables; the x7 entry
-              is taken as the standard deviation of u = x7 - b0 x5)
-    substep_rate: nominal sub-step rate, Hz
-    gap_factor:   Δt above gap_factor × nominal period is a gap
-    carrier_t0_ns: time at which the drive phase w0·t is zero (the truth model's t = 0)
-    params:   the model coefficients (seed §11)
-    """
-
-    q2: float = 1e-2
-    q4: float = 1e-8
-    q_omega: float = 500.0
-    q8: float = 1e-6
-    p0: tuple[float, ...] = (1e-6, 1e-2, 1e-6, 1e-3, 1e-3, 0.05, 10.0, 1e-3, 0.1)
-    substep_rate: float = DEFAULT_SUBSTEP_RATE
-    gap_factor: float = 1.5
-    carrier_t0_ns: int = 0
-    params: GyroParams = GyroParams()
-
-    @property
-    def q6(self) -> float:
-        return q6_for_rate_psd(self.q_omega, self.params)
-
-    def coef(self) -> np.ndarray:
-        p = self.params
-        vals = dict(a0=p.a0, a1=p.a1, b1=p.b1, b0=p.b0, c1=p.c1, c0=p.c0, A=p.A, w0=p.w0, T0=p.T0,
-                    q2=self.q2, q4=self.q4, q6=self.q6, q8=self.q8)
-        return np.array([vals[k] for k in _COEF], dtype=np.float64)
-
-    def replace(self, **kw) -> "EKFSettings":
-        names = {f.name for f in dataclasses.fields(self)}
-        for k in kw:
-            if k not in names:
-                raise BadInput(f"unknown EKF setting {k!r} (known: {', '.join(sorted(names))})")
-        return dataclasses.replace(self, **kw)
-
-    def check(self) -> None:
-        for k in ("q2", "q4", "q_omega", "q8"):
-            v = getattr(self, k)
-            if not (math.isfinite(v) and v >= 0):
-                raise BadInput(f"EKF setting {k}: expected a finite PSD ≥ 0, got {v!r}")
-        if len(self.p0) != 9 or not all(math.isfinite(v) and v > 0 for v in self.p0):
-            raise BadInput(f"EKF setting p0: expected 9 positive standard deviations, got {self.p0!r}")
-        if not (self.gap_factor > 1.0):
-            raise BadInput(f"EKF setting gap_factor: expected > 1, got {self.gap_factor!r}")
-        if not (self.substep_rate > 0 and math.isfinite(self.substep_rate)):
-            raise BadInput(f"EKF setting substep_rate: expected a positive rate, got {self.substep_rate!r}")
-
-
-def to_u(x: np.ndarray, b0: float) -> np.ndarray:
-    """Seed variables -> filter variables (row 7: u = x7 - b0 x5)."""
-    y = np.array(x, dtype=np.float64, copy=True)
-    y[6] = x[6] - b0 * x[4]
-    return y
-
-
-def from_u(y: np.ndarray, b0: float) -> np.ndarray:
-    """Filter variables -> seed variables (x7 = u + b0 x5); works on [..., 9] rows too."""
-    x = np.array(y, dtype=np.float64, copy=True)
-    x[..., 6] = y[..., 6] + b0 * y[..., 4]
-    return x
-
-
-def transform_matrix(b0: float) -> np.ndarray:
-    """T with u-variables = T · seed variables."""
-    T = np.eye(9)
-    T[6, 4] = -b0
-    return T
-
-
-@dataclass
-class EKFState:
-    """Everything the filter carries from one call to the next (filter variables).
-
-    x:      float64[9] state estimate, row 7 is u = x7 - b0 x5
-    P:      float64[9, 9] covariance of x (in the same variables)
-    t_ns:   time of the state, ns
-    counts: int64[4]: updates, NaN/bad-R skips, gaps, samples lost in gaps
-    """
-
-    x: np.ndarray
-    P: np.ndarray
-    t_ns: int
-    counts: np.ndarray = field(default_factory=lambda: np.zeros(4, np.int64))
-
-    def copy(self) -> "EKFState":
-        return EKFState(self.x.copy(), self.P.copy(), int(self.t_ns), self.counts.copy())
-
-    def seed_states(self, b0: float) -> tuple[np.ndarray, np.ndarray]:
-        """(x, P) in the seed's variables x1..x9."""
-        Ti = np.linalg.inv(transform_matrix(b0))
-        return from_u(self.x, b0), Ti @ self.P @ Ti.T
-
-
-def initial_state(settings: EKFSettings, t_ns: int) -> EKFState:
-    """Drive at its Ω = 0 periodic steady state at ``t_ns`` (seed §9), the rest at zero."""
-    p = settings.params
-    t = (int(t_ns) - int(settings.carrier_t0_ns)) * 1e-9
-    x = drive_steady_state(param_matrix(p, 1), t)[:, 0]
-    P = np.diag(np.asarray(settings.p0, dtype=np.float64) ** 2)
-    return EKFState(np.ascontiguousarray(x), np.ascontiguousarray(P), int(t_ns))
-
-
-@dataclass(frozen=True)
-class EKFOutput:
-    """Per-sample outputs of the seed EKF.
-
-    omega_x8, var_x8: x̂8/S and P88/S² (the seed's rate estimate)
-    omega_x6, var_x6: x̂6 and P66
-    nis:    innovation² / innovation variance (NaN where no update)
-    flags:  uint8 FLAG_* bits
-    states: float64[n, 9] posterior states in seed variables (if requested)
-    """
-
-    t_ns: np.ndarray
-    omega_x8: np.ndarray
-    var_x8: np.ndarray
-    omega_x6: np.ndarray
-    var_x6: np.ndarray
-    nis: np.ndarray
-    flags: np.ndarray
-    states: np.ndarray | None = None
-
-
-def check_times(t_ns: np.ndarray, t_state_ns: int, where: str = "EKF") -> None:
-    """Timestamps must increase strictly, also across calls."""
-    if t_ns.size == 0:
-        return
-    if int(t_ns[0]) <= int(t_state_ns) or (t_ns.size > 1 and np.any(np.diff(t_ns) <= 0)):
-        bad = 0 if int(t_ns[0]) <= int(t_state_ns) else int(np.flatnonzero(np.diff(t_ns) <= 0)[0]) + 1
-        raise BadInput(f"{where}: timestamps must increase; sample {bad} has t_ns={int(t_ns[bad])} "
-                       f"after {int(t_state_ns) if bad == 0 else int(t_ns[bad - 1])}")
-
-
-# ---------------------------------------------------------------------------
-# numba kernels: fusion/ekf_kernel.py (imported, and compiled or loaded from the
-# cache, on first use: `import fusion` stays light)
-
-
-def _kernel_dense():
-    """The dense kernel: the slow exact reference of the fast one."""
-    from fusion import ekf_kernel
-
-    return ekf_kernel.ekf_run_dense
-
-
-def _kernels():
-    """(ekf_run, ekf_run_many): the fast kernel and its prange over independent filters."""
-    from fusion import ekf_kernel
-
-    return ekf_kernel.ekf_run, ekf_kernel.ekf_run_many
-
-
-
-
-class _Timing:
-    """Settings, sub-step and scale factor shared by both EKF engines."""
-
-    def _setup(self, sample_rate: float, settings: EKFSettings | None, overrides: dict) -> None:
-        if not (sample_rate and sample_rate > 0 and math.isfinite(sample_rate)):
-            raise BadInput(f"EKF: sample rate must be a positive number of Hz, got {sample_rate!r}")
-        settings = (settings or EKFSettings()).replace(**overrides) if overrides else (settings or EKFSettings())
-        settings.check()
-        self.settings = settings
-        self.sample_rate = float(sample_rate)
-        self.period_ns = 1e9 / self.sample_rate
-        self.nsub = max(1, math.ceil(settings.substep_rate / self.sample_rate - 1e-9))
-        self.h_nom_ns = self.period_ns / self.nsub
-        self.S = scale_factor(settings.params, self.sample_rate)
-
-
-class SeedEKF(_Timing):
+class SeedEKF(EKFTiming):
     """The seed EKF as a streaming filter: ``process`` any number of blocks in turn.
 
     Filtering blocks one after the other gives the same bits as one call on
@@ -302,7 +105,7 @@ class SeedEKF(_Timing):
 
     def __init__(self, sample_rate: float, settings: EKFSettings | None = None, *, t0_ns: int | None = None,
                  store_states: bool = False, check_spd: bool = False, dense: bool = False, **overrides) -> None:
-        self._setup(sample_rate, settings, overrides)
+        self.init_timing(sample_rate, settings, overrides)
         settings = self.settings
         #: dense=True runs the dense kernel (the slow exact reference of the fast one)
         self.dense = bool(dense)
@@ -310,40 +113,44 @@ class SeedEKF(_Timing):
         self.check_spd = check_spd
         self.state: EKFState | None = None if t0_ns is None else initial_state(settings, t0_ns)
         self.bad_spd = 0
-        self._coef = settings.coef()
+        self.coef = settings.coef()
 
-    def _start(self, t_first: int) -> None:
+    def start(self, t_first: int) -> None:
+        """Start at the drive's steady state one nominal period before ``t_first`` (unless started)."""
         if self.state is None:
             self.state = initial_state(self.settings, int(t_first) - int(round(self.period_ns)))
 
+    def kernel_args(self) -> tuple:
+        """The kernels' arguments after the per-filter ones (fusion/ekf_kernel.py)."""
+        return (self.coef, self.h_nom_ns, self.period_ns, float(self.settings.gap_factor),
+                int(self.settings.carrier_t0_ns), 1.0 / self.S)
+
     def process(self, t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float) -> EKFOutput:
         """Filter measurements z[n] (averaged demodulator output) with variances R (scalar or [n])."""
+        from fusion import ekf_kernel
+
         t_ns = np.ascontiguousarray(t_ns, dtype=np.int64)
         z = np.ascontiguousarray(z, dtype=np.float64)
         n = t_ns.shape[0]
         if z.shape != (n,):
             raise BadInput(f"EKF: expected z of shape ({n},), got {z.shape}")
         R = np.ascontiguousarray(np.broadcast_to(np.asarray(R, np.float64), (n,)))
-        if n and self.state is None:
-            self._start(int(t_ns[0]))
         if n == 0:
-            return _empty_output(self.store_states)
+            return empty_output(self.store_states)
+        self.start(int(t_ns[0]))
         st = self.state
         check_times(t_ns, st.t_ns)
         out = np.empty((n, 6))
         states = np.empty((n if self.store_states else 0, 9))
         tstate = np.array([st.t_ns], np.int64)
         before = st.counts.copy()
-        kernel = _kernel_dense() if self.dense else _kernels()[0]
-        bad = kernel(t_ns, z, R, st.x, st.P, tstate, st.counts, self._coef, self.h_nom_ns, self.period_ns,
-                        float(self.settings.gap_factor), int(self.settings.carrier_t0_ns), 1.0 / self.S,
-                        out, states, self.store_states, self.check_spd)
+        kernel = ekf_kernel.ekf_run_dense if self.dense else ekf_kernel.ekf_run
+        bad = kernel(t_ns, z, R, st.x, st.P, tstate, st.counts, *self.kernel_args(), out, states,
+                     self.store_states, self.check_spd)
         st.t_ns = int(tstate[0])
         self.bad_spd += int(bad)
-        _log_counts("EKF", before, st.counts)
-        return EKFOutput(t_ns, out[:, 0].copy(), out[:, 1].copy(), out[:, 2].copy(), out[:, 3].copy(),
-                         out[:, 4].copy(), out[:, 5].astype(np.uint8),
-                         states if self.store_states else None)
+        log_counts("EKF", before, st.counts)
+        return output_from_rows(t_ns, out, states if self.store_states else None)
 
     @property
     def counts(self) -> dict[str, int]:
@@ -351,19 +158,23 @@ class SeedEKF(_Timing):
         return dict(updates=int(c[0]), skipped_bad=int(c[1]), gaps=int(c[2]), lost_in_gaps=int(c[3]))
 
 
-def _empty_output(store_states: bool) -> EKFOutput:
-    e = np.empty(0)
-    return EKFOutput(np.empty(0, np.int64), e, e, e, e, e, np.empty(0, np.uint8),
-                     np.empty((0, 9)) if store_states else None)
+#: The EKF engines by name: "numba" (the fast kernel), "numba-dense" (the dense
+#: kernel, its exact reference), "filterpy" (fusion/ekf_filterpy.py, slow).
+ENGINES = ("numba", "numba-dense", "filterpy")
 
 
-def _log_counts(name: str, before: np.ndarray, after: np.ndarray) -> None:
-    d = after - before
-    if d[1]:
-        log.warning("%s: %d sample(s) NaN or with bad variance: update skipped, state propagated", name, int(d[1]))
-    if d[2]:
-        log.warning("%s: %d timestamp gap(s) (%d sample(s) lost): propagated across without updates",
-                    name, int(d[2]), int(d[3]))
+def make_ekf(sample_rate: float, settings: EKFSettings | None = None, *, engine: str = "numba",
+             t0_ns: int | None = None, store_states: bool = False, **overrides):
+    """A streaming seed EKF of the named engine (:data:`ENGINES`); all have ``process`` and ``counts``."""
+    if engine in ("numba", "numba-dense"):
+        return SeedEKF(sample_rate, settings, t0_ns=t0_ns, store_states=store_states,
+                       dense=engine == "numba-dense", **overrides)
+    if engine == "filterpy":
+        from fusion.ekf_filterpy import SeedEKFReference
+
+        return SeedEKFReference(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, **overrides)
+    raise BadInput(f"EKF engine {engine!r}: expected {', '.join(repr(e) for e in ENGINES[:-1])} "
+                   f"or {ENGINES[-1]!r}")
 
 
 def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
@@ -374,15 +185,7 @@ def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate:
     ``engine``: "numba" (the fast kernel), "numba-dense" (the dense kernel, its
     exact reference) or "filterpy" (the filterpy reference, slow).
     """
-    if engine in ("numba", "numba-dense"):
-        f = SeedEKF(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, dense=engine == "numba-dense",
-                    **overrides)
-    elif engine == "filterpy":
-        from fusion.ekf_filterpy import SeedEKFReference
-
-        f = SeedEKFReference(sample_rate, settings, t0_ns=t0_ns, store_states=store_states, **overrides)
-    else:
-        raise BadInput(f"EKF engine {engine!r}: expected 'numba', 'numba-dense' or 'filterpy'")
+    f = make_ekf(sample_rate, settings, engine=engine, t0_ns=t0_ns, store_states=store_states, **overrides)
     return f.process(t_ns, z, R)
 
 
@@ -399,6 +202,8 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
     """
     import numba
 
+    from fusion import ekf_kernel
+
     z = np.ascontiguousarray(np.atleast_2d(np.asarray(z, np.float64)))
     nf, n = z.shape
     t_ns = np.asarray(t_ns, dtype=np.int64)
@@ -409,32 +214,27 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
     R = np.ascontiguousarray(np.broadcast_to(R[:, None] if R.ndim == 1 else R, (nf, n)))
     filters = [SeedEKF(sample_rate, settings, **overrides) for _ in range(nf)]
     if n == 0:
-        return [_empty_output(False) for _ in range(nf)]
+        return [empty_output(False) for _ in range(nf)]
     for f, t in zip(filters, t_ns):
-        f._start(int(t[0]))
+        f.start(int(t[0]))
         check_times(t, f.state.t_ns)
     x = np.stack([f.state.x for f in filters])
     P = np.stack([f.state.P for f in filters])
     tstate = np.array([[f.state.t_ns] for f in filters], np.int64)
     counts = np.zeros((nf, 4), np.int64)
     out = np.empty((nf, n, 6))
-    f0 = filters[0]
-    kernel = _kernels()[1]
-    args = (t_ns, z, R, x, P, tstate, counts, f0._coef, f0.h_nom_ns, f0.period_ns, float(f0.settings.gap_factor),
-            int(f0.settings.carrier_t0_ns), 1.0 / f0.S, out)
+    args = (t_ns, z, R, x, P, tstate, counts, *filters[0].kernel_args(), out)
     if threads is None:
-        kernel(*args)
+        ekf_kernel.ekf_run_many(*args)
     else:
         before = numba.get_num_threads()
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
         try:
-            kernel(*args)
+            ekf_kernel.ekf_run_many(*args)
         finally:
             numba.set_num_threads(before)
     res = []
     for k in range(nf):
-        _log_counts("EKF", np.zeros(4, np.int64), counts[k])
-        o = out[k]
-        res.append(EKFOutput(t_ns[k].copy(), o[:, 0].copy(), o[:, 1].copy(), o[:, 2].copy(), o[:, 3].copy(),
-                             o[:, 4].copy(), o[:, 5].astype(np.uint8)))
+        log_counts("EKF", np.zeros(4, np.int64), counts[k])
+        res.append(output_from_rows(t_ns[k].copy(), out[k], None))
     return res

@@ -19,27 +19,19 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from hil.errors import BadInput
-from hil.model import GyroParams
+from hil.model import GyroParams, rhs
 
-from fusion.ekf import (_Timing, EKFOutput, EKFSettings, FLAG_GAP, FLAG_NO_UPDATE, _empty_output, check_times,
-                        initial_state, transform_matrix)
+from fusion.ekf_common import (FLAG_GAP, FLAG_NO_UPDATE, EKFOutput, EKFSettings, EKFTiming, check_times,
+                               empty_output, initial_state, output_from_rows, transform_matrix)
 
 
 def f_seed(t: float, x: np.ndarray, p: GyroParams) -> np.ndarray:
-    """Drift of the EKF model (DESIGN.md §3, seed §11 revised), seed variables, noise-free."""
-    x1, x2, x3, x4, x5, x6, x7, x8, x9 = x
-    s = math.sin(p.w0 * t)
-    return np.array([
-        x2,
-        -p.a0 * x1 - p.a1 * x2 - p.A * x4 * x6 + p.T0 * s,
-        x4,
-        -p.a0 * x3 - p.a1 * x4 + p.A * x2 * x6,
-        x6,
-        x7 - p.b0 * x5,
-        p.b0 * x6,
-        x9,
-        -p.c0 * x8 - p.c1 * x9 + p.c0 * x4 * s,
-    ])
+    """Drift of the EKF model (DESIGN.md §3, seed §11 revised), seed variables, noise-free.
+
+    The truth model's right-hand side with the unknown rate taken as the state
+    x6 (Ω = x6): x6' = x7 - b1 x6 - b0 x5 + b1 x6 = x7 - b0 x5 and x7' = b0 x6.
+    """
+    return rhs(t, x, p, lambda _t: x[5])
 
 
 def jacobian_seed(t: float, x: np.ndarray, p: GyroParams) -> np.ndarray:
@@ -123,14 +115,14 @@ class _ContinuousDiscreteEKF(ExtendedKalmanFilter):
         self.x = self._x_next[:, None]
 
 
-class SeedEKFReference(_Timing):
+class SeedEKFReference(EKFTiming):
     """Same interface and results as :class:`fusion.ekf.SeedEKF`, built on filterpy (slow)."""
 
     engine = "filterpy"
 
     def __init__(self, sample_rate: float, settings: EKFSettings | None = None, *, t0_ns: int | None = None,
                  store_states: bool = False, **overrides) -> None:
-        self._setup(sample_rate, settings, overrides)
+        self.init_timing(sample_rate, settings, overrides)
         settings = self.settings
         self.store_states = store_states
         self.kf = _ContinuousDiscreteEKF(dim_x=9, dim_z=1)
@@ -154,7 +146,7 @@ class SeedEKFReference(_Timing):
             raise BadInput(f"EKF: expected z of shape ({n},), got {z.shape}")
         R = np.broadcast_to(np.asarray(R, np.float64), (n,))
         if n == 0:
-            return _empty_output(self.store_states)
+            return empty_output(self.store_states)
         if self.t_ns is None:
             self._init(int(t_ns[0]) - int(round(self.period_ns)))
         check_times(t_ns, self.t_ns)
@@ -189,5 +181,4 @@ class SeedEKFReference(_Timing):
             if self.store_states:
                 states[k] = x
                 states[k, 6] = x[6] + b0 * x[4]
-        return EKFOutput(t_ns, out[:, 0].copy(), out[:, 1].copy(), out[:, 2].copy(), out[:, 3].copy(),
-                         out[:, 4].copy(), out[:, 5].astype(np.uint8), states if self.store_states else None)
+        return output_from_rows(t_ns, out, states if self.store_states else None)

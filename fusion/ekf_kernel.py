@@ -4,9 +4,17 @@ Imported on first use by fusion.ekf; every kernel is a module-level function
 with ``cache=True`` (closures over other kernels are not cached by numba: their
 cache key pickles the closure, which differs from one process to the next).
 
-- ``ekf_run_dense``: the filter as first written: the 9×9 tangent recursion of
-  the RK4 map and a dense M P Mᵀ; kept as the exact reference of the fast one;
-- ``ekf_run``: the same filter in block form (below), the one SeedEKF runs;
+One sample is three steps, each a small inline function shared by the kernels:
+``gap_segments`` (how many nominal segments the interval since the state spans,
+gap handling and counts), a propagation per segment (x by RK4, P by the
+Jacobian of that RK4 map) and ``measure`` (the Joseph update, or none, with
+its flag and counts); ``store_row`` writes the row.
+
+- ``ekf_run_dense``: the propagation as first written: the 9×9 tangent
+  recursion of the RK4 map and a dense M P Mᵀ (``propagate_dense``); kept as
+  the exact reference of the fast one;
+- ``ekf_run``: the same filter with the propagation in block form
+  (``propagate_block``, below), the one SeedEKF runs;
 - ``ekf_run_many``: ``ekf_run`` over independent filters, spread over the
   threads by ``numba.prange``.
 """
@@ -17,6 +25,8 @@ import math
 
 import numba
 import numpy as np
+
+from fusion.ekf_common import FLAG_GAP, FLAG_NO_UPDATE
 
 
 @numba.njit(cache=True, inline="always")
@@ -126,13 +136,67 @@ def store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states):
         states_out[k, 6] = x[6] + b0 * x[4]
 
 
-@numba.njit(cache=True)
-def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
-            inv_S, out, states_out, store_states, check_spd):
-    """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
+@numba.njit(cache=True, inline="always")
+def gap_segments(dt_ns, period_ns, gap_factor, counts):
+    """(nseg, flag) for an interval of dt_ns since the state.
 
-    out[k] = (x̂8/S, P88/S², x̂6, P66, NIS, flag); returns the number of
-    non-SPD covariances seen (only when check_spd).
+    Up to ``gap_factor`` nominal periods: one segment, no flag. Longer: a gap,
+    bridged by round(dt/period) nominal segments (propagated without updates);
+    counts[2] counts the gap, counts[3] the samples lost in it.
+    """
+    if dt_ns > gap_factor * period_ns:
+        nseg = int(round(dt_ns / period_ns))
+        counts[2] += 1
+        counts[3] += nseg - 1
+        return nseg, FLAG_GAP
+    return 1, 0
+
+
+@numba.njit(cache=True, inline="always")
+def substeps(dt_ns, nseg, h_nom_ns):
+    """RK4 sub-steps per segment: the nominal sub-step rounded to a whole number (≥ 1)."""
+    m = int(round(dt_ns / nseg / h_nom_ns))
+    if m < 1:
+        m = 1
+    return m
+
+
+@numba.njit(cache=True, inline="always")
+def add_half_w(P, hs, cf):
+    """P += hs·W, W = G Q Gᵀ (rows and columns 2, 4, 6, 7, 9; DESIGN.md §3)."""
+    b1 = cf[2]
+    b0 = cf[3]
+    q2 = cf[9]
+    q4 = cf[10]
+    q6 = cf[11]
+    q8 = cf[12]
+    P[1, 1] += hs * q2
+    P[3, 3] += hs * q4
+    P[5, 5] += hs * b1 * b1 * q6
+    P[5, 6] += hs * b1 * b0 * q6
+    P[6, 5] += hs * b1 * b0 * q6
+    P[6, 6] += hs * b0 * b0 * q6
+    P[8, 8] += hs * q8
+
+
+@numba.njit(cache=True, inline="always")
+def measure(x, P, zk, Rk, p, K, Ps, Pa, counts):
+    """(nis, flag) of the measurement step z = x8 + v: the Joseph update (counts[0]),
+    or none for a NaN sample or a bad variance (FLAG_NO_UPDATE, counts[1])."""
+    nis = joseph_update(x, P, zk, Rk, p, K, Ps, Pa)
+    if nis == nis:
+        counts[0] += 1
+        return nis, 0
+    counts[1] += 1
+    return nis, FLAG_NO_UPDATE
+
+
+@numba.njit(cache=True, inline="always")
+def propagate_dense(x, P, tau0, seg, m, cf, w9, W):
+    """x, P over one segment of m RK4 sub-steps from the carrier time tau0: the full 9×9
+    tangent recursion M of the RK4 map, then P <- M P Mᵀ + (seg/2)(M W Mᵀ + W).
+
+    w9: float64[4, 9] and W: float64[6, 9, 9] scratch.
     """
     w0 = cf[7]
     b1 = cf[2]
@@ -141,121 +205,102 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
     q4 = cf[10]
     q6 = cf[11]
     q8 = cf[12]
-    n = t_ns.shape[0]
-    xs = np.empty(9)
-    xa = np.empty(9)
-    dx = np.empty(9)
-    M = np.empty((9, 9))
-    Ms = np.empty((9, 9))
-    Ma = np.empty((9, 9))
-    Km = np.empty((9, 9))
-    Ps = np.empty((9, 9))
-    Pa = np.empty((9, 9))
+    xs, xa, dx, g6 = w9[0], w9[1], w9[2], w9[3]
+    M, Ms, Ma, Km, Ps = W[0], W[1], W[2], W[3], W[4]
+    h = seg / m
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for i in range(9):
+        for jj in range(9):
+            M[i, jj] = 0.0
+        M[i, i] = 1.0
+    s0 = math.sin(w0 * tau0)
+    for j in range(m):
+        sm = math.sin(w0 * (tau0 + (j + 0.5) * h))
+        s1 = math.sin(w0 * (tau0 + (j + 1) * h))
+        # stage 1
+        fx(x, s0, cf, dx)
+        dense_fm(x, s0, cf, M, Km)
+        for i in range(9):
+            xa[i] = dx[i]
+            xs[i] = x[i] + hh * dx[i]
+            for jj in range(9):
+                Ma[i, jj] = Km[i, jj]
+                Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
+        # stage 2
+        fx(xs, sm, cf, dx)
+        dense_fm(xs, sm, cf, Ms, Km)
+        for i in range(9):
+            xa[i] += 2.0 * dx[i]
+            xs[i] = x[i] + hh * dx[i]
+            for jj in range(9):
+                Ma[i, jj] += 2.0 * Km[i, jj]
+                Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
+        # stage 3
+        fx(xs, sm, cf, dx)
+        dense_fm(xs, sm, cf, Ms, Km)
+        for i in range(9):
+            xa[i] += 2.0 * dx[i]
+            xs[i] = x[i] + h * dx[i]
+            for jj in range(9):
+                Ma[i, jj] += 2.0 * Km[i, jj]
+                Ms[i, jj] = M[i, jj] + h * Km[i, jj]
+        # stage 4
+        fx(xs, s1, cf, dx)
+        dense_fm(xs, s1, cf, Ms, Km)
+        for i in range(9):
+            x[i] += h6 * (xa[i] + dx[i])
+            for jj in range(9):
+                M[i, jj] += h6 * (Ma[i, jj] + Km[i, jj])
+        s0 = s1
+    # P <- M P Mᵀ + (seg/2)(M W Mᵀ + W), W = G Q Gᵀ
+    for i in range(9):
+        for jj in range(9):
+            v = 0.0
+            for l in range(9):
+                v += M[i, l] * P[l, jj]
+            Ps[i, jj] = v
+    for i in range(9):
+        g6[i] = -(b1 * M[i, 5] + b0 * M[i, 6])
+    hs = 0.5 * seg
+    for i in range(9):
+        for jj in range(i, 9):
+            v = 0.0
+            for l in range(9):
+                v += Ps[i, l] * M[jj, l]
+            w = q2 * M[i, 1] * M[jj, 1] + q4 * M[i, 3] * M[jj, 3] + q6 * g6[i] * g6[jj] \
+                + q8 * M[i, 8] * M[jj, 8]
+            v += hs * w
+            P[i, jj] = v
+            P[jj, i] = v
+    add_half_w(P, hs, cf)
+
+
+@numba.njit(cache=True)
+def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
+                  inv_S, out, states_out, store_states, check_spd):
+    """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
+
+    out[k] = (x̂8/S, P88/S², x̂6, P66, NIS, flag); returns the number of
+    non-SPD covariances seen (only when check_spd).
+    """
+    b0 = cf[3]
+    w9 = np.empty((4, 9))
+    W = np.empty((6, 9, 9))
     L = np.zeros((9, 9))
-    p = np.empty(9)
-    K = np.empty(9)
-    g6 = np.empty(9)
     bad_spd = 0
-    for k in range(n):
-        flag = 0
+    for k in range(t_ns.shape[0]):
         dt_ns = t_ns[k] - tstate[0]
-        nseg = 1
-        if dt_ns > gap_factor * period_ns:
-            flag |= 2
-            nseg = int(round(dt_ns / period_ns))
-            counts[2] += 1
-            counts[3] += nseg - 1
+        nseg, flag = gap_segments(dt_ns, period_ns, gap_factor, counts)
         seg = dt_ns * 1e-9 / nseg
-        m = int(round(dt_ns / nseg / h_nom_ns))
-        if m < 1:
-            m = 1
-        h = seg / m
-        hh = 0.5 * h
-        h6 = h / 6.0
+        m = substeps(dt_ns, nseg, h_nom_ns)
         for g in range(nseg):
-            tau0 = (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg
-            # M: Jacobian of the RK4 map over this segment (tangent recursion)
-            for i in range(9):
-                for jj in range(9):
-                    M[i, jj] = 0.0
-                M[i, i] = 1.0
-            s0 = math.sin(w0 * tau0)
-            for j in range(m):
-                sm = math.sin(w0 * (tau0 + (j + 0.5) * h))
-                s1 = math.sin(w0 * (tau0 + (j + 1) * h))
-                # stage 1
-                fx(x, s0, cf, dx)
-                dense_fm(x, s0, cf, M, Km)
-                for i in range(9):
-                    xa[i] = dx[i]
-                    xs[i] = x[i] + hh * dx[i]
-                    for jj in range(9):
-                        Ma[i, jj] = Km[i, jj]
-                        Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
-                # stage 2
-                fx(xs, sm, cf, dx)
-                dense_fm(xs, sm, cf, Ms, Km)
-                for i in range(9):
-                    xa[i] += 2.0 * dx[i]
-                    xs[i] = x[i] + hh * dx[i]
-                    for jj in range(9):
-                        Ma[i, jj] += 2.0 * Km[i, jj]
-                        Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
-                # stage 3
-                fx(xs, sm, cf, dx)
-                dense_fm(xs, sm, cf, Ms, Km)
-                for i in range(9):
-                    xa[i] += 2.0 * dx[i]
-                    xs[i] = x[i] + h * dx[i]
-                    for jj in range(9):
-                        Ma[i, jj] += 2.0 * Km[i, jj]
-                        Ms[i, jj] = M[i, jj] + h * Km[i, jj]
-                # stage 4
-                fx(xs, s1, cf, dx)
-                dense_fm(xs, s1, cf, Ms, Km)
-                for i in range(9):
-                    x[i] += h6 * (xa[i] + dx[i])
-                    for jj in range(9):
-                        M[i, jj] += h6 * (Ma[i, jj] + Km[i, jj])
-                s0 = s1
-            # P <- M P Mᵀ + (seg/2)(M W Mᵀ + W), W = G Q Gᵀ
-            for i in range(9):
-                for jj in range(9):
-                    v = 0.0
-                    for l in range(9):
-                        v += M[i, l] * P[l, jj]
-                    Ps[i, jj] = v
-            for i in range(9):
-                g6[i] = -(b1 * M[i, 5] + b0 * M[i, 6])
-            hs = 0.5 * seg
-            for i in range(9):
-                for jj in range(i, 9):
-                    v = 0.0
-                    for l in range(9):
-                        v += Ps[i, l] * M[jj, l]
-                    w = q2 * M[i, 1] * M[jj, 1] + q4 * M[i, 3] * M[jj, 3] + q6 * g6[i] * g6[jj] \
-                        + q8 * M[i, 8] * M[jj, 8]
-                    v += hs * w
-                    P[i, jj] = v
-                    P[jj, i] = v
-            P[1, 1] += hs * q2
-            P[3, 3] += hs * q4
-            P[5, 5] += hs * b1 * b1 * q6
-            P[5, 6] += hs * b1 * b0 * q6
-            P[6, 5] += hs * b1 * b0 * q6
-            P[6, 6] += hs * b0 * b0 * q6
-            P[8, 8] += hs * q8
+            propagate_dense(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, w9, W)
         tstate[0] = t_ns[k]
-        # measurement update, z = x8 + v (Joseph form)
-        nis = joseph_update(x, P, z[k], R[k], p, K, Ps, Pa)
-        if nis == nis:
-            counts[0] += 1
-        else:
-            flag |= 1
-            counts[1] += 1
-        if check_spd:
-            if not spd(P, L):
-                bad_spd += 1
+        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[4], W[5], counts)
+        flag |= fl
+        if check_spd and not spd(P, L):
+            bad_spd += 1
         store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states)
     return bad_spd
 
@@ -383,6 +428,86 @@ def apply_m(B, seg, seg2h, X, Y):
         Y[5, col] = X[5, col] + seg * X[6, col]
         Y[6, col] = X[6, col]
 
+@numba.njit(cache=True, inline="always", fastmath=FMA)
+def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y, X):
+    """x, P over one segment of m RK4 sub-steps from the carrier time tau0, in block form:
+    the tangent recursion on B fused with the RK4 stages of x, then
+    P <- M (P + hs W) Mᵀ + hs W with hs = seg/2.
+
+    sd, cd: sin and cos of w0·h/2 (the rotation of the carrier by half a sub-step);
+    w9: float64[3, 9], Bw: float64[4, 6, 8], Y, X: float64[9, 9] scratch.
+    """
+    w0 = cf[7]
+    xs, xa, dx = w9[0], w9[1], w9[2]
+    B, Sb, Sc, Nb = Bw[0], Bw[1], Bw[2], Bw[3]  # two stage buffers: no call reads and writes the same array
+    h = seg / m
+    hh = 0.5 * h
+    h6 = h / 6.0
+    h3 = h / 3.0
+    hs = 0.5 * seg
+    ph = w0 * tau0
+    sn = math.sin(ph)
+    cs = math.cos(ph)
+    # B = identity restricted to the block
+    for r in range(6):
+        for c in range(8):
+            B[r, c] = 0.0
+    B[0, 0] = 1.0
+    B[1, 1] = 1.0
+    B[2, 2] = 1.0
+    B[3, 3] = 1.0
+    B[4, 6] = 1.0
+    B[5, 7] = 1.0
+    for j in range(m):
+        m56 = j * h
+        s0 = sn
+        # carrier at the mid and the end of the sub-step (rotation by w0·h/2)
+        t_ = sn * cd + cs * sd
+        cs = cs * cd - sn * sd
+        sn = t_
+        sm = sn
+        t_ = sn * cd + cs * sd
+        cs = cs * cd - sn * sd
+        sn = t_
+        s1 = sn
+        # stage 1 (at x)
+        fx(x, s0, cf, dx)
+        stage(B, B, Nb, Sb, 0, m56, x, s0, cf, h6, hh)
+        for i in range(9):
+            xa[i] = dx[i]
+            xs[i] = x[i] + hh * dx[i]
+        # stage 2
+        fx(xs, sm, cf, dx)
+        stage(Sb, B, Nb, Sc, 1, m56 + hh, xs, sm, cf, h3, hh)
+        for i in range(9):
+            xa[i] += 2.0 * dx[i]
+            xs[i] = x[i] + hh * dx[i]
+        # stage 3
+        fx(xs, sm, cf, dx)
+        stage(Sc, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
+        for i in range(9):
+            xa[i] += 2.0 * dx[i]
+            xs[i] = x[i] + h * dx[i]
+        # stage 4
+        fx(xs, s1, cf, dx)
+        stage(Sb, B, Nb, B, 2, m56 + h, xs, s1, cf, h6, 0.0)
+        for i in range(9):
+            x[i] += h6 * (xa[i] + dx[i])
+    # P <- M (P + hs W) Mᵀ + hs W,  W = G Q Gᵀ
+    add_half_w(P, hs, cf)
+    apply_m(B, seg, 0.5 * seg * seg, P, Y)
+    for i in range(9):
+        for jj in range(9):
+            X[i, jj] = Y[jj, i]
+    apply_m(B, seg, 0.5 * seg * seg, X, Y)
+    for i in range(9):
+        for jj in range(i, 9):
+            v = Y[i, jj]
+            P[i, jj] = v
+            P[jj, i] = v
+    add_half_w(P, hs, cf)
+
+
 @numba.njit(cache=True, fastmath=FMA)
 def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
             inv_S, out, states_out, store_states, check_spd):
@@ -393,141 +518,36 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
     (only when check_spd).
     """
     w0 = cf[7]
-    b1 = cf[2]
     b0 = cf[3]
-    q2 = cf[9]
-    q4 = cf[10]
-    q6 = cf[11]
-    q8 = cf[12]
-    n = t_ns.shape[0]
-    xs = np.empty(9)
-    xa = np.empty(9)
-    dx = np.empty(9)
-    B = np.empty((6, 8))
-    Sb = np.empty((6, 8))
-    Sc = np.empty((6, 8))  # two stage buffers: no call reads and writes the same array
-    Nb = np.empty((6, 8))
-    Y = np.empty((9, 9))
-    X = np.empty((9, 9))
-    Ps = np.empty((9, 9))
-    Pa = np.empty((9, 9))
+    w9 = np.empty((3, 9))
+    Bw = np.empty((4, 6, 8))
+    W = np.empty((4, 9, 9))
     L = np.zeros((9, 9))
-    p = np.empty(9)
-    K = np.empty(9)
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
     cd = 1.0
-    for k in range(n):
-        flag = 0
+    for k in range(t_ns.shape[0]):
         dt_ns = t_ns[k] - tstate[0]
-        nseg = 1
-        if dt_ns > gap_factor * period_ns:
-            flag |= 2
-            nseg = int(round(dt_ns / period_ns))
-            counts[2] += 1
-            counts[3] += nseg - 1
+        nseg, flag = gap_segments(dt_ns, period_ns, gap_factor, counts)
         seg = dt_ns * 1e-9 / nseg
-        m = int(round(dt_ns / nseg / h_nom_ns))
-        if m < 1:
-            m = 1
-        h = seg / m
-        hh = 0.5 * h
-        h6 = h / 6.0
-        h3 = h / 3.0
+        m = substeps(dt_ns, nseg, h_nom_ns)
+        hh = 0.5 * (seg / m)
         if hh != hh_last:
             sd = math.sin(w0 * hh)
             cd = math.cos(w0 * hh)
             hh_last = hh
-        hs = 0.5 * seg
         for g in range(nseg):
-            tau0 = (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg
-            ph = w0 * tau0
-            sn = math.sin(ph)
-            cs = math.cos(ph)
-            # B = identity restricted to the block
-            for r in range(6):
-                for c in range(8):
-                    B[r, c] = 0.0
-            B[0, 0] = 1.0
-            B[1, 1] = 1.0
-            B[2, 2] = 1.0
-            B[3, 3] = 1.0
-            B[4, 6] = 1.0
-            B[5, 7] = 1.0
-            for j in range(m):
-                m56 = j * h
-                s0 = sn
-                # carrier at the mid and the end of the sub-step (rotation by w0·h/2)
-                t_ = sn * cd + cs * sd
-                cs = cs * cd - sn * sd
-                sn = t_
-                sm = sn
-                t_ = sn * cd + cs * sd
-                cs = cs * cd - sn * sd
-                sn = t_
-                s1 = sn
-                # stage 1 (at x)
-                fx(x, s0, cf, dx)
-                stage(B, B, Nb, Sb, 0, m56, x, s0, cf, h6, hh)
-                for i in range(9):
-                    xa[i] = dx[i]
-                    xs[i] = x[i] + hh * dx[i]
-                # stage 2
-                fx(xs, sm, cf, dx)
-                stage(Sb, B, Nb, Sc, 1, m56 + hh, xs, sm, cf, h3, hh)
-                for i in range(9):
-                    xa[i] += 2.0 * dx[i]
-                    xs[i] = x[i] + hh * dx[i]
-                # stage 3
-                fx(xs, sm, cf, dx)
-                stage(Sc, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
-                for i in range(9):
-                    xa[i] += 2.0 * dx[i]
-                    xs[i] = x[i] + h * dx[i]
-                # stage 4
-                fx(xs, s1, cf, dx)
-                stage(Sb, B, Nb, B, 2, m56 + h, xs, s1, cf, h6, 0.0)
-                for i in range(9):
-                    x[i] += h6 * (xa[i] + dx[i])
-            # P <- M (P + hs W) Mᵀ + hs W,  W = G Q Gᵀ (rows 2, 4, 6, 7, 9)
-            P[1, 1] += hs * q2
-            P[3, 3] += hs * q4
-            P[5, 5] += hs * b1 * b1 * q6
-            P[5, 6] += hs * b1 * b0 * q6
-            P[6, 5] += hs * b1 * b0 * q6
-            P[6, 6] += hs * b0 * b0 * q6
-            P[8, 8] += hs * q8
-            apply_m(B, seg, 0.5 * seg * seg, P, Y)
-            for i in range(9):
-                for jj in range(9):
-                    X[i, jj] = Y[jj, i]
-            apply_m(B, seg, 0.5 * seg * seg, X, Y)
-            for i in range(9):
-                for jj in range(i, 9):
-                    v = Y[i, jj]
-                    P[i, jj] = v
-                    P[jj, i] = v
-            P[1, 1] += hs * q2
-            P[3, 3] += hs * q4
-            P[5, 5] += hs * b1 * b1 * q6
-            P[5, 6] += hs * b1 * b0 * q6
-            P[6, 5] += hs * b1 * b0 * q6
-            P[6, 6] += hs * b0 * b0 * q6
-            P[8, 8] += hs * q8
+            propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw,
+                            W[0], W[1])
         tstate[0] = t_ns[k]
-        # measurement update, z = x8 + v (Joseph form)
-        nis = joseph_update(x, P, z[k], R[k], p, K, Ps, Pa)
-        if nis == nis:
-            counts[0] += 1
-        else:
-            flag |= 1
-            counts[1] += 1
-        if check_spd:
-            if not spd(P, L):
-                bad_spd += 1
+        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[2], W[3], counts)
+        flag |= fl
+        if check_spd and not spd(P, L):
+            bad_spd += 1
         store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states)
     return bad_spd
+
 
 @numba.njit(cache=True, parallel=True)
 def ekf_run_many(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,

@@ -34,7 +34,7 @@ symmetric.
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -45,7 +45,7 @@ import scipy.linalg
 from hil.errors import BadInput
 from hil.model import GyroParams, scale_factor
 
-from fusion.ekf import FLAG_GAP, FLAG_NO_UPDATE, check_times
+from fusion.ekf_common import check_times
 
 log = logging.getLogger("fusion.ratekf")
 
@@ -117,111 +117,6 @@ def discretise(F: np.ndarray, W: np.ndarray, dt: float) -> tuple[np.ndarray, np.
     return np.ascontiguousarray(Phi), np.ascontiguousarray(0.5 * (Qd + Qd.T))
 
 
-@functools.cache
-def _kernel():
-    import numba
-
-    @numba.njit(cache=True)
-    def ratekf_run(t_ns, y, R, Phi, Qd, bias_idx, qb, obs, om, x, P, tstate, counts, period_ns, gap_factor, out):
-        """Linear KF: dynamic block [0, d) with Φ, Q_d; bias states [d, nx) random walks.
-
-        y[n, m], R[n, m]: measurements and variances; column j measures state
-        ``obs`` plus bias state bias_idx[j] (-1: none). out[k] = (Ω̂, var, NIS sum, flag).
-        """
-        n, mcols = y.shape
-        d = Phi.shape[0]
-        nx = x.shape[0]
-        tmp = np.empty((d, nx))
-        xd = np.empty(d)
-        pv = np.empty(nx)
-        for k in range(n):
-            flag = 0
-            dt = t_ns[k] - tstate[0]
-            steps = 1
-            if dt > gap_factor * period_ns:
-                steps = int(round(dt / period_ns))
-                flag |= 2
-                counts[2] += 1
-                counts[3] += steps - 1
-            for _ in range(steps):
-                # x_d <- Φ x_d
-                for i in range(d):
-                    v = 0.0
-                    for j in range(d):
-                        v += Phi[i, j] * x[j]
-                    xd[i] = v
-                for i in range(d):
-                    x[i] = xd[i]
-                # [P_dd P_db] <- Φ [P_dd P_db]
-                for i in range(d):
-                    for j in range(nx):
-                        v = 0.0
-                        for l in range(d):
-                            v += Phi[i, l] * P[l, j]
-                        tmp[i, j] = v
-                for i in range(d):
-                    for j in range(nx):
-                        P[i, j] = tmp[i, j]
-                # P_dd <- (Φ P_dd) Φᵀ + Q_d ; P_bd = P_dbᵀ
-                for i in range(d):
-                    for j in range(d):
-                        v = 0.0
-                        for l in range(d):
-                            v += P[i, l] * Phi[j, l]
-                        tmp[i, j] = v
-                for i in range(d):
-                    for j in range(i, d):
-                        v = 0.5 * (tmp[i, j] + tmp[j, i]) + Qd[i, j]
-                        P[i, j] = v
-                        P[j, i] = v
-                    for j in range(d, nx):
-                        P[j, i] = P[i, j]
-                for j in range(d, nx):
-                    P[j, j] += qb
-            tstate[0] = t_ns[k]
-            nis = 0.0
-            used = 0
-            for c in range(mcols):
-                yk = y[k, c]
-                rk = R[k, c]
-                if not (yk == yk and rk > 0.0 and rk < np.inf):
-                    continue
-                b = bias_idx[c]
-                hx = x[obs]
-                for i in range(nx):
-                    pv[i] = P[i, obs]
-                if b >= 0:
-                    hx += x[b]
-                    for i in range(nx):
-                        pv[i] += P[i, b]
-                s = pv[obs] + rk
-                if b >= 0:
-                    s += pv[b]
-                innov = yk - hx
-                nis += innov * innov / s
-                for i in range(nx):
-                    x[i] += pv[i] / s * innov
-                for i in range(nx):
-                    for j in range(i, nx):
-                        v = P[i, j] - pv[i] * pv[j] / s
-                        P[i, j] = v
-                        P[j, i] = v
-                used += 1
-            if used == 0:
-                flag |= 1
-                counts[1] += 1
-                nis = np.nan
-            else:
-                counts[0] += used
-            out[k, 0] = x[om]
-            out[k, 1] = P[om, om]
-            out[k, 2] = nis
-            out[k, 3] = flag
-        return 0
-
-    return ratekf_run
-
-
 @dataclass(frozen=True)
 class RateKFOutput:
     t_ns: np.ndarray
@@ -240,8 +135,6 @@ class RateKF:
 
     def __init__(self, sample_rate: float, settings: RateKFSettings | None = None, *, channels: int = 1,
                  t0_ns: int | None = None, **overrides) -> None:
-        import dataclasses
-
         if not (sample_rate and sample_rate > 0 and math.isfinite(sample_rate)):
             raise BadInput(f"ratekf: sample rate must be a positive number of Hz, got {sample_rate!r}")
         settings = settings or RateKFSettings()
@@ -287,8 +180,10 @@ class RateKF:
         out = np.empty((n, 4))
         tstate = np.array([self.t_ns], np.int64)
         before = self.counts.copy()
-        _kernel()(t_ns, y, R, self.Phi, self.Qd, self.bias_idx, self.qb, self.obs, self.om, self.x, self.P,
-                  tstate, self.counts, self.period_ns, float(self.settings.gap_factor), out)
+        from fusion.ratekf_kernel import ratekf_run
+
+        ratekf_run(t_ns, y, R, self.Phi, self.Qd, self.bias_idx, self.qb, self.obs, self.om, self.x, self.P,
+                   tstate, self.counts, self.period_ns, float(self.settings.gap_factor), out)
         self.t_ns = int(tstate[0])
         d = self.counts - before
         if d[1]:
@@ -302,5 +197,3 @@ class RateKF:
         c = self.counts
         return dict(updates=int(c[0]), rows_without_update=int(c[1]), gaps=int(c[2]), lost_in_gaps=int(c[3]))
 
-
-assert FLAG_GAP == 2 and FLAG_NO_UPDATE == 1  # the kernel writes these bits

@@ -10,7 +10,7 @@ __all__ = ["kernel_files", "warm"]
 def kernel_files(methods=None) -> list[str]:
     """Source files of the kernels that fusing with ``methods`` (all when None) runs."""
     here = Path(__file__).parent
-    names = {"ekf": ["ekf_kernel.py"], "ratekf": ["ratekf.py"]}
+    names = {"ekf": ["ekf_kernel.py"], "ratekf": ["ratekf_kernel.py"]}
     wanted = methods if methods is not None else ("ekf", "ratekf", "allan")
     files = [str(here / f) for m in wanted for f in names.get(m, [])]
     if methods is None:
