@@ -122,6 +122,37 @@ def joseph_update(x, P, zk, Rk, p, K, Ps, Pa):
 
 
 @numba.njit(cache=True, inline="always")
+def joseph_update_upper(x, P, zk, Rk, p, K, a):
+    """:func:`joseph_update` computing only the upper triangle of P⁺ and mirroring it.
+
+    Row i of (I - K hᵀ) P is P[i, :] - K_i p with p = P hᵀ = P[:, 7] (P symmetric),
+    its column 8 is a_i = p_i - K_i p_8, so the Joseph form entry by entry is
+    P⁺_ij = (P_ij - K_i p_j) - a_i K_j + K_i R K_j: the same congruence plus a
+    positive semi-definite term, written for j ≥ i only (45 entries, not 2 × 81).
+    """
+    if not (zk == zk and Rk > 0.0 and Rk < np.inf):
+        return np.nan
+    for i in range(9):
+        p[i] = P[i, 7]
+    Sv = p[7] + Rk
+    innov = zk - x[7]
+    for i in range(9):
+        K[i] = p[i] / Sv
+        x[i] += K[i] * innov
+    for i in range(9):
+        a[i] = p[i] - K[i] * p[7]
+    for i in range(9):
+        ki = K[i]
+        ai = a[i]
+        kr = ki * Rk
+        for jj in range(i, 9):
+            v = P[i, jj] - ki * p[jj] - ai * K[jj] + kr * K[jj]
+            P[i, jj] = v
+            P[jj, i] = v
+    return innov * innov / Sv
+
+
+@numba.njit(cache=True, inline="always")
 def store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states):
     """out[k] = (x̂8/S, P88/S², x̂6, P66, NIS, flag); the states in seed variables if asked."""
     out[k, 0] = x[7] * inv_S
@@ -180,10 +211,14 @@ def add_half_w(P, hs, cf):
 
 
 @numba.njit(cache=True, inline="always")
-def measure(x, P, zk, Rk, p, K, Ps, Pa, counts):
+def measure(x, P, zk, Rk, p, K, Ps, Pa, counts, upper):
     """(nis, flag) of the measurement step z = x8 + v: the Joseph update (counts[0]),
-    or none for a NaN sample or a bad variance (FLAG_NO_UPDATE, counts[1])."""
-    nis = joseph_update(x, P, zk, Rk, p, K, Ps, Pa)
+    or none for a NaN sample or a bad variance (FLAG_NO_UPDATE, counts[1]).
+    ``upper``: the upper-triangle form (Pa unused, Ps[0] the scratch vector)."""
+    if upper:
+        nis = joseph_update_upper(x, P, zk, Rk, p, K, Ps[0])
+    else:
+        nis = joseph_update(x, P, zk, Rk, p, K, Ps, Pa)
     if nis == nis:
         counts[0] += 1
         return nis, 0
@@ -297,7 +332,7 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
         for g in range(nseg):
             propagate_dense(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, w9, W)
         tstate[0] = t_ns[k]
-        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[4], W[5], counts)
+        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[4], W[5], counts, False)
         flag |= fl
         if check_spd and not spd(P, L):
             bad_spd += 1
@@ -411,31 +446,72 @@ def stage(Bi, B, N, O, mode, m56, xs, s, cf, wacc, wout):
             O[5, j] = b5_ + wout * k5
 
 @numba.njit(cache=True, inline="always", fastmath=FMA)
-def apply_m(B, seg, seg2h, X, Y):
-    """Y = M·X for the sparse M of one segment (block B plus the rows 5, 6, 7 above)."""
-    for r in range(6):
-        ri = ROWS_B[r]
-        for col in range(9):
-            Y[ri, col] = 0.0
-        nc = 6 if r < 4 else 8
-        for c in range(nc):
-            bv = B[r, c]
-            xr = COLS_B[c]
-            for col in range(9):
-                Y[ri, col] += bv * X[xr, col]
+def cov_block(P, B, seg, cf, Y):
+    """P <- M (P + hs W) Mᵀ + hs W for the sparse M of one segment (block B plus the rows
+    5, 6, 7 above), hs = seg/2: Y = M·P' by rows, then the upper triangle of Y·Mᵀ."""
+    hs = 0.5 * seg
+    seg2h = 0.5 * seg * seg
+    add_half_w(P, hs, cf)
     for col in range(9):
-        Y[4, col] = X[4, col] + seg * X[5, col] + seg2h * X[6, col]
-        Y[5, col] = X[5, col] + seg * X[6, col]
-        Y[6, col] = X[6, col]
+        p0 = P[0, col]
+        p1 = P[1, col]
+        p2 = P[2, col]
+        p3 = P[3, col]
+        p4 = P[4, col]
+        p5 = P[5, col]
+        p6 = P[6, col]
+        p7 = P[7, col]
+        p8 = P[8, col]
+        for r in range(4):
+            Y[r, col] = B[r, 0] * p0 + B[r, 1] * p1 + B[r, 2] * p2 + B[r, 3] * p3 + B[r, 4] * p5 + B[r, 5] * p6
+        for r in range(4, 6):
+            Y[r + 3, col] = (B[r, 0] * p0 + B[r, 1] * p1 + B[r, 2] * p2 + B[r, 3] * p3 + B[r, 4] * p5
+                             + B[r, 5] * p6 + B[r, 6] * p7 + B[r, 7] * p8)
+        Y[4, col] = p4 + seg * p5 + seg2h * p6
+        Y[5, col] = p5 + seg * p6
+        Y[6, col] = p6
+    for i in range(9):
+        y0 = Y[i, 0]
+        y1 = Y[i, 1]
+        y2 = Y[i, 2]
+        y3 = Y[i, 3]
+        y4 = Y[i, 4]
+        y5 = Y[i, 5]
+        y6 = Y[i, 6]
+        y7 = Y[i, 7]
+        y8 = Y[i, 8]
+        for jj in range(i, 4):
+            v = B[jj, 0] * y0 + B[jj, 1] * y1 + B[jj, 2] * y2 + B[jj, 3] * y3 + B[jj, 4] * y5 + B[jj, 5] * y6
+            P[i, jj] = v
+            P[jj, i] = v
+        if i <= 4:
+            v = y4 + seg * y5 + seg2h * y6
+            P[i, 4] = v
+            P[4, i] = v
+        if i <= 5:
+            v = y5 + seg * y6
+            P[i, 5] = v
+            P[5, i] = v
+        if i <= 6:
+            P[i, 6] = y6
+            P[6, i] = y6
+        for jj in range(max(i, 7), 9):
+            r = jj - 3
+            v = (B[r, 0] * y0 + B[r, 1] * y1 + B[r, 2] * y2 + B[r, 3] * y3 + B[r, 4] * y5 + B[r, 5] * y6
+                 + B[r, 6] * y7 + B[r, 7] * y8)
+            P[i, jj] = v
+            P[jj, i] = v
+    add_half_w(P, hs, cf)
+
 
 @numba.njit(cache=True, inline="always", fastmath=FMA)
-def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y, X):
+def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y):
     """x, P over one segment of m RK4 sub-steps from the carrier time tau0, in block form:
     the tangent recursion on B fused with the RK4 stages of x, then
     P <- M (P + hs W) Mᵀ + hs W with hs = seg/2.
 
     sd, cd: sin and cos of w0·h/2 (the rotation of the carrier by half a sub-step);
-    w9: float64[3, 9], Bw: float64[4, 6, 8], Y, X: float64[9, 9] scratch.
+    w9: float64[3, 9], Bw: float64[4, 6, 8], Y: float64[9, 9] scratch.
     """
     w0 = cf[7]
     xs, xa, dx = w9[0], w9[1], w9[2]
@@ -444,7 +520,6 @@ def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y, X):
     hh = 0.5 * h
     h6 = h / 6.0
     h3 = h / 3.0
-    hs = 0.5 * seg
     ph = w0 * tau0
     sn = math.sin(ph)
     cs = math.cos(ph)
@@ -494,18 +569,7 @@ def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y, X):
         for i in range(9):
             x[i] += h6 * (xa[i] + dx[i])
     # P <- M (P + hs W) Mᵀ + hs W,  W = G Q Gᵀ
-    add_half_w(P, hs, cf)
-    apply_m(B, seg, 0.5 * seg * seg, P, Y)
-    for i in range(9):
-        for jj in range(9):
-            X[i, jj] = Y[jj, i]
-    apply_m(B, seg, 0.5 * seg * seg, X, Y)
-    for i in range(9):
-        for jj in range(i, 9):
-            v = Y[i, jj]
-            P[i, jj] = v
-            P[jj, i] = v
-    add_half_w(P, hs, cf)
+    cov_block(P, B, seg, cf, Y)
 
 
 @numba.njit(cache=True, fastmath=FMA)
@@ -538,10 +602,9 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
             cd = math.cos(w0 * hh)
             hh_last = hh
         for g in range(nseg):
-            propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw,
-                            W[0], W[1])
+            propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw, W[0])
         tstate[0] = t_ns[k]
-        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[2], W[3], counts)
+        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[2], W[3], counts, True)
         flag |= fl
         if check_spd and not spd(P, L):
             bad_spd += 1
