@@ -693,8 +693,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
     from pathlib import Path
 
-    from drivers.bench import build_sources, check_i2c, load_bench
-    from hil.bench import BenchMeter
+    from drivers.bench import build_sources
+    from drivers.config import load_bench
+    from hil.progress import BenchMeter
     from hil.errors import BadInput
     from hil.recorder import RealClock, VirtualClock
     from hil.recorder import record as run
@@ -712,9 +713,8 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         if fuse_method not in METHODS:
             raise BadInput(f"--fuse: unknown fusion method {fuse_method!r} (methods: {', '.join(METHODS)})")
     bench = load_bench(config, port=port, reconnect=recon)
-    i2c_checked = check_i2c(bench)
-    kind = _record_clock(clock_kind, bench, i2c_checked)
-    _warm_for_record(bench, i2c_checked, fuse_method)  # before any port or bus is opened
+    kind = _record_clock(clock_kind, bench)
+    _warm_for_record(bench, fuse_method)  # before any port or bus is opened
     bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
                                    duration_s=duration)
     sinks: list = []
@@ -768,18 +768,18 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         click.echo(f"{res.path}: interrupted after {res.duration_s:.3f} s; the log is finalized", err=True)
 
 
-def _warm_for_record(bench, i2c, fuse_method: str | None) -> None:
+def _warm_for_record(bench, fuse_method: str | None) -> None:
     """Compile the recording's kernels now, saying so when they are not cached yet."""
     from drivers.warm import bench_kernel_files, warm_bench
     from hil.numbacache import announce
 
-    files = bench_kernel_files(bench, i2c)
+    files = bench_kernel_files(bench)
     if fuse_method:
         from fusion.warm import kernel_files
 
         files += kernel_files((fuse_method,))
     announce(files)
-    warm_bench(bench, i2c)
+    warm_bench(bench)
     if fuse_method:
         from fusion.warm import warm as warm_fusion
 
@@ -800,7 +800,7 @@ def _live_view(address: str | None, allow_remote: bool):
     return view
 
 
-def _record_clock(option: str | None, bench, i2c) -> str:
+def _record_clock(option: str | None, bench) -> str:
     """The recording clock: serial arrays and hardware I2C buses run in real time."""
     from hil.errors import BadInput
 
@@ -812,15 +812,15 @@ def _record_clock(option: str | None, bench, i2c) -> str:
         if option == "virtual":
             raise BadInput("--clock virtual: IIO arrays run in real time")
         return "real"
-    if i2c is None:
+    if not bench.gyros:
         return option or "real"
-    if i2c.hardware_buses:
+    if bench.hardware_buses:
         if option == "virtual":
-            b = i2c.hardware_buses[0]
-            raise BadInput(f"--clock virtual: bus {b!r} ({i2c.buses[b].describe()}) is hardware; "
+            b = bench.hardware_buses[0]
+            raise BadInput(f"--clock virtual: bus {b!r} ({bench.buses[b].describe()}) is hardware; "
                            f"it runs in real time")
         return "real"
-    return option or i2c.emulation.clock
+    return option or bench.emulation.clock
 
 
 def _record_metadata(sources, kind: str) -> dict:
@@ -847,7 +847,7 @@ def _scan_options(f):
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/config.md, scan JSON).")
 def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, as_json: bool) -> None:
     """Find and identify I2C gyros (read-only probes, like i2cdetect), behind muxes too."""
-    from drivers.config import scan_buses
+    from drivers.bench import scan_buses
 
     if iio or iio_root:
         _scan_iio(iio_root, as_json, bus is not None or emulate is not None)
@@ -895,7 +895,7 @@ def _scan_iio(root: str | None, as_json: bool, with_bus: bool) -> None:
 @click.option("--force", is_flag=True, help="Overwrite an existing file.")
 def init(bus: int | None, emulate: str | None, out: str, force: bool) -> None:
     """Write a bench config from what a scan finds (loadable by `hil record`)."""
-    from drivers.config import init_config
+    from drivers.bench import init_config
     from hil.paths import check_output
 
     check_output(out, [emulate])

@@ -88,7 +88,8 @@ def _duration_s(value) -> float:
 
 def record_virtual(config_path, out, duration, *, fuse: str | None = None, block="10ms") -> Path:
     """Record an emulated I2C bench on the virtual clock (``hil record --clock virtual``)."""
-    from drivers.bench import build_sources, check_i2c, load_bench
+    from drivers.bench import build_sources
+    from drivers.config import load_bench
     from hil.errors import BadInput
     from hil.recorder import VirtualClock, record
 
@@ -100,8 +101,7 @@ def record_virtual(config_path, out, duration, *, fuse: str | None = None, block
     if bench.serial:
         raise BadInput(f"{config_path}: serial arrays run in real time; serve them with emulated_bench "
                        "and record with `hil record CONFIG --port PATH`")
-    i2c = check_i2c(bench)
-    if i2c is None or i2c.hardware_buses:
+    if not bench.gyros or bench.hardware_buses:
         raise BadInput(f"{config_path}: recorded_log needs an emulated I2C bench ([buses] main = \"emulated\")")
     bench, sources = build_sources(config_path, bench=bench, clock="virtual", duration_s=seconds, tick_ns=tick_ns)
     sinks = []
@@ -219,7 +219,8 @@ def emulated_bench(tmp_path):
     opened = []
 
     def make(config, *, clock: str = "virtual"):
-        from drivers.bench import build_emulators, load_bench
+        from drivers.bench import build_emulators
+        from drivers.config import load_bench
         from drivers.emulated import EmulatedBus
 
         path = config_file(config, _folder(tmp_path, "bench"))

@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from drivers.bench import load_bench  # noqa: E402
+from drivers.config import load_bench  # noqa: E402
 from drivers.emulated_serial import EmulatedSerialDevice  # noqa: E402
 from hil.numbacache import COMPILING  # noqa: E402
 from replay.reader import LogReader  # noqa: E402
@@ -39,7 +39,7 @@ def first_sample(cache_dir: str, work: Path, tag: str) -> tuple[float, float, bo
     bench_path = ROOT / "examples" / "serial-16.toml"
     bench = load_bench(bench_path)
     link = work / f"tty-{tag}"
-    dev = EmulatedSerialDevice(bench.serial[0], bench.emulation_config(), link=str(link))
+    dev = EmulatedSerialDevice(bench.serial[0], bench.emulation, link=str(link))
     out = work / f"first-{tag}.mcap"
     env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
     with dev:

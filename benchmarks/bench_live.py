@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import websocket  # noqa: E402  (websocket-client, the [test] extra)
 
 from drivers import config as bench_config  # noqa: E402
+from drivers.bench import i2c_sources  # noqa: E402
 from fusion.live import LiveView  # noqa: E402
 from fusion.online import FusionSink  # noqa: E402
 from hil.recorder import VirtualClock, record  # noqa: E402
@@ -84,7 +85,7 @@ class Subscriber:
 
 def run(text: str, seconds: float, out: Path, view: LiveView | None) -> tuple[float, dict]:
     cfg = bench_config.loads(text, "live66.toml")
-    sources = bench_config.i2c_sources(cfg, clock="virtual", duration_s=seconds)
+    sources = i2c_sources(cfg, clock="virtual", duration_s=seconds)
     fusion = FusionSink("average")
     sinks = [fusion] if view is None else [view.sink(fusion)]
     srcs = sources if view is None else view.watch(sources)

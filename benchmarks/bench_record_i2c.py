@@ -25,6 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers import config as bench_config  # noqa: E402
+from drivers.bench import i2c_sources  # noqa: E402
 from hil.recorder import VirtualClock, record  # noqa: E402
 
 
@@ -54,7 +55,7 @@ def main(seconds: float = 20.0, spread: bool = False) -> float:
     text = bench_text(spread=spread)
     cfg = bench_config.loads(text, "bench64.toml")
     t_setup = time.perf_counter()
-    sources = bench_config.i2c_sources(cfg, clock="virtual", duration_s=seconds)
+    sources = i2c_sources(cfg, clock="virtual", duration_s=seconds)
     setup = time.perf_counter() - t_setup
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench64.mcap"

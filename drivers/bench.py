@@ -1,152 +1,264 @@
-"""Bench configs: which arrays a bench has, and the recorder sources for them.
+"""What is built from a bench config: emulated buses, drivers, recorder sources, emulators.
 
-A bench config is a TOML file (``examples/serial-16.toml``). Tables read here:
+:func:`drivers.config.load_bench` reads and checks a config once; the
+functions here take that :class:`~drivers.config.BenchConfig`:
 
-``[[serial]]``    one serial array each (:class:`drivers.serial.SerialConfig`).
-``[emulation]``   what emulated devices do (:class:`drivers.emulated_serial.EmulationConfig`):
-                  the scenario, inline stimulus/errors/model/spread, seed,
-                  device clock and ``[[emulation.faults]]``.
-``[[i2c]]``       I2C arrays: parsed by :func:`_i2c_sources` (not handled yet).
-``[[iio]]``       gyros bound to Linux kernel IIO drivers (:class:`drivers.iio.IIOConfig`).
-
-:func:`load_bench` checks the whole file before anything is opened (every
-mistake is one :class:`~hil.errors.BadInput` naming ``file: table.key``);
-:func:`build_sources` opens the ports and returns recorder sources;
-:func:`build_emulators` returns the emulated devices ``hil emulate serial``
-serves.
+- :func:`emulated_buses` — an :class:`~drivers.emulated.EmulatedBus` per
+  emulated bus, chips fed by a :class:`~drivers.model_source.ModelHub`,
+  faults from ``[[faults]]``;
+- :func:`open_bus` — ``smbus2.SMBus(N)`` for a Linux bus (a missing
+  ``/dev/i2c-N`` is a :class:`~hil.errors.DeviceError`, exit 3);
+- :func:`i2c_sources` — one :class:`~drivers.i2c.I2CSource` per bus, brought
+  up and ready for :func:`hil.recorder.record`;
+- :func:`build_sources` — every array of the bench (I2C buses, ``[[serial]]``
+  ports, ``[[iio]]`` devices) as recorder sources;
+- :func:`build_emulators` — the emulated serial devices ``hil emulate serial``
+  serves;
+- :func:`scan_buses`, :func:`init_config` — ``hil scan`` and ``hil init``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import errno
+import json
+import os
 from pathlib import Path
 
-from drivers.serial import SerialConfig
-from hil.config import load_toml
-from hil.errors import BadInput
+from drivers import chips as _chips
+from drivers.config import BenchConfig, GyroConf, default_odr, default_range, load_bench, loads
+from drivers.emulated import BRINGUP_NS, bench_clock, clock_kind, emulated_buses, model_hub
+from hil.errors import BadInput, DeviceError
 
-__all__ = ["BenchConfig", "load_bench", "build_sources", "build_emulators"]
+__all__ = ["emulated_buses", "model_hub", "open_bus", "make_drivers", "identity", "i2c_sources",
+           "build_sources", "build_emulators", "scan_buses", "config_from_scan", "init_config",
+           "BRINGUP_NS"]
 
-#: Top-level tables a bench config may have (I2C ones: hil.bench / drivers.config).
-KNOWN_TABLES = ("serial", "emulation", "i2c", "bench", "buses", "defaults", "muxes", "gyros", "faults",
-                "iio")
-_I2C_TABLES = ("buses", "muxes", "gyros", "faults", "defaults", "bench")
+# the emulated buses, their clocks and the model hub are built by drivers.emulated
 
-
-@dataclass(frozen=True)
-class BenchConfig:
-    path: str
-    text: str
-    serial: tuple[SerialConfig, ...] = ()
-    emulation: object | None = None  # EmulationConfig, parsed on demand (emulators only)
-    emulation_table: dict | None = None
-    i2c: tuple[dict, ...] = ()
-    data: dict = field(default_factory=dict)
-    iio: tuple = ()  # IIOConfig, one per [[iio]] table
-
-    def emulation_config(self):
-        """The ``[emulation]`` table, checked (an empty one if absent)."""
-        from drivers.emulated_serial import EmulationConfig
-
-        if self.emulation_table is None:
-            return EmulationConfig(where=f"{self.path}: [emulation]")
-        return EmulationConfig.from_dict(self.emulation_table, f"{self.path}: [emulation]",
-                                         Path(self.path).parent)
+def _fmt(x: float) -> str:
+    return f"{x:g}"
 
 
-def _port_overrides(port, names: list[str], path: str) -> dict[str, str]:
-    """``--port PATH`` (one serial array) or ``--port NAME=PATH`` (repeatable)."""
-    if port is None or port == () or port == []:
-        return {}
-    items = [port] if isinstance(port, str) else list(port)
-    out: dict[str, str] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if sep and name in names:
-            out[name] = value
-        elif len(names) == 1 and len(items) == 1:
-            out[names[0]] = item
-        elif not names:
-            raise BadInput(f"--port {item}: {path} has no [[serial]] array")
-        else:
-            raise BadInput(f"--port {item}: {path} has {len(names)} serial arrays; "
-                           f"use --port NAME=PATH with NAME one of {', '.join(names)}")
-    return out
+def open_bus(number: int):
+    """``smbus2.SMBus(number)``; a missing or inaccessible adapter is a DeviceError (exit 3)."""
+    dev = f"/dev/i2c-{number}"
+    try:
+        import smbus2
+    except ImportError:  # pragma: no cover - a dependency of the package
+        raise DeviceError("smbus2 is not installed (pip install smbus2)") from None
+    try:
+        return smbus2.SMBus(number)
+    except FileNotFoundError:
+        raise DeviceError(f"{dev}: no such I2C bus (on a Raspberry Pi: enable I2C with "
+                          f"raspi-config; list buses with ls /dev/i2c-*)") from None
+    except PermissionError:
+        raise DeviceError(f"{dev}: permission denied (add your user to the i2c group: "
+                          f"sudo adduser $USER i2c, then log in again)") from None
+    except OSError as e:
+        raise DeviceError(f"{dev}: cannot open ({e.strerror})") from None
 
 
-def load_bench(config_path, *, port=None, reconnect: bool | None = None) -> BenchConfig:
-    """Read and check a bench config; ``port``/``reconnect`` override the file."""
-    path = str(config_path)
-    data = load_toml(path)
-    unknown = sorted(set(data) - set(KNOWN_TABLES))
-    if unknown:
-        raise BadInput(f"{path}: {unknown[0]}: unknown table (known: {', '.join(KNOWN_TABLES)})")
-    tables = data.get("serial", [])
-    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
-        raise BadInput(f"{path}: serial: expected [[serial]] tables")
-    names = [t.get("name") for t in tables]
-    overrides = _port_overrides(port, [n for n in names if isinstance(n, str)], path)
-    serial = []
-    for i, t in enumerate(tables):
-        cfg = SerialConfig.from_dict(t, f"{path}: [[serial]][{i}]",
-                                     port=overrides.get(t.get("name")), reconnect=reconnect)
-        if any(c.name == cfg.name for c in serial):
-            raise BadInput(f"{path}: [[serial]][{i}].name: {cfg.name!r} is used by another array")
-        serial.append(cfg)
-    emu = data.get("emulation")
-    if emu is not None and not isinstance(emu, dict):
-        raise BadInput(f"{path}: emulation: expected an [emulation] table")
-    i2c = data.get("i2c", [])
-    if not isinstance(i2c, list):
-        raise BadInput(f"{path}: i2c: expected [[i2c]] tables")
-    text = Path(path).read_text(encoding="utf-8")
-    iio = _iio_configs(data, path, [c.name for c in serial])
-    return BenchConfig(path, text, tuple(serial), None, emu, tuple(i2c), data, iio=iio)
+def make_drivers(cfg: BenchConfig, bus_name: str, bus, clock) -> list:
+    """A :class:`~drivers.i2c.GyroDriver` per gyro of one bus, sharing one mux selector."""
+    from drivers.i2c import GyroDriver, MuxSelector
+
+    sel = MuxSelector(bus)
+    addr = {m.name: m.address for m in cfg.muxes_on(bus_name)}
+    return [GyroDriver(bus, g.part, g.address, name=g.name,
+                       mux=None if g.mux is None else (addr[g.mux], g.channel),
+                       range_dps=g.range_dps, odr_hz=g.odr_hz, lpf=g.dlpf, selector=sel, clock=clock)
+            for g in cfg.gyros_on(bus_name)]
 
 
-def _iio_configs(data: dict, path: str, taken: list[str]) -> tuple:
-    """The ``[[iio]]`` tables, checked; array names unique across the bench."""
-    tables = data.get("iio", [])
-    if not tables:
-        return ()
-    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
-        raise BadInput(f"{path}: iio: expected [[iio]] tables")
-    from drivers.iio import IIOConfig
-
-    out = []
-    for i, t in enumerate(tables):
-        cfg = IIOConfig.from_dict(t, f"{path}: [[iio]][{i}]", Path(path).parent)
-        if cfg.name in taken or any(c.name == cfg.name for c in out):
-            raise BadInput(f"{path}: [[iio]][{i}].name: {cfg.name!r} is used by another array")
-        out.append(cfg)
-    return tuple(out)
-
-
-def _i2c_data(bench: BenchConfig) -> dict:
-    """The config without the tables the I2C parser does not know."""
-    return {k: v for k, v in bench.data.items() if k != "iio"}
+def identity(cfg: BenchConfig, g: GyroConf, drv=None, state: str | None = None) -> dict:
+    """Device identity for the log metadata (docs/config.md)."""
+    bus = cfg.buses[g.bus]
+    d = {"name": g.name, "part": g.part, "bus": f"{g.bus} ({bus.describe()})", "address": g.address}
+    if g.mux is not None:
+        m = cfg.mux(g.mux)
+        d.update({"mux": m.name, "mux_part": m.part, "mux_address": f"0x{m.address:02x}",
+                  "mux_channel": g.channel})
+    spec = _chips.part(g.part)
+    who = getattr(drv, "who_am_i", None)
+    d.update({"who_am_i": who if who is not None else "unread",
+              "who_am_i_expected": f"0x{spec.whoami:02x}",
+              "range_dps": _fmt(g.range_dps), "odr_hz": _fmt(g.odr_hz),
+              "dlpf": "default" if g.dlpf is None else g.dlpf,
+              "lsb_rad_s": repr(spec.range_for(g.range_dps).rad_per_lsb),
+              "channels": [f"{g.name}.x", f"{g.name}.y", f"{g.name}.z"]})
+    if state is not None:
+        d["state"] = state
+    return d
 
 
-def _i2c_sources(bench: BenchConfig, *, clock: str | None = None,
-                 duration_s: float | None = None, tick_ns: int = 10_000_000) -> list:
-    """Recorder sources for the I2C part ([buses], [[muxes]], [[gyros]]; drivers.config)."""
-    if not bench.i2c and not any(k in bench.data for k in _I2C_TABLES):
+def i2c_sources(cfg: BenchConfig, *, clock: str | None = None, duration_s: float | None = None,
+                tick_ns: int = 10_000_000, record: bool = False) -> list:
+    """Open every I2C bus of the config, bring its chips up, and return recorder sources.
+
+    Hardware buses run on the real clock (``clock="virtual"`` with one is a
+    BadInput); emulated buses on ``clock`` (default ``[emulation].clock``).
+    ``duration_s`` lets each source read everything left at the end.
+    """
+    from drivers.i2c import I2CArray, I2CSource
+
+    if not cfg.gyros:
         return []
-    from drivers import config as i2c_config
-    from hil.bench import parse_bench
+    kind = clock_kind(cfg, clock)
+    hw = [b for b in cfg.hardware_buses if cfg.gyros_on(b)]
+    if hw and kind == "virtual" and clock == "virtual":
+        raise BadInput(f"--clock virtual: bus {hw[0]!r} is hardware "
+                       f"({cfg.buses[hw[0]].describe()}); it runs in real time")
+    if hw:
+        kind = "real"
+    emulated, hub = emulated_buses(cfg, clock=kind, record=record) if cfg.emulated_buses else ({}, None)
+    names = [b for b in cfg.buses if cfg.gyros_on(b)]
+    sources = []
+    truth_given = False
+    try:
+        for bname in names:
+            if bname in emulated:
+                bus = emulated[bname]
+                clk = bus.clock
+            else:
+                bus = open_bus(cfg.buses[bname].number)
+                clk = bench_clock("real")
+            drivers = make_drivers(cfg, bname, bus, clk)
+            arr_name = cfg.name if len(names) == 1 else f"{cfg.name}_{bname}"
+            arr = I2CArray(drivers, name=arr_name, clock=clk)
+            truth = None
+            if bname in emulated and hub is not None and not truth_given:
+                truth, truth_given = hub, True
+            byname = {g.name: g for g in cfg.gyros}
+            src = I2CSource(arr, bus=bus, identities=lambda d, st, c=cfg, b=byname: identity(
+                c, b[d.name], d, st), truth=truth,
+                until_ns=None if duration_s is None else int(round(duration_s * 1e9)),
+                lookahead_ns=0 if kind == "virtual" else max(0, tick_ns - 1_000_000))
+            sources.append(src)
+        for src in sources:
+            src.start(stream_at_ns=0)
+    except BaseException:
+        for src in sources:
+            src.close()
+        raise
+    return sources
 
-    cfg = i2c_config.check(parse_bench(_i2c_data(bench), bench.path, bench.text, Path(bench.path).parent))
-    return i2c_config.i2c_sources(cfg, clock=clock, duration_s=duration_s, tick_ns=tick_ns)
+
+# =========================================================================== scan / init
 
 
-def check_i2c(bench: BenchConfig):
-    """The checked I2C part of a bench (a :class:`hil.bench.BenchConfig`), or None."""
-    if not bench.i2c and not any(k in bench.data for k in _I2C_TABLES):
-        return None
-    from drivers import config as i2c_config
-    from hil.bench import parse_bench
+def scan_buses(*, bus: int | None = None, emulate: str | None = None,
+               bench: BenchConfig | None = None) -> list:
+    """``hil scan``: :func:`drivers.i2c.scan` of ``/dev/i2c-<bus>`` or of every
+    emulated bus of a bench config (``emulate``: its path, or ``bench`` already
+    loaded; chips fed zero rates; nothing is recorded)."""
+    from drivers.i2c import scan
 
-    return i2c_config.check(parse_bench(_i2c_data(bench), bench.path, bench.text, Path(bench.path).parent))
+    if (bus is None) == (emulate is None and bench is None):
+        raise BadInput("give one of --bus N or --emulate CONFIG")
+    if bus is not None:
+        if bus < 0:
+            raise BadInput(f"--bus: expected a bus number >= 0, got {bus}")
+        smb = open_bus(bus)
+        try:
+            return [scan(smb, str(bus))]
+        finally:
+            smb.close()
+    cfg = bench if bench is not None else load_bench(emulate)
+    buses, _ = emulated_buses(cfg, model=False)
+    if not buses:
+        raise BadInput(f"{cfg.path}: [buses]: no emulated bus to scan")
+    return [scan(b, name) for name, b in buses.items()]
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def config_from_scan(results: list, *, emulated: bool, bus_number: int | None = None,
+                     emulation: dict | None = None, name: str = "gyros", source: str = "") -> str:
+    """A bench config (TOML text) describing what a scan found.
+
+    Every identified gyro gets its part's widest range and the ODR nearest
+    1 kHz; unknown devices are listed as comments.  ``emulation`` (the
+    ``[emulation]`` table of the scanned config) is copied for emulated buses.
+    """
+    lines = [f"# Bench config written by `hil init` from a scan{' of ' + source if source else ''}.",
+             "# Check the parts, set range_dps/odr_hz/dlpf as needed (docs/config.md).", "",
+             "[bench]", f"name = {_toml_value(name)}", "", "[buses]"]
+    for r in results:
+        bname = r.bus if emulated else "main"
+        lines.append(f"{bname} = {_toml_value('emulated') if emulated else bus_number}"
+                     + ("" if emulated else f"  # /dev/i2c-{bus_number}"))
+    n = 0
+    for r in results:
+        bname = r.bus if emulated else "main"
+        mux_names = {}
+        for a, spec in r.muxes:
+            mname = f"mux{len(mux_names)}" if len(results) == 1 else f"{bname}_mux{len(mux_names)}"
+            mux_names[a] = mname
+            lines += ["", "[[muxes]]", f"name = {_toml_value(mname)}", f"part = {_toml_value(spec.part)}",
+                      f"bus = {_toml_value(bname)}", f"address = 0x{a:02x}"]
+        for d in r.devices:
+            where = "" if d.mux is None else f" behind 0x{d.mux:02x} channel {d.channel}"
+            if d.part is None:
+                lines += ["", f"# 0x{d.address:02x}{where}: answers, not a supported gyro"]
+                continue
+            spec = _chips.part(d.part)
+            lines += ["", "[[gyros]]", f"name = \"g{n:02d}\"", f"part = {_toml_value(spec.part)}",
+                      f"bus = {_toml_value(bname)}", f"address = 0x{d.address:02x}"]
+            if d.mux is not None:
+                lines += [f"mux = {_toml_value(mux_names[d.mux])}", f"channel = {d.channel}"]
+            lines += [f"range_dps = {_toml_value(default_range(spec))}",
+                      f"odr_hz = {_toml_value(default_odr(spec))}"]
+            n += 1
+    if n == 0:
+        raise DeviceError("no supported gyro found; nothing to write")
+    if emulated:
+        emu = dict(emulation or {})
+        lines += ["", "[emulation]"]
+        tables = {k: v for k, v in emu.items() if isinstance(v, dict)}
+        for k, v in emu.items():
+            if not isinstance(v, dict) and k != "faults":
+                lines.append(f"{k} = {_toml_value(v)}")
+        for k, v in tables.items():
+            lines += ["", f"[emulation.{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def init_config(out: str | Path, *, bus: int | None = None, emulate: str | None = None,
+                force: bool = False) -> tuple[str, list]:
+    """``hil init``: scan, write a bench config to ``out``, check it loads; (text, results)."""
+    out = Path(out)
+    if out.exists() and not force:
+        raise BadInput(f"{out}: exists (use --force to overwrite)")
+    bench = load_bench(emulate) if emulate is not None else None
+    results = scan_buses(bus=bus, bench=bench)
+    emulation, name = None, "gyros"
+    if bench is not None:
+        emulation = dict(bench.emulation.raw)
+        name = bench.name
+        sc = emulation.get("scenario")
+        if isinstance(sc, str) and sc.endswith(".toml") and not Path(sc).is_absolute():
+            src = (Path(emulate).parent / sc).resolve()
+            emulation["scenario"] = os.path.relpath(src, out.resolve().parent)
+    text = config_from_scan(results, emulated=emulate is not None, bus_number=bus,
+                            emulation=emulation, name=name, source=emulate or f"/dev/i2c-{bus}")
+    loads(text, str(out), out.resolve().parent)  # what we write must load
+    out.write_text(text, encoding="utf-8")
+    return text, results
+
+
+# =========================================================================== all arrays
 
 
 def build_sources(config_path, port=None, reconnect: bool | None = None, *,
@@ -160,10 +272,7 @@ def build_sources(config_path, port=None, reconnect: bool | None = None, *,
     from drivers.serial import SerialSource
 
     bench = bench or load_bench(config_path, port=port, reconnect=reconnect)
-    if not bench.serial and not bench.i2c and "gyros" not in bench.data and not bench.iio:
-        raise BadInput(f"{bench.path}: no arrays ([[serial]], [[gyros]] or [[iio]] tables)")
-    check_i2c(bench)  # every I2C mistake before any port or bus is opened
-    i2c = _i2c_sources(bench, clock=clock, duration_s=duration_s, tick_ns=tick_ns)
+    i2c = i2c_sources(bench, clock=clock, duration_s=duration_s, tick_ns=tick_ns)
     sources: list = []
     try:
         for cfg in bench.serial:
@@ -196,7 +305,7 @@ def build_emulators(config_path, *, link: str | None = None, keep_samples: bool 
     if link is not None and len(bench.serial) != 1:
         raise BadInput(f"--link: {bench.path} has {len(bench.serial)} serial arrays; "
                        "links are made automatically for each")
-    emu = bench.emulation_config()
+    emu = bench.emulation
     devices = []
     for i, cfg in enumerate(bench.serial):
         faults = emu.faults_for(cfg.name)

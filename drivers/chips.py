@@ -211,6 +211,7 @@ class ChipSpec:
     run_when: tuple = ()  # (Bits, value) pairs that hold while the gyro is sampling
     lpf_order: int = 1  # order of the modelled output low-pass (docs/chips.md)
     lpf_default: int | None = None  # low-pass code after reset (None: fixed by the ODR code)
+    max_i2c_hz: int = 400_000  # fastest SCL clock the part's I2C interface supports
 
     # ---- helpers shared by driver and emulator (no per-part branches) ----
 
@@ -358,6 +359,7 @@ MPU6050 = ChipSpec(
     addresses=(0x68, 0x69),  # PS §6.4 / RM §4.34: b110100X, X = AD0
     whoami_reg=MPU6050_WHO_AM_I,
     whoami=0x68,
+    max_i2c_hz=400_000,  # PS §1/§6.4: "400kHz Fast Mode I2C"
     # RM §3: all registers reset to 0x00 except PWR_MGMT_1 (0x40) and WHO_AM_I (0x68)
     reset_values={MPU6050_SMPLRT_DIV: 0x00, MPU6050_CONFIG: 0x00, MPU6050_GYRO_CONFIG: 0x00,
                   MPU6050_FIFO_EN: 0x00, MPU6050_INT_STATUS: 0x00, MPU6050_USER_CTRL: 0x00,
@@ -437,6 +439,7 @@ ICM42688P = ChipSpec(
     addresses=(0x68, 0x69),  # §9.3: b110100X, X = AP_AD0
     whoami_reg=ICM42688_WHO_AM_I,
     whoami=0x47,
+    max_i2c_hz=1_000_000,  # I2C timing table: Fast-mode Plus, f_SCL up to 1 MHz (section UNCONFIRMED)
     reset_values={ICM42688_DEVICE_CONFIG: 0x00, ICM42688_FIFO_CONFIG: 0x00,
                   ICM42688_INT_STATUS: 0x10, ICM42688_SIGNAL_PATH_RESET: 0x00,
                   ICM42688_INTF_CONFIG0: 0x30, ICM42688_PWR_MGMT0: 0x00,
@@ -529,6 +532,7 @@ LSM6DSO = ChipSpec(
     addresses=(0x6A, 0x6B),  # §5.2.1 table: 110101x, x = SDO/SA0
     whoami_reg=LSM6DSO_WHO_AM_I,
     whoami=0x6C,
+    max_i2c_hz=1_000_000,  # I2C slave timing table: Fast-mode Plus, 1 MHz (UNCONFIRMED)
     reset_values={LSM6DSO_FIFO_CTRL1: 0x00, LSM6DSO_FIFO_CTRL2: 0x00, LSM6DSO_FIFO_CTRL3: 0x00,
                   LSM6DSO_FIFO_CTRL4: 0x00, LSM6DSO_WHO_AM_I: 0x6C, LSM6DSO_CTRL2_G: 0x00,
                   LSM6DSO_CTRL3_C: 0x04, LSM6DSO_CTRL4_C: 0x00, LSM6DSO_CTRL6_C: 0x00,
@@ -610,6 +614,7 @@ BMI088_GYRO = ChipSpec(
     addresses=(0x68, 0x69),  # §6.2: gyro 0x68 (SDO2 = GND) / 0x69 (SDO2 = VDDIO)
     whoami_reg=BMI088G_CHIP_ID,
     whoami=0x0F,
+    max_i2c_hz=400_000,  # I2C standard and fast mode, up to 400 kHz (UNCONFIRMED)
     reset_values={BMI088G_CHIP_ID: 0x0F, BMI088G_INT_STAT_1: 0x00, BMI088G_FIFO_STATUS: 0x00,
                   BMI088G_RANGE: 0x00, BMI088G_BANDWIDTH: 0x80, BMI088G_LPM1: 0x00,
                   BMI088G_FIFO_CONFIG_0: 0x00, BMI088G_FIFO_CONFIG_1: 0x00},
@@ -679,6 +684,7 @@ L3GD20H = ChipSpec(
     addresses=(0x6A, 0x6B),  # §5.1.1 table 19: 110101x, x = SDO/SA0
     whoami_reg=L3GD20H_WHO_AM_I,
     whoami=0xD7,
+    max_i2c_hz=400_000,  # I2C slave timing table: Fast mode, 400 kHz (section UNCONFIRMED)
     reset_values={L3GD20H_WHO_AM_I: 0xD7, L3GD20H_CTRL1: 0x07, L3GD20H_CTRL4: 0x00,
                   L3GD20H_CTRL5: 0x00, L3GD20H_STATUS: 0x00, L3GD20H_FIFO_CTRL: 0x00,
                   L3GD20H_LOW_ODR: 0x00},
@@ -728,6 +734,7 @@ class MuxSpec:
     channels: int
     reset_value: int
     multi_select: bool  # several channels may be open at once
+    max_i2c_hz: int = 400_000  # fastest SCL clock the part supports
 
 
 # TI SCPS207F: §8.5.2 table 1 address 1110 A2 A1 A0 = 0x70..0x77; §8.5.4 table 2:
@@ -741,6 +748,7 @@ TCA9548A = MuxSpec(
     channels=8,
     reset_value=0x00,
     multi_select=True,
+    max_i2c_hz=400_000,  # §1: 0- to 400-kHz clock frequency
 )
 
 

@@ -201,7 +201,7 @@ def _open_buses(roots: Roots, uid: int, groups) -> dict:
     """smbus2 buses for the accessible /dev/i2c-N of the real /dev (not fake trees)."""
     if roots.dev != "/dev":
         return {}
-    from drivers.config import open_bus
+    from drivers.bench import open_bus
     from hil.errors import DeviceError
 
     out = {}

@@ -35,13 +35,15 @@ import numpy as np
 
 from drivers import chips as _chips
 from drivers.chips import ChipSpec, MuxSpec
+from drivers.config import BenchConfig, load_bench
+from hil.errors import BadInput
 
 I2C_SMBUS_BLOCK_MAX = 32  # smbus2 / Linux i2c-dev limit for block reads
 I2C_M_RD = 0x0001
 
 __all__ = [
     "VirtualClock", "RealClock", "FunctionSource", "Faults", "EmulatedGyro", "EmulatedMux",
-    "EmulatedBus",
+    "EmulatedBus", "BRINGUP_NS", "bench_clock", "clock_kind", "emulated_buses", "model_hub",
 ]
 
 
@@ -963,28 +965,19 @@ class EmulatedBus:
         ``bus`` names the bus when the config has several emulated ones;
         ``clock`` ("virtual" or "real") overrides ``[emulation].clock``;
         ``model=False`` feeds zero rates (fast, e.g. for a scan).  The bus
-        clock starts at ``-drivers.config.BRINGUP_NS`` so that chips brought
+        clock starts at ``-BRINGUP_NS`` so that chips brought
         up in that second stream from t = 0; the model hub is ``bus.model``.
         A bad config raises :class:`hil.errors.BadInput` naming the key.
         """
-        from drivers import config as _config
-
-        cfg = _config.load(path)
-        buses, hub = _config.emulated_buses(cfg, clock=clock, model=model, record=record)
+        buses, _ = emulated_buses(load_bench(path), clock=clock, model=model, record=record)
         if not buses:
-            from hil.errors import BadInput
-
             raise BadInput(f"{path}: [buses]: no emulated bus (set a bus to \"emulated\")")
         if bus is None:
             if len(buses) > 1:
-                from hil.errors import BadInput
-
                 raise BadInput(f"{path}: several emulated buses ({', '.join(buses)}); "
                                f"say which with bus=")
             bus = next(iter(buses))
         if bus not in buses:
-            from hil.errors import BadInput
-
             raise BadInput(f"{path}: [buses].{bus}: no such emulated bus (emulated: {', '.join(buses)})")
         return buses[bus]
 
@@ -1022,3 +1015,85 @@ class _Collision:
         for d in self.devs:
             if isinstance(d, EmulatedMux):
                 d.write_control(value)
+
+
+# =========================================================================== benches
+
+#: Bus clocks start this long before t = 0: chips are brought up in that time
+#: and start their FIFOs at t = 0, the start of the recording.
+BRINGUP_NS = 1_000_000_000
+
+
+def _faults_for(cfg: BenchConfig, name: str):
+    fs = cfg.faults_of(name)
+    if not fs:
+        return None
+    S = 1_000_000_000
+    kw: dict = {"nack": [], "vanish": [], "stuck": [], "spikes": [], "fifo_overflow": []}
+    for f in fs:
+        a = int(round(f.start * S))
+        if f.kind in ("nack", "vanish", "stuck"):
+            kw[f.kind].append((a, None if f.duration is None else a + int(round(f.duration * S))))
+        elif f.kind == "spikes":
+            kw["spikes"] += [(int(round(t * S)), list(f.values)) for t in f.instants()]
+        else:
+            kw["fifo_overflow"] += [int(round(t * S)) for t in f.instants()]
+    return Faults(**kw)
+
+
+def clock_kind(cfg: BenchConfig, clock: str | None) -> str:
+    """The emulated buses' clock: ``clock`` ("virtual"/"real") or ``[emulation].clock``."""
+    kind = clock or cfg.emulation.clock
+    if kind not in ("virtual", "real"):
+        raise BadInput(f"--clock: expected virtual or real, got {kind!r}")
+    return kind
+
+
+def bench_clock(kind: str, transaction_ns: int = 0):
+    """A bus clock of a bench: virtual or real, starting :data:`BRINGUP_NS` before t = 0."""
+    if kind == "virtual":
+        return VirtualClock(start_ns=-BRINGUP_NS, per_transaction_ns=transaction_ns)
+    return RealClock(start_ns=-BRINGUP_NS)
+
+
+def model_hub(cfg: BenchConfig, *, origin_ns: int = -BRINGUP_NS):
+    """The model hub feeding every emulated gyro of the config."""
+    from drivers.model_source import ModelHub
+
+    chips = [(g.name, g.odr_hz) for g in cfg.gyros if cfg.buses[g.bus].emulated]
+    if not chips:
+        return None
+    return ModelHub(cfg.emulation.scenario, chips, seed=cfg.emulation.seed, origin_ns=origin_ns)
+
+
+def emulated_buses(cfg: BenchConfig, *, clock: str | None = None, model: bool = True,
+                   record: bool = False) -> tuple[dict, object]:
+    """``({bus name: EmulatedBus}, hub)`` for the config's emulated buses.
+
+    Each bus has its own clock (buses run side by side); every chip's source
+    is the shared :class:`~drivers.model_source.ModelHub` (None with
+    ``model=False``: zero rates).
+    """
+    kind = clock_kind(cfg, clock)
+    hub = model_hub(cfg) if model else None
+    nack = getattr(errno, cfg.emulation.nack_errno)
+    out = {}
+    for name in cfg.emulated_buses:
+        muxes = [EmulatedMux(m.address, m.part, faults=_faults_for(cfg, m.name), name=m.name)
+                 for m in cfg.muxes_on(name)]
+        addr = {m.name: m.address for m in cfg.muxes_on(name)}
+        devs = []
+        for g in cfg.gyros_on(name):
+            devs.append(EmulatedGyro(g.part, g.address,
+                                     mux=None if g.mux is None else (addr[g.mux], g.channel),
+                                     source=hub.feed(g.name) if hub is not None else None,
+                                     faults=_faults_for(cfg, g.name), record=record, name=g.name))
+        try:
+            bus = EmulatedBus(devs, muxes, clock=bench_clock(kind, cfg.emulation.transaction_ns),
+                              nack_errno=nack, bus=name)
+        except ValueError as e:  # clashes are caught by the config check; this is a backstop
+            raise BadInput(f"{cfg.path}: [buses].{name}: {e}") from None
+        bus.model = hub
+        bus.config = cfg
+        out[name] = bus
+    return out, hub

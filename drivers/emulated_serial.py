@@ -49,24 +49,17 @@ import tempfile
 import threading
 import time
 import tty
-from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 
+from drivers.config import SERIAL_FAULT_KINDS, EmulationConf, SerialFault
 from drivers.serial import SerialConfig
 from drivers.serial_protocol import SampleFormat, encode_csv_line, encode_frame
-from hil.config import Section, load_toml, tomllib
 from hil.emulator import EmulatedArray
-from hil.errors import BadInput
-from hil.scenario import Scenario, builtin_names
 
-__all__ = ["SerialFault", "EmulationConfig", "Ledger", "EmulatedSerialDevice", "FATE"]
+__all__ = ["Ledger", "EmulatedSerialDevice", "FATE"]
 
 _U32 = 0xFFFFFFFF
-SERIAL_FAULT_KINDS = ("bitflip", "drop", "garbage", "truncate", "hangup")
-CHANNEL_FAULT_KINDS = ("stuck", "spikes")
 
 #: Ledger fate bits of a frame (0 = went out intact).
 FATE = {
@@ -81,151 +74,6 @@ FATE = {
 
 
 # =========================================================================== config
-
-@dataclass(frozen=True)
-class SerialFault:
-    """One ``[[emulation.faults]]`` table of a serial kind."""
-
-    kind: str
-    start: float = 0.0
-    duration: float = math.inf  # hangup: time the pty stays closed (default 1 s)
-    rate: float = 10.0  # frames hit per second
-    count: int | None = None  # at most this many hits
-    bits: int = 1  # bitflip: bits flipped per hit
-    nbytes: int = 1  # drop: bytes removed per hit; garbage: burst length (default 32)
-    array: str | None = None  # only this serial array (default: all)
-
-    @classmethod
-    def from_dict(cls, d: dict, where: str) -> "SerialFault":
-        sec = Section(d, where, {"kind", "start", "duration", "rate", "count", "bits", "bytes",
-                                 "array"})
-        kind = sec.string("kind", choices=SERIAL_FAULT_KINDS + CHANNEL_FAULT_KINDS)
-        count = sec.number("count", integer=True, minimum=1) if "count" in d else None
-        default_duration = 1.0 if kind == "hangup" else math.inf
-        duration = sec.number("duration", positive=True) if "duration" in d else default_duration
-        return cls(kind=kind, start=sec.number("start", 0.0, minimum=0.0), duration=duration,
-                   rate=sec.number("rate", 10.0, positive=True), count=count,
-                   bits=sec.number("bits", 1, integer=True, minimum=1),
-                   nbytes=sec.number("bytes", 32 if kind == "garbage" else 1, integer=True,
-                                     minimum=1),
-                   array=sec.string("array") if "array" in d else None)
-
-    def hit_times(self, t0: float, t1: float) -> np.ndarray:
-        """Times (s since the device started) of this fault's hits in [t0, t1)."""
-        if self.kind == "hangup":
-            return np.array([self.start]) if t0 <= self.start < t1 else np.empty(0)
-        end = self.start + self.duration
-        lo = max(t0, self.start)
-        hi = min(t1, end)
-        if hi <= lo:
-            return np.empty(0)
-        i0 = math.ceil((lo - self.start) * self.rate - 1e-9)
-        i1 = math.ceil((hi - self.start) * self.rate - 1e-9)
-        if self.count is not None:
-            i1 = min(i1, self.count)
-        if i1 <= i0:
-            return np.empty(0)
-        return self.start + np.arange(i0, i1) / self.rate
-
-
-_EMU_KEYS = {"scenario", "stimulus", "errors", "model", "spread", "analysis", "seed", "faults",
-             "clock_ppm", "clock_start_us", "seq_start"}
-_SCENARIO_TABLES = ("stimulus", "errors", "model", "spread", "analysis")
-
-
-@dataclass(frozen=True)
-class EmulationConfig:
-    """The ``[emulation]`` table of a bench config: what the emulated devices do.
-
-    ``scenario`` (a built-in name or a path) gives the stimulus, error model,
-    model coefficients and spread; inline ``stimulus``/``errors``/``model``/
-    ``spread``/``analysis`` tables replace the scenario's (same meaning as in
-    a scenario file, hil/scenario.py). The array shape (channels, rate, output
-    z or rad/s) comes from each ``[[serial]]`` table. ``[[emulation.faults]]``
-    holds serial faults (:class:`SerialFault`) and channel faults of the
-    emulated gyros (``stuck``/``spikes``, as in a scenario).
-    """
-
-    tables: dict = field(default_factory=dict)
-    where: str = "[emulation]"
-    base_dir: Path | None = None
-    seed: int = 0
-    faults: tuple[SerialFault, ...] = ()
-    channel_faults: tuple[dict, ...] = ()
-    clock_ppm: float = 0.0
-    clock_start_us: int = 0
-    seq_start: int = 0
-
-    @classmethod
-    def from_dict(cls, table: dict, where: str, base_dir: Path | None = None) -> "EmulationConfig":
-        sec = Section(table, where, _EMU_KEYS)
-        tables: dict = {}
-        if "scenario" in table:
-            name = sec.string("scenario")
-            tables, base = _scenario_tables(name, where, base_dir)
-            base_dir = base if base is not None else base_dir
-        for key in _SCENARIO_TABLES:
-            if key in table:
-                sec.table(key)  # must be a table
-                tables[key] = table[key]
-        faults_raw = table.get("faults", [])
-        if not isinstance(faults_raw, list):
-            raise BadInput(f"{where}.faults: expected an array of tables ([[emulation.faults]])")
-        serial_faults, channel_faults = [], list(tables.pop("faults", []))
-        for i, f in enumerate(faults_raw):
-            w = f"{where}.faults[{i}]"
-            if not isinstance(f, dict):
-                raise BadInput(f"{w}: expected a table")
-            if f.get("kind") in CHANNEL_FAULT_KINDS:
-                channel_faults.append(f)
-            else:
-                serial_faults.append(SerialFault.from_dict(f, w))
-        ppm = sec.number("clock_ppm", 0.0)
-        if abs(ppm) > 1000:
-            raise BadInput(f"{where}.clock_ppm: at most 1000 ppm either way, got {ppm!r}")
-        start_us = sec.number("clock_start_us", 0, integer=True, minimum=0)
-        seq_start = sec.number("seq_start", 0, integer=True, minimum=0)
-        for key, v in (("clock_start_us", start_us), ("seq_start", seq_start)):
-            if v > _U32:
-                raise BadInput(f"{where}.{key}: must fit in 32 bits, got {v}")
-        return cls(tables=tables, where=where, base_dir=base_dir,
-                   seed=sec.number("seed", 0, integer=True, minimum=0),
-                   faults=tuple(serial_faults), channel_faults=tuple(channel_faults),
-                   clock_ppm=ppm, clock_start_us=start_us, seq_start=seq_start)
-
-    def scenario_for(self, cfg: SerialConfig) -> Scenario:
-        """The emulated array behind one serial array (its channels, rate and units)."""
-        tables = {k: v for k, v in self.tables.items() if k != "array"}
-        array = dict(self.tables.get("array", {}))
-        keep = {k: array[k] for k in ("internal_rate",) if k in array}
-        tables["array"] = {"name": cfg.name, "gyros": cfg.channels, "axes": ["z"],
-                           "sample_rate": float(cfg.rate),
-                           "output": "z" if cfg.units == "z" else "rate", **keep}
-        faults = []
-        for f in self.channel_faults:
-            f = dict(f)
-            if f.pop("array", cfg.name) == cfg.name:
-                faults.append(f)
-        if faults:
-            tables["faults"] = faults
-        return Scenario.from_dict(tables, self.where, self.base_dir)
-
-    def faults_for(self, array: str) -> tuple[SerialFault, ...]:
-        return tuple(f for f in self.faults if f.array in (None, array))
-
-
-def _scenario_tables(name: str, where: str, base_dir: Path | None):
-    if name in builtin_names():
-        text = (resources.files("hil.scenarios") / f"{name}.toml").read_text()
-        return tomllib.loads(text), None
-    path = Path(name)
-    if not path.is_absolute() and base_dir is not None:
-        path = base_dir / path
-    if not path.exists():
-        raise BadInput(f"{where}.scenario: unknown scenario {name!r} (built-in: "
-                       f"{', '.join(builtin_names())}; or the path of a scenario .toml)")
-    return load_toml(path), path.parent
-
 
 # =========================================================================== ledger
 
@@ -291,11 +139,11 @@ class EmulatedSerialDevice:
     ``counters`` and ``ledger`` say what was made, sent and damaged.
     """
 
-    def __init__(self, config: SerialConfig, emulation: EmulationConfig | None = None, *,
+    def __init__(self, config: SerialConfig, emulation: EmulationConf | None = None, *,
                  link: str | os.PathLike | None = None, seed: int | None = None,
                  faults: tuple[SerialFault, ...] | None = None, keep_samples: bool = False,
                  tx_buffer: int = 4 << 20, block_s: float = 0.005) -> None:
-        emulation = emulation or EmulationConfig()
+        emulation = emulation or EmulationConf.from_dict({})
         self.config = config
         self.emulation = emulation
         scenario = emulation.scenario_for(config)

@@ -22,19 +22,19 @@ def _file(module) -> str:
     return str(Path(module.__file__))
 
 
-def bench_kernel_files(bench, i2c=None) -> list[str]:
-    """Source files whose kernels a recording of ``bench`` runs (``i2c``: the
-    checked I2C part, :func:`drivers.bench.check_i2c`)."""
+def bench_kernel_files(bench) -> list[str]:
+    """Source files whose kernels a recording of ``bench`` (a
+    :class:`drivers.config.BenchConfig`) runs."""
     files = []
     if bench.serial:
         files.append(_file(_protocol_module))
-    if i2c is not None and _emulated(i2c):
+    if _emulated(bench):
         files += [_file(_model_module), _file(_errormodel_module)]
     return files
 
 
-def _emulated(i2c) -> bool:
-    return bool(getattr(i2c, "emulated_buses", ()))
+def _emulated(bench) -> bool:
+    return any(bench.buses[g.bus].emulated for g in bench.gyros)
 
 
 def warm_decoders(configs=None) -> None:
@@ -61,9 +61,9 @@ def warm_models() -> None:
             EmulatedArray(sc, gyros=gyros, seed=1).read(64)
 
 
-def warm_bench(bench, i2c=None) -> None:
+def warm_bench(bench) -> None:
     """Compile what :func:`bench_kernel_files` names."""
     if bench.serial:
         warm_decoders(bench.serial)
-    if i2c is not None and _emulated(i2c):
+    if _emulated(bench):
         warm_models()

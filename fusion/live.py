@@ -34,6 +34,7 @@ import numpy as np
 
 from hil.block import EstimateBlock, SampleBlock
 from hil.errors import BadInput
+from hil.progress import WatchedSource
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -445,29 +446,16 @@ class LiveSink:
         return out
 
 
-class _WatchedSource:
+class _WatchedSource(WatchedSource):
     """Forwards a recorder source and publishes its events on the live view."""
 
     def __init__(self, source, view: LiveView) -> None:
-        self.source = source
+        super().__init__(source)
         self.view = view
-        self.name = getattr(source, "name", "")
 
-    def devices(self):
-        return self.source.devices()
-
-    def poll(self, now_ns: int):
-        blocks, events = self.source.poll(now_ns)
+    def observe(self, blocks, events, now_ns: int) -> None:
         for ev in events:
             self.view.publish_event(ev)
-        return blocks, events
-
-    def take_truth(self):
-        take = getattr(self.source, "take_truth", None)
-        return take() if take is not None else []
-
-    def close(self) -> None:
-        self.source.close()
 
 
 __all__ = ["BUCKET_NS", "DEFAULT_HOST", "DEFAULT_PORT", "Decimator", "LiveSink", "LiveView", "TOPICS",

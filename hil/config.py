@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import math
+import os
+import re
 import sys
 from pathlib import Path
 
 from hil.errors import BadInput
+from hil.paths import input_file
+from hil.units import parse_duration
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -16,8 +20,6 @@ else:  # pragma: no cover - Python 3.10
 
 def load_toml(path: str | Path) -> dict:
     """Parse a TOML file; a missing file or a syntax error is one BadInput line."""
-    from hil.paths import input_file
-
     path = Path(input_file(path, "config"))
     try:
         data = path.read_bytes()
@@ -44,8 +46,6 @@ def available_memory() -> int:
     except (OSError, ValueError, IndexError):
         pass
     try:
-        import os
-
         return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):  # pragma: no cover - not Linux
         return 1 << 62
@@ -116,3 +116,68 @@ class Section:
 
 
 _REQUIRED = object()
+
+
+# --------------------------------------------------------------------------- values
+# One checker per kind of value; each error names ``where`` and what was expected.
+
+#: a device or bus name: a letter, then letters, digits, '_' and '-'
+NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_-]*$")
+#: an array name (a log topic): a letter, then letters, digits and '_'
+ARRAY_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+
+
+def int_value(value, where: str, *, lo: int | None = None, hi: int | None = None,
+              what: str = "an integer", hex_ok: bool = False) -> int:
+    """An integer (``hex_ok``: also a string like "0x68") within ``lo..hi``."""
+    if hex_ok and isinstance(value, str):
+        try:
+            value = int(value, 0)
+        except ValueError:
+            raise BadInput(f"{where}: expected {what} (e.g. 0x68), got {value!r}") from None
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise BadInput(f"{where}: expected {what}, got {value!r}")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        rng = f"{lo:#04x}..{hi:#04x}" if hex_ok else f"{lo}..{hi}"
+        shown = f"{value:#04x}" if hex_ok and value >= 0 else repr(value)
+        raise BadInput(f"{where}: {shown} is out of range (expected {what} in {rng})")
+    return value
+
+
+def name_value(value, where: str, pattern=NAME, what: str = "a name") -> str:
+    """A name matching ``pattern`` (:data:`NAME` or :data:`ARRAY_NAME`)."""
+    if not isinstance(value, str):
+        raise BadInput(f"{where}: expected {what} (a string), got {value!r}")
+    if not pattern.match(value):
+        allowed = "letters, digits, '_'" + ("" if pattern is ARRAY_NAME else " and '-'")
+        raise BadInput(f"{where}: {value!r} is not a valid name (a letter, then {allowed})")
+    return value
+
+
+def number_value(value, where: str, *, positive: bool = False, minimum=None) -> float:
+    """A finite number (``positive``: > 0; ``minimum``: >= it)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise BadInput(f"{where}: expected a number, got {value!r}")
+    if positive and value <= 0:
+        raise BadInput(f"{where}: must be > 0, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise BadInput(f"{where}: must be >= {minimum}, got {value!r}")
+    return float(value)
+
+
+def seconds_value(value, where: str) -> float:
+    """A time in seconds >= 0: a number, or a string like "250ms", "2s", "1m"."""
+    if isinstance(value, str):
+        return parse_duration(value, where)
+    return number_value(value, where, minimum=0.0)
+
+
+def array_of_tables(top: dict, key: str, where: str) -> list:
+    """``top[key]`` as a list of tables (``[[key]]``), empty when absent."""
+    value = top.get(key, [])
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise BadInput(f"{where}: expected an array of tables ([[{key}]])")
+    return value

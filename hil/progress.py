@@ -57,3 +57,98 @@ def _si(x: float) -> str:
         if abs(x) >= div:
             return f"{x / div:.1f}{suffix}"
     return f"{x:.0f}"
+
+
+# --------------------------------------------------------------------------- recording meter
+
+
+class WatchedSource:
+    """A recorder source forwarded unchanged, with :meth:`observe` called on what
+    each ``poll`` returns (a progress meter, a live view).
+
+    Forwards ``name``, ``devices``, ``poll``, ``take_truth``, ``close`` and the
+    optional recorder-source methods ``limit``, ``drain``, ``loss_counters``
+    when the wrapped source has them.
+    """
+
+    _OPTIONAL = ("limit", "drain", "loss_counters")
+
+    def __init__(self, source) -> None:
+        self.source = source
+        self.name = getattr(source, "name", "")
+
+    def observe(self, blocks, events, now_ns: int) -> None:  # pragma: no cover - overridden
+        """Called with each poll's blocks and events before they go on."""
+
+    def devices(self):
+        return self.source.devices()
+
+    def poll(self, now_ns: int):
+        blocks, events = self.source.poll(now_ns)
+        self.observe(blocks, events, now_ns)
+        return blocks, events
+
+    def take_truth(self):
+        take = getattr(self.source, "take_truth", None)
+        return take() if take is not None else []
+
+    def close(self) -> None:
+        self.source.close()
+
+    def __getattr__(self, name: str):
+        if name in self._OPTIONAL:
+            return getattr(self.source, name)
+        raise AttributeError(name)
+
+
+class MeteredSource(WatchedSource):
+    """A recorder source counting what it delivers for a :class:`BenchMeter`:
+    channel-samples, samples marked MISSING (no data: a device down), GAP_BEFORE
+    flags (samples lost before them) and error events, with numpy reductions per
+    block."""
+
+    def __init__(self, source, meter: "BenchMeter") -> None:
+        super().__init__(source)
+        self.meter = meter
+
+    def observe(self, blocks, events, now_ns: int) -> None:
+        import numpy as np
+
+        from hil.block import Status
+
+        m = self.meter
+        for b in blocks:
+            m.samples += b.n * len(b.channels)
+            if b.n:
+                st = b.status
+                m.missing += int(np.count_nonzero(st & np.uint8(Status.MISSING)))
+                m.gaps += int(np.count_nonzero(st & np.uint8(Status.GAP_BEFORE)))
+        m.faults += sum(1 for e in events if e.level in ("error", "fatal"))
+        m.tick(self, now_ns)
+
+
+class BenchMeter:
+    """Progress of a recording: time done, samples/s, missing, gaps and faults."""
+
+    def __init__(self, duration_s: float, label: str, *, enabled: bool | None = None) -> None:
+        self.bar = Progress(duration_s, label, " s", enabled=enabled)
+        self.samples = self.missing = self.gaps = self.faults = 0
+        self._now = 0
+        self._first = None
+
+    def wrap(self, sources) -> list:
+        out = [MeteredSource(s, self) for s in sources]
+        self._first = out[0] if out else None
+        return out
+
+    def tick(self, src, now_ns: int) -> None:
+        if src is not self._first:
+            return
+        dt = (now_ns - self._now) / 1e9
+        self._now = now_ns
+        rate = self.samples / max(time.monotonic() - self.bar.start, 1e-9)
+        self.bar.update(dt, f"{rate:,.0f} samples/s, {self.missing} missing, {self.gaps} gaps, "
+                            f"{self.faults} faults")
+
+    def close(self) -> None:
+        self.bar.close()

@@ -214,6 +214,6 @@ def test_every_example_config_loads():
     names = sorted(p.name for p in (ROOT / "examples").glob("*.toml"))
     for name in ("emulated-16.toml", "emulated-mixed.toml", "rpi-4-mpu6050.toml"):
         assert name in names
-        bench_config.load(ROOT / "examples" / name)
-    rpi = bench_config.load(ROOT / "examples" / "rpi-4-mpu6050.toml")
+        bench_config.load_bench(ROOT / "examples" / name)
+    rpi = bench_config.load_bench(ROOT / "examples" / "rpi-4-mpu6050.toml")
     assert rpi.buses["main"].number == 1 and rpi.hardware_buses == ["main"]

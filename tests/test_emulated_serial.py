@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.bench import build_emulators, load_bench
-from drivers.emulated_serial import FATE, EmulatedSerialDevice, EmulationConfig
+from drivers.bench import build_emulators
+from drivers.config import EmulationConf, load_bench
+from drivers.emulated_serial import FATE, EmulatedSerialDevice
 from drivers.serial import SerialConfig, SerialSource
 from hil.block import Status, concat
 
@@ -55,7 +56,7 @@ def collect(src: SerialSource, seconds: float, until=None):
 
 def test_injected_faults_are_counted_exactly_and_every_intact_frame_is_recovered():
     cfg = small()
-    emu = EmulationConfig.from_dict({"scenario": "seed", "seed": 5, "faults": [
+    emu = EmulationConf.from_dict({"scenario": "seed", "seed": 5, "faults": [
         {"kind": "bitflip", "start": 0.3, "duration": 1.5, "rate": 40, "bits": 2},
         {"kind": "drop", "start": 0.3, "duration": 1.5, "rate": 30, "bytes": 3},
         {"kind": "garbage", "start": 0.3, "duration": 1.5, "rate": 30, "bytes": 40},
@@ -132,7 +133,7 @@ def test_emulator_is_fast_enough_for_16ch_at_20khz():
 def test_device_clock_wrap_and_drift_over_a_pty():
     cfg = small(rate=20000.0, rows=20, channels=2)
     start_us = 2**32 - 1_000_000  # the u32 µs counter wraps 1 s in
-    emu = EmulationConfig.from_dict({"scenario": "seed", "clock_ppm": 100.0,
+    emu = EmulationConf.from_dict({"scenario": "seed", "clock_ppm": 100.0,
                                      "clock_start_us": start_us, "seq_start": 2**32 - 500},
                                     "t: [emulation]")
     dev = EmulatedSerialDevice(cfg, emu)
@@ -165,7 +166,7 @@ def test_device_clock_wrap_and_drift_over_a_pty():
 def test_csv_mode_over_a_pty():
     cfg = SerialConfig.from_dict({"name": "c", "port": "x", "mode": "csv", "channels": 3,
                                   "rate": 1000.0, "scale": 1e-4, "format": "int32"}, "t")
-    dev = EmulatedSerialDevice(cfg, EmulationConfig.from_dict({"scenario": "seed"}, "t"),
+    dev = EmulatedSerialDevice(cfg, EmulationConf.from_dict({"scenario": "seed"}, "t"),
                                keep_samples=True)
     with dev:
         src = SerialSource(cfg, port=dev.path)

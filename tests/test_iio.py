@@ -294,7 +294,7 @@ def test_polled_device_vanishing(tmp_path):
 
 
 def test_example_config_loads():
-    from drivers.bench import load_bench
+    from drivers.config import load_bench
 
     b = load_bench(Path(__file__).resolve().parents[1] / "examples" / "rpi-iio-mpu6050.toml")
     (c,) = b.iio

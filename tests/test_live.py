@@ -307,6 +307,7 @@ def test_64_channel_recording_with_live_view_loses_no_samples(tmp_path):
     every sample is in the log, and the log's samples and estimates are the bits
     of the same recording without the live view."""
     from drivers import config as bench_config
+    from drivers.bench import i2c_sources
     from fusion.online import FusionSink
     from hil.recorder import VirtualClock, record
     from replay.reader import LogReader
@@ -316,7 +317,7 @@ def test_64_channel_recording_with_live_view_loses_no_samples(tmp_path):
     seconds = 1.5
 
     def run(out, view=None):
-        sources = bench_config.i2c_sources(cfg, clock="virtual", duration_s=seconds)
+        sources = i2c_sources(cfg, clock="virtual", duration_s=seconds)
         fusion = FusionSink("average")
         sinks = [fusion] if view is None else [view.sink(fusion)]
         srcs = sources if view is None else view.watch(sources)
@@ -387,9 +388,11 @@ def test_cli_refuses_a_remote_address_without_the_flag(tmp_path, capsys, command
     if command == "replay":
         from hil.recorder import VirtualClock, record
         from drivers import config as bench_config
+        from drivers.bench import i2c_sources
+    from drivers.bench import i2c_sources
 
         cfg = bench_config.loads(bench64_text(), "live64.toml")
-        record(bench_config.i2c_sources(cfg, clock="virtual", duration_s=0.05), run, 0.05, clock=VirtualClock(),
+        record(i2c_sources(cfg, clock="virtual", duration_s=0.05), run, 0.05, clock=VirtualClock(),
                progress=False)
         args = [str(run), "--max"]
     with pytest.raises(SystemExit) as e:
@@ -407,12 +410,13 @@ def test_cli_replay_serves_the_log_paced(tmp_path):
     import socket
 
     from drivers import config as bench_config
+    from drivers.bench import i2c_sources
     from hil.recorder import VirtualClock, record
 
     text = bench64_text("virtual")
     cfg = bench_config.loads(text, "live64.toml")
     run = tmp_path / "run.mcap"
-    record(bench_config.i2c_sources(cfg, clock="virtual", duration_s=0.8), run, 0.8, clock=VirtualClock(),
+    record(i2c_sources(cfg, clock="virtual", duration_s=0.8), run, 0.8, clock=VirtualClock(),
            config_text=text, progress=False)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -451,13 +455,14 @@ def test_cli_replay_serves_the_log_paced(tmp_path):
 
 def test_example_layout_plots_topics_the_live_view_publishes(tmp_path):
     from drivers import config as bench_config
+    from drivers.bench import i2c_sources
     from hil.recorder import VirtualClock, record
     from replay.reader import LogReader
 
     layout = json.loads((ROOT / "examples" / "live-layout.json").read_text())
-    cfg = bench_config.load(ROOT / "examples" / "emulated-16.toml")
+    cfg = bench_config.load_bench(ROOT / "examples" / "emulated-16.toml")
     run = tmp_path / "b.mcap"
-    record(bench_config.i2c_sources(cfg, clock="virtual", duration_s=0.05), run, 0.05, clock=VirtualClock(),
+    record(i2c_sources(cfg, clock="virtual", duration_s=0.05), run, 0.05, clock=VirtualClock(),
            progress=False)
     with LogReader(run) as r:
         channels = r.array_channels(cfg.name)

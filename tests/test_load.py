@@ -72,7 +72,7 @@ def _serial_bench(tmp_path, link):
 def record_serial_under_load(tmp_path, seconds: float, n_hogs: int) -> dict:
     """16 ch × 20 kHz from the emulated pty, recorded by ``hil record`` while ``n_hogs``
     hogs run; the figures that the acceptance checks compare."""
-    from drivers.bench import load_bench
+    from drivers.config import load_bench
     from drivers.emulated_serial import EmulatedSerialDevice
     from replay.info import log_info
 
@@ -80,7 +80,7 @@ def record_serial_under_load(tmp_path, seconds: float, n_hogs: int) -> dict:
     bench_path = _serial_bench(tmp_path, link)
     bench = load_bench(bench_path)
     cfg = bench.serial[0]
-    dev = EmulatedSerialDevice(cfg, bench.emulation_config(), link=str(link))
+    dev = EmulatedSerialDevice(cfg, bench.emulation, link=str(link))
     out = tmp_path / "serial.mcap"
     # what is measured is the recording under load, not a cold compile under it: the
     # kernels go into the cache the recorder then loads (a fresh clone has none)

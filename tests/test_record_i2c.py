@@ -14,6 +14,7 @@ import pytest
 import cli
 from drivers import chips
 from drivers import config as bench_config
+from drivers.emulated import model_hub
 from drivers.emulated import EmulatedBus
 from drivers.i2c import GyroDriver, MuxSelector
 from hil.block import Status, concat
@@ -69,8 +70,8 @@ def test_round_trip_16_mpu6050_60s_exactly_the_model_samples(tmp_path, capsys):
     assert not events
     assert config_text == EX16.read_text()
     # an independent run of the same model source
-    cfg = bench_config.load(EX16)
-    hub = bench_config.model_hub(cfg)
+    cfg = bench_config.load_bench(EX16)
+    hub = model_hub(cfg)
     total = 0
     for i, g in enumerate(cfg.gyros):
         t_model, rates = hub.table(g.name, 62_000)
@@ -158,8 +159,8 @@ def test_mixed_parts_identities_and_rates(tmp_path, capsys):
     assert d["lsm"]["odr_hz"] == "833" and int(d["lsm"]["who_am_i"], 16) == 0x6C
     assert d["l3g"]["range_dps"] == "500" and int(d["l3g"]["who_am_i"], 16) == 0xD7
     # each chip's samples are its share of the model stream, in its byte order and scale
-    cfg = bench_config.load(MIXED)
-    hub = bench_config.model_hub(cfg)
+    cfg = bench_config.load_bench(MIXED)
+    hub = model_hub(cfg)
     for arr in arrays.values():
         names = sorted({c.split(".")[0] for c in arr.channels}, key=lambda n: arr.channels.index(n + ".x"))
         for j, name in enumerate(names):
@@ -179,7 +180,7 @@ def test_emulated_bus_from_toml_serves_the_model():
     burst = drv.poll()
     assert 55 <= burst.counts.shape[0] <= 65 and not burst.gap_before
     # the same rows as a fresh model hub built from the same config
-    t_model, rates = bench_config.model_hub(bench_config.load(MIXED)).table("bmi", 3000)
+    t_model, rates = model_hub(bench_config.load_bench(MIXED)).table("bmi", 3000)
     want = expected_counts(rates, chips.BMI088_GYRO, 500)
     assert match_stream(burst.counts.astype(np.int32), int(drv.t_first_ns), t_model, want) is not None
 

@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.bench import build_sources, load_bench
-from drivers.emulated_serial import EmulatedSerialDevice, EmulationConfig
+from drivers.bench import build_sources
+from drivers.config import EmulationConf, load_bench
+from drivers.emulated_serial import EmulatedSerialDevice
 from drivers.serial import ClockMapper, SerialConfig, SerialStream
 from drivers.serial_protocol import encode_csv_line, encode_frame
 from hil.block import Status
@@ -83,7 +84,7 @@ def test_bench_file_errors_name_file_and_table(tmp_path):
     p.write_text('[[serial]]\nname = "a"\nport = "x"\nchannels = 2\nrate = 100\nscale = 1\n'
                  '[emulation]\nscenario = "seed"\n[[emulation.faults]]\nkind = "sparks"\n')
     with pytest.raises(BadInput, match=r"\[emulation\]\.faults\[0\]\.kind: expected one of"):
-        load_bench(p).emulation_config()
+        load_bench(p)  # [emulation] is checked with the rest of the file
     p.write_text('[[serial]]\nname = "a"\nport = "x"\nchannels = 2\nrate = 100\nscale = 1\n[blah]\n')
     with pytest.raises(BadInput, match="blah: unknown table"):
         load_bench(p)
@@ -507,7 +508,7 @@ def _write_bench(tmp_path, port="/dev/null", extra=""):
 
 def _device(tmp_path, faults):
     bench = load_bench(_write_bench(tmp_path))
-    emu = EmulationConfig.from_dict({"scenario": "seed", "seed": 3, "faults": faults},
+    emu = EmulationConf.from_dict({"scenario": "seed", "seed": 3, "faults": faults},
                                     "t: [emulation]")
     return EmulatedSerialDevice(bench.serial[0], emu, link=str(tmp_path / "tty"))
 
