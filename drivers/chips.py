@@ -178,13 +178,20 @@ class Fifo:
 
 
 @dataclass(frozen=True)
-class ChipSpec:
-    """Everything the driver and the emulator need to know about one gyro part."""
+class Part:
+    """What every I2C part table starts with: name, vendor, the datasheet it was
+    typed from, the addresses it can have."""
 
     part: str
     vendor: str
     datasheet: str
     addresses: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class ChipSpec(Part):
+    """Everything the driver and the emulator need to know about one gyro part."""
+
     whoami_reg: int
     whoami: int
     reset_values: dict  # {register: power-on value} for every register used
@@ -724,13 +731,9 @@ L3GD20H = ChipSpec(
 
 
 @dataclass(frozen=True)
-class MuxSpec:
+class MuxSpec(Part):
     """An I2C switch with one control register and no sub-address."""
 
-    part: str
-    vendor: str
-    datasheet: str
-    addresses: tuple[int, ...]
     channels: int
     reset_value: int
     multi_select: bool  # several channels may be open at once

@@ -361,20 +361,29 @@ def _bus_of(sec: Section, buses: dict, defaults: dict) -> str:
     return name
 
 
-def _mux(raw: dict, w: str, buses: dict, defaults: dict, muxes: list) -> MuxConf:
-    sec = Section(raw, w, _MUX)
+def _named(raw: dict, w: str, keys: set) -> tuple[Section, str]:
+    """A ``[[muxes]]``/``[[gyros]]`` table with its keys checked, and its name."""
+    sec = Section(raw, w, keys)
     if "name" not in raw:
         raise BadInput(f"{w}.name: missing")
-    n = name_value(raw["name"], f"{w}.name")
+    return sec, name_value(raw["name"], f"{w}.name")
+
+
+def _address(raw: dict, w: str, example: str) -> int:
+    if "address" not in raw:
+        raise BadInput(f"{w}.address: missing (e.g. {example})")
+    return int_value(raw["address"], f"{w}.address", lo=0x03, hi=0x77, what="a 7-bit I2C address",
+                     hex_ok=True)
+
+
+def _mux(raw: dict, w: str, buses: dict, defaults: dict, muxes: list) -> MuxConf:
+    sec, n = _named(raw, w, _MUX)
     part = sec.string("part", "TCA9548A")
     spec = _chips.MUXES.get(part)
     if spec is None:
         raise BadInput(f"{w}.part: unknown mux part {part!r} (known: {', '.join(_chips.MUXES)})")
     bus = _bus_of(sec, buses, defaults)
-    if "address" not in raw:
-        raise BadInput(f"{w}.address: missing (e.g. 0x70)")
-    addr = int_value(raw["address"], f"{w}.address", lo=0x03, hi=0x77, what="a 7-bit I2C address",
-                     hex_ok=True)
+    addr = _address(raw, w, "0x70")
     for m in muxes:
         if m.bus == bus and m.address == addr:
             raise BadInput(f"{w}.address: 0x{addr:02x} on bus {bus!r} is already mux {m.name!r}")
@@ -385,10 +394,7 @@ def _mux(raw: dict, w: str, buses: dict, defaults: dict, muxes: list) -> MuxConf
 
 
 def _gyro(raw: dict, w: str, p: str, buses: dict, defaults: dict, mux_by_name: dict) -> GyroConf:
-    sec = Section(raw, w, _GYRO)
-    if "name" not in raw:
-        raise BadInput(f"{w}.name: missing")
-    n = name_value(raw["name"], f"{w}.name")
+    sec, n = _named(raw, w, _GYRO)
     get = {k: raw[k] if k in raw else defaults.get(k) for k in ("part", "range_dps", "odr_hz", "dlpf")}
     src = {k: f"{w}.{k}" if k in raw else f"{p}: [defaults].{k}" for k in get}
     if get["part"] is None:
@@ -396,10 +402,7 @@ def _gyro(raw: dict, w: str, p: str, buses: dict, defaults: dict, mux_by_name: d
     if not isinstance(get["part"], str):
         raise BadInput(f"{src['part']}: expected a part name, got {get['part']!r}")
     bus = _bus_of(sec, buses, defaults)
-    if "address" not in raw:
-        raise BadInput(f"{w}.address: missing (e.g. 0x68)")
-    addr = int_value(raw["address"], f"{w}.address", lo=0x03, hi=0x77, what="a 7-bit I2C address",
-                     hex_ok=True)
+    addr = _address(raw, w, "0x68")
     mux = channel = None
     if "mux" in raw:
         mux = raw["mux"]

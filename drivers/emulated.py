@@ -198,6 +198,19 @@ class Faults:
 # =========================================================================== devices
 
 
+def _in_windows(windows, t: int) -> tuple[bool, int]:
+    """Whether ``t`` is inside one of the ``(start, end)`` windows, and the next
+    time that answer can change."""
+    inside, nxt = False, 2 ** 62
+    for a, b in windows:
+        if a <= t < b:
+            inside = True
+            nxt = min(nxt, b)
+        elif t < a:
+            nxt = min(nxt, a)
+    return inside, nxt
+
+
 class _Device:
     """Common part of emulated devices: address, mux position, faults."""
 
@@ -214,21 +227,9 @@ class _Device:
         self._last_eval = -1
 
     def _eval_faults(self, t: int) -> None:
-        nxt = 2 ** 62
-        unreachable = False
-        gone = False
-        for a, b in self.faults.vanish:
-            if a <= t < b:
-                gone = True
-                nxt = min(nxt, b)
-            elif t < a:
-                nxt = min(nxt, a)
-        for a, b in self.faults.nack:
-            if a <= t < b:
-                unreachable = True
-                nxt = min(nxt, b)
-            elif t < a:
-                nxt = min(nxt, a)
+        gone, nxt_v = _in_windows(self.faults.vanish, t)
+        unreachable, nxt_n = _in_windows(self.faults.nack, t)
+        nxt = min(nxt_v, nxt_n)
         came_back = any(self._last_eval < b <= t for a, b in self.faults.vanish)
         self._last_eval = t
         if came_back and not gone:

@@ -217,9 +217,6 @@ class GyroDriver:
         """Estimated time of sample index 0 (mid of the bounds from FIFO counts)."""
         return 0.5 * (self._lo + self._hi)
 
-    def sample_times(self, index: np.ndarray) -> np.ndarray:
-        return (self.t_first_ns + np.asarray(index) * self.period_ns).astype(np.int64)
-
     # ------------------------------------------------------------------ bring-up
 
     def identify(self) -> int:

@@ -203,12 +203,6 @@ class SerialConfig:
             data = encode_frame(0, 0, rows, self.fmt)
         self.make_decoder(synced=True).feed(data + data)
 
-    @property
-    def bytes_per_second(self) -> float:
-        """Nominal wire rate in binary mode (COBS overhead and delimiter included)."""
-        frame = max_frame_size(self.channels, self.rows, self.fmt) + 1
-        return frame * self.rate / self.rows
-
 
 # =========================================================================== clock mapping
 

@@ -217,3 +217,51 @@ def test_every_example_config_loads():
         bench_config.load_bench(ROOT / "examples" / name)
     rpi = bench_config.load_bench(ROOT / "examples" / "rpi-4-mpu6050.toml")
     assert rpi.buses["main"].number == 1 and rpi.hardware_buses == ["main"]
+
+
+# ----------------------------------------------------------------------------- [emulation] merge rule
+
+MERGE = '''
+[emulation]
+scenario = "static"
+seed = 2
+
+[emulation.errors]
+arw = 1e-4
+
+[emulation.stimulus]
+z = { type = "sine", amplitude = 0.1, frequency = 2.0 }
+'''
+
+
+@pytest.mark.parametrize("devices", ["i2c", "serial"])
+def test_emulation_tables_override_the_scenario_key_by_key(devices, tmp_path):
+    """One rule for every emulated device: an inline key replaces the scenario's, the
+    scenario's other keys stay (static: bias instability, RRW, spreads); a stimulus
+    axis is replaced whole."""
+    from hil.scenario import load_scenario
+
+    if devices == "i2c":
+        text = BASE.replace("[emulation]\nseed = 1\n", "") + MERGE
+    else:
+        text = ('[[serial]]\nname = "s"\nport = "x"\nchannels = 2\nrate = 100\nscale = 1\n'
+                'units = "rad/s"\n' + MERGE)
+    cfg = bench_config.loads(text, str(tmp_path / "m.toml"), tmp_path)
+    emu = cfg.emulation
+    sc = emu.scenario if devices == "i2c" else emu.scenario_for(cfg.serial[0])
+    static = load_scenario("static").errors
+    assert sc.errors.arw == 1e-4
+    assert sc.errors.bias_instability == static.bias_instability == pytest.approx(2.4241e-05)
+    assert sc.errors.rrw == static.rrw and sc.errors.scale_spread == static.scale_spread
+    assert sc.errors.bi_tau == static.bi_tau
+    assert emu.tables["stimulus"]["z"] == {"type": "sine", "amplitude": 0.1, "frequency": 2.0}
+    assert emu.seed == 2
+
+
+def test_merge_tables_rule():
+    from hil.bench import merge_tables
+
+    base = {"errors": {"arw": 1, "rrw": 2}, "stimulus": {"z": {"type": "steps", "times": [1]}, "x": 0.0}}
+    over = {"errors": {"arw": 5}, "stimulus": {"z": {"type": "constant", "value": 1.0}}}
+    assert merge_tables(base, over) == {"errors": {"arw": 5, "rrw": 2},
+                                        "stimulus": {"z": {"type": "constant", "value": 1.0}, "x": 0.0}}
