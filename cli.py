@@ -632,6 +632,16 @@ def _sweep_print(data: dict, files: dict, as_json: bool) -> None:
     click.echo(f"wrote {files['html']}")
 
 
+def _overload_option(f):
+    return click.option("--allow-overload", is_flag=True,
+                        help="Accept an I2C bus over 100 % load (its FIFOs overflow, counted as events).")(f)
+
+
+def _print_budget(loads, err: bool = False) -> None:
+    for b in loads:
+        click.echo(b.describe(), err=err)
+
+
 @cli.group()
 def emulate() -> None:
     """Serve emulated devices, so drivers run with no hardware."""
@@ -687,13 +697,15 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
 @click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
               help="Serve decimated rates, average, estimates and events to Foxglove (default 127.0.0.1:8765).")
 @click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
+@_overload_option
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
-           fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False) -> None:
+           fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
+           allow_overload: bool = False) -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
     from pathlib import Path
 
-    from drivers.bench import build_sources
+    from drivers.bench import build_sources, check_budget
     from drivers.config import load_bench
     from hil.progress import BenchMeter
     from hil.errors import BadInput
@@ -713,6 +725,7 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         if fuse_method not in METHODS:
             raise BadInput(f"--fuse: unknown fusion method {fuse_method!r} (methods: {', '.join(METHODS)})")
     bench = load_bench(config, port=port, reconnect=recon)
+    _print_budget(check_budget(bench, allow_overload=allow_overload), err=True)
     kind = _record_clock(clock_kind, bench)
     _warm_for_record(bench, fuse_method)  # before any port or bus is opened
     bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
@@ -844,18 +857,25 @@ def _scan_options(f):
 @click.option("--iio", "iio", is_flag=True, help="List the Linux IIO devices (kernel drivers) instead.")
 @click.option("--iio-root", default=None, type=click.Path(file_okay=False),
               help="Sysfs folder of IIO devices (default /sys/bus/iio/devices).")
+@_overload_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/config.md, scan JSON).")
-def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, as_json: bool) -> None:
+def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, as_json: bool,
+         allow_overload: bool = False) -> None:
     """Find and identify I2C gyros (read-only probes, like i2cdetect), behind muxes too."""
-    from drivers.bench import scan_buses
+    from drivers.bench import check_budget, scan_buses
+    from drivers.config import load_bench
 
     if iio or iio_root:
         _scan_iio(iio_root, as_json, bus is not None or emulate is not None)
         return
-    results = scan_buses(bus=bus, emulate=emulate)
+    bench = load_bench(emulate) if emulate is not None else None
+    budget = check_budget(bench, allow_overload=allow_overload) if bench is not None else []
+    results = scan_buses(bus=bus, bench=bench)
     if as_json:
-        _print_json({"version": 1, "buses": [r.as_dict() for r in results]})
+        _print_json({"version": 1, "buses": [r.as_dict() for r in results],
+                     "load": {b.bus: round(b.load, 4) for b in budget}})
         return
+    _print_budget(budget)
     for r in results:
         gyros = sum(1 for d in r.devices if d.part)
         click.echo(f"bus {r.bus}: {len(r.muxes)} mux(es), {gyros} gyro(s), "
@@ -893,13 +913,15 @@ def _scan_iio(root: str | None, as_json: bool, with_bus: bool) -> None:
 @_scan_options
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="bench.toml to write.")
 @click.option("--force", is_flag=True, help="Overwrite an existing file.")
-def init(bus: int | None, emulate: str | None, out: str, force: bool) -> None:
+@_overload_option
+def init(bus: int | None, emulate: str | None, out: str, force: bool, allow_overload: bool = False) -> None:
     """Write a bench config from what a scan finds (loadable by `hil record`)."""
     from drivers.bench import init_config
     from hil.paths import check_output
 
     check_output(out, [emulate])
-    _, results = init_config(out, bus=bus, emulate=emulate, force=force)
+    _, results, budget = init_config(out, bus=bus, emulate=emulate, force=force, allow_overload=allow_overload)
+    _print_budget(budget)
     gyros = sum(1 for r in results for d in r.devices if d.part)
     muxes = sum(len(r.muxes) for r in results)
     click.echo(f"{out}: {gyros} gyro(s), {muxes} mux(es)")

@@ -236,8 +236,9 @@ def config_from_scan(results: list, *, emulated: bool, bus_number: int | None = 
 
 
 def init_config(out: str | Path, *, bus: int | None = None, emulate: str | None = None,
-                force: bool = False) -> tuple[str, list]:
-    """``hil init``: scan, write a bench config to ``out``, check it loads; (text, results)."""
+                force: bool = False, allow_overload: bool = False) -> tuple[str, list, list]:
+    """``hil init``: scan, write a bench config to ``out``, check it loads and fits
+    its buses' budget; ``(text, results, bus loads)``."""
     out = Path(out)
     if out.exists() and not force:
         raise BadInput(f"{out}: exists (use --force to overwrite)")
@@ -253,9 +254,26 @@ def init_config(out: str | Path, *, bus: int | None = None, emulate: str | None 
             emulation["scenario"] = os.path.relpath(src, out.resolve().parent)
     text = config_from_scan(results, emulated=emulate is not None, bus_number=bus,
                             emulation=emulation, name=name, source=emulate or f"/dev/i2c-{bus}")
-    loads(text, str(out), out.resolve().parent)  # what we write must load
+    written = loads(text, str(out), out.resolve().parent)  # what we write must load
+    budget = check_budget(written, allow_overload=allow_overload)
     out.write_text(text, encoding="utf-8")
-    return text, results
+    return text, results, budget
+
+
+# =========================================================================== bus budget
+
+
+def check_budget(cfg: BenchConfig, *, allow_overload: bool = False) -> list:
+    """The load of every I2C bus (:func:`drivers.budget.bus_loads`); a bus over 100 %
+    is one BadInput line naming it, its load and what would fit, unless
+    ``allow_overload`` (then the emulated FIFOs overflow as the real ones would)."""
+    from drivers.budget import bus_loads, over_budget
+
+    loads = bus_loads(cfg)
+    msg = over_budget(cfg, loads)
+    if msg is not None and not allow_overload:
+        raise BadInput(msg)
+    return loads
 
 
 # =========================================================================== all arrays

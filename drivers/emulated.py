@@ -35,6 +35,7 @@ import numpy as np
 
 from drivers import chips as _chips
 from drivers.chips import ChipSpec, MuxSpec
+from drivers.budget import combined_bits, read_bits, receive_bits, write_bits
 from drivers.config import BenchConfig, load_bench
 from hil.errors import BadInput
 
@@ -773,8 +774,14 @@ class EmulatedBus:
 
     def __init__(self, devices: Iterable[EmulatedGyro] = (), muxes: Iterable[EmulatedMux] = (),
                  clock: VirtualClock | RealClock | None = None, *, nack_errno: int = errno.ENXIO,
-                 allow_collisions: bool = False, bus: int | str = "emulated"):
+                 allow_collisions: bool = False, bus: int | str = "emulated",
+                 clock_hz: int | None = None):
         self.clock = clock if clock is not None else VirtualClock()
+        # SCL clock: on a virtual clock each transaction takes its SCL periods
+        # (drivers.budget) of virtual time; None: an ideal bus
+        self.clock_hz = clock_hz
+        self._timed = clock_hz is not None and getattr(self.clock, "virtual", False)
+        self.bus_bits = 0  # SCL periods the bus has been busy
         self.devices = list(devices)
         self.muxes = {m.address: m for m in muxes}
         self.nack_errno = nack_errno
@@ -854,9 +861,15 @@ class EmulatedBus:
             raise OSError(self.nack_errno, f"no device answers at 0x{addr:02x} on bus {self.bus}")
         return dev
 
-    def _t(self) -> int:
+    def _t(self, bits: int) -> int:
+        """Time of a transaction of ``bits`` SCL periods (the bus busy for them)."""
         self.transactions += 1
-        return self.clock.tick()
+        t = self.clock.tick()
+        if self._timed:
+            before = self.bus_bits * 1_000_000_000 // self.clock_hz
+            self.bus_bits += bits
+            self.clock.advance(self.bus_bits * 1_000_000_000 // self.clock_hz - before)
+        return t
 
     # ---------------------------------------------------------------- SMBus API
 
@@ -866,27 +879,26 @@ class EmulatedBus:
         dev = self._vis.get(i2c_addr)
         if dev is None:
             dev = self._dev(i2c_addr)
-        self.transactions += 1
-        return dev.read(register, length, self.clock.tick())
+        return dev.read(register, length, self._t(read_bits(length)))
 
     def read_byte_data(self, i2c_addr: int, register: int, force=None) -> int:
-        return self._dev(i2c_addr).read(register, 1, self._t())[0]
+        return self._dev(i2c_addr).read(register, 1, self._t(read_bits(1)))[0]
 
     def read_word_data(self, i2c_addr: int, register: int, force=None) -> int:
-        b = self._dev(i2c_addr).read(register, 2, self._t())
+        b = self._dev(i2c_addr).read(register, 2, self._t(read_bits(2)))
         return b[0] | (b[1] << 8)
 
     def write_byte_data(self, i2c_addr: int, register: int, value: int, force=None) -> None:
-        self._dev(i2c_addr).write(register, [value], self._t())
+        self._dev(i2c_addr).write(register, [value], self._t(write_bits(2)))
 
     def write_i2c_block_data(self, i2c_addr: int, register: int, data, force=None) -> None:
         if len(data) > I2C_SMBUS_BLOCK_MAX:
             raise ValueError(f"Data length cannot exceed {I2C_SMBUS_BLOCK_MAX} bytes")
-        self._dev(i2c_addr).write(register, list(data), self._t())
+        self._dev(i2c_addr).write(register, list(data), self._t(write_bits(1 + len(data))))
 
     def write_byte(self, i2c_addr: int, value: int, force=None) -> None:
         dev = self._dev(i2c_addr)
-        t = self._t()
+        t = self._t(write_bits(1))
         if isinstance(dev, EmulatedMux):
             dev.check(t)
             dev.write_control(value)
@@ -897,7 +909,7 @@ class EmulatedBus:
 
     def read_byte(self, i2c_addr: int, force=None) -> int:
         dev = self._dev(i2c_addr)
-        t = self._t()
+        t = self._t(receive_bits(1))
         if isinstance(dev, EmulatedMux):
             dev.check(t)
             return dev.control
@@ -908,9 +920,10 @@ class EmulatedBus:
     def i2c_rdwr(self, *i2c_msgs) -> None:
         """Combined transactions (smbus2 ``i2c_msg``): write sets the pointer
         (and writes data), read fills the message buffer (any length)."""
-        for msg in i2c_msgs:
+        bits = combined_bits([m.len for m in i2c_msgs])
+        for i, msg in enumerate(i2c_msgs):
             dev = self._dev(msg.addr)
-            t = self._t()
+            t = self._t(bits if i == 0 else 0)
             if msg.flags & I2C_M_RD:
                 if isinstance(dev, EmulatedMux):
                     dev.check(t)
@@ -1091,7 +1104,7 @@ def emulated_buses(cfg: BenchConfig, *, clock: str | None = None, model: bool = 
                                      faults=_faults_for(cfg, g.name), record=record, name=g.name))
         try:
             bus = EmulatedBus(devs, muxes, clock=bench_clock(kind, cfg.emulation.transaction_ns),
-                              nack_errno=nack, bus=name)
+                              nack_errno=nack, bus=name, clock_hz=cfg.buses[name].clock_hz)
         except ValueError as e:  # clashes are caught by the config check; this is a backstop
             raise BadInput(f"{cfg.path}: [buses].{name}: {e}") from None
         bus.model = hub

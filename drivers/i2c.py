@@ -122,6 +122,55 @@ class MuxSelector:
                 self.state[a] = None
 
 
+# =========================================================================== polling plan
+# What a poll of one chip reads, and how often: the driver and the bus budget
+# (drivers.budget) both use these.
+
+
+def fifo_chunk(fifo) -> int:
+    """Bytes per FIFO burst read: whole frames within one SMBus block (32 bytes)."""
+    return (SMBUS_BLOCK_MAX // fifo.frame) * fifo.frame
+
+
+def status_reads(fifo) -> list[tuple[int, int]]:
+    """The ``(register, length)`` reads of a FIFO poll before the data: the fill
+    count and the overflow flag, in one block read when they are adjacent."""
+    lo = min(fifo.count_reg, fifo.overflow[0])
+    hi = max(fifo.count_reg + fifo.count_len, fifo.overflow[0] + 1)
+    if hi - lo <= 4:
+        return [(lo, hi - lo)]
+    return [(fifo.overflow[0], 1), (fifo.count_reg, fifo.count_len)]
+
+
+def fifo_frames(fifo) -> int:
+    """Gyro frames a full FIFO holds."""
+    return fifo.capacity if fifo.count_unit == "frames" else fifo.capacity // fifo.frame
+
+
+def array_poll_interval_ns(chips) -> int:
+    """The poll interval of an array of ``(spec, odr_hz)`` chips: 40 % of the
+    fastest-filling FIFO's time to full, within 1..100 ms (10 ms with no FIFO)."""
+    t_full = [fifo_frames(s.fifo) / odr * 1e9 for s, odr in chips if s.fifo is not None]
+    return int(max(1e6, min(100e6, min(t_full) / 2.5))) if t_full else 10_000_000
+
+
+def chip_poll_interval_ns(spec, odr_hz: float, array_interval_ns: int) -> int:
+    """How often one chip is read: the array's interval; a chip without FIFO
+    faster than its ODR (every 0.4 sample periods)."""
+    if spec.fifo is not None:
+        return int(array_interval_ns)
+    return int(min(array_interval_ns, 1e9 / odr_hz / 2.5))
+
+
+def register_reads(spec) -> list[tuple[int, int]]:
+    """The ``(register, length)`` reads of a poll of a chip without FIFO: status
+    and data in one block read when they are adjacent."""
+    sreg = spec.drdy[0]
+    if sreg + 1 == spec.gyro_reg:
+        return [(sreg | spec.autoinc_bit, 7)]
+    return [(sreg, 1), (spec.gyro_reg | spec.autoinc_bit, 6)]
+
+
 # =========================================================================== driver
 
 
@@ -180,12 +229,8 @@ class GyroDriver:
         f = spec.fifo
         self._fifo = f
         if f is not None:
-            self._chunk = (SMBUS_BLOCK_MAX // f.frame) * f.frame
-            lo = min(f.count_reg, f.overflow[0])
-            hi = max(f.count_reg + f.count_len, f.overflow[0] + 1)
-            # one block read when the count and the overflow flag are adjacent
-            self._status_reads = [(lo, hi - lo)] if hi - lo <= 4 else \
-                [(f.overflow[0], 1), (f.count_reg, f.count_len)]
+            self._chunk = fifo_chunk(f)
+            self._status_reads = status_reads(f)
             self._dtype = np.dtype(">i2" if spec.byteorder == ">" else "<i2")
         self.n_read = 0
         self._lo = self._hi = 0.0
@@ -460,18 +505,11 @@ class I2CArray:
         # poll chips grouped by mux channel to save mux writes
         self._order = sorted(self.members, key=lambda m: (m.drv.mux is not None, m.drv.mux or (0, 0),
                                                           m.drv.address))
-        t_full = []
-        for d in drivers:
-            f = d.spec.fifo
-            if f is not None:
-                frames = f.capacity if f.count_unit == "frames" else f.capacity // f.frame
-                t_full.append(frames / d.odr_hz * 1e9)
         if poll_interval_ns is None:
-            poll_interval_ns = int(max(1e6, min(100e6, min(t_full) / 2.5))) if t_full else 10_000_000
+            poll_interval_ns = array_poll_interval_ns([(d.spec, d.odr_hz) for d in drivers])
         self.poll_interval_ns = int(poll_interval_ns)
-        for m in self.members:  # chips without FIFO are read faster than their ODR
-            m.interval = self.poll_interval_ns if m.drv.spec.fifo is not None else \
-                int(min(self.poll_interval_ns, m.drv.period_ns / 2.5))
+        for m in self.members:
+            m.interval = chip_poll_interval_ns(m.drv.spec, m.drv.odr_hz, self.poll_interval_ns)
         self._next_emit = None
         self.polls = 0
 
@@ -567,6 +605,17 @@ class I2CArray:
                 if stream_at_ns is not None and now < stream_at_ns:
                     waits.append(stream_at_ns)
                 self.clock.sleep_until(min(waits) if waits else now + 1_000_000)
+        # streams started together are started one after the other on a real bus
+        # (each start takes bus time): rows begin when the last of them runs, so
+        # no row is MISSING a chip that was not streaming yet; the samples the
+        # first ones took before that precede the recording
+        for g in self.groups:
+            started = [m for m in g.members if m.state == "ok"]
+            if g.emitted == 0 and started and all(m.next_row == m.offset for m in started):
+                g.t0 = max(m.drv.t_first_ns for m in started)
+                for m in started:
+                    m.offset = round((m.drv.t_first_ns - g.t0) / g.period)
+                    m.next_row = 0
         self._next_emit = self.clock.now_ns() + self.block_ns
 
     # ------------------------------------------------------------------ polling
@@ -795,7 +844,10 @@ class I2CSource:
         target = self.offset + int(now_ns)
         horizon = target if final else target + self.lookahead_ns
         members = arr.members
-        while True:
+        # a virtual clock a busy bus has pushed past the horizon polls nothing now:
+        # the bus time already spent covers it (an overloaded bus falls behind, not ahead)
+        ahead = getattr(clock, "virtual", False) and clock.now_ns() >= horizon and not final
+        while not ahead:
             arr.poll()
             t = clock.now_ns()
             if t >= horizon:
