@@ -632,6 +632,16 @@ def _sweep_print(data: dict, files: dict, as_json: bool) -> None:
     click.echo(f"wrote {files['html']}")
 
 
+def _overload_option(f):
+    return click.option("--allow-overload", is_flag=True,
+                        help="Accept an I2C bus over 100 % load (its FIFOs overflow, counted as events).")(f)
+
+
+def _print_budget(loads, err: bool = False) -> None:
+    for b in loads:
+        click.echo(b.describe(), err=err)
+
+
 @cli.group()
 def emulate() -> None:
     """Serve emulated devices, so drivers run with no hardware."""
@@ -687,14 +697,17 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
 @click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
               help="Serve decimated rates, average, estimates and events to Foxglove (default 127.0.0.1:8765).")
 @click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
+@_overload_option
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
-           fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False) -> None:
+           fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
+           allow_overload: bool = False) -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
     from pathlib import Path
 
-    from drivers.bench import build_sources, check_i2c, load_bench
-    from hil.bench import BenchMeter
+    from drivers.bench import build_sources, check_budget
+    from drivers.config import load_bench
+    from hil.progress import BenchMeter
     from hil.errors import BadInput
     from hil.recorder import RealClock, VirtualClock
     from hil.recorder import record as run
@@ -712,9 +725,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         if fuse_method not in METHODS:
             raise BadInput(f"--fuse: unknown fusion method {fuse_method!r} (methods: {', '.join(METHODS)})")
     bench = load_bench(config, port=port, reconnect=recon)
-    i2c_checked = check_i2c(bench)
-    kind = _record_clock(clock_kind, bench, i2c_checked)
-    _warm_for_record(bench, i2c_checked, fuse_method)  # before any port or bus is opened
+    _print_budget(check_budget(bench, allow_overload=allow_overload), err=True)
+    kind = _record_clock(clock_kind, bench)
+    _warm_for_record(bench, fuse_method)  # before any port or bus is opened
     bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
                                    duration_s=duration)
     sinks: list = []
@@ -768,18 +781,18 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         click.echo(f"{res.path}: interrupted after {res.duration_s:.3f} s; the log is finalized", err=True)
 
 
-def _warm_for_record(bench, i2c, fuse_method: str | None) -> None:
+def _warm_for_record(bench, fuse_method: str | None) -> None:
     """Compile the recording's kernels now, saying so when they are not cached yet."""
     from drivers.warm import bench_kernel_files, warm_bench
     from hil.numbacache import announce
 
-    files = bench_kernel_files(bench, i2c)
+    files = bench_kernel_files(bench)
     if fuse_method:
         from fusion.warm import kernel_files
 
         files += kernel_files((fuse_method,))
     announce(files)
-    warm_bench(bench, i2c)
+    warm_bench(bench)
     if fuse_method:
         from fusion.warm import warm as warm_fusion
 
@@ -800,7 +813,7 @@ def _live_view(address: str | None, allow_remote: bool):
     return view
 
 
-def _record_clock(option: str | None, bench, i2c) -> str:
+def _record_clock(option: str | None, bench) -> str:
     """The recording clock: serial arrays and hardware I2C buses run in real time."""
     from hil.errors import BadInput
 
@@ -812,15 +825,15 @@ def _record_clock(option: str | None, bench, i2c) -> str:
         if option == "virtual":
             raise BadInput("--clock virtual: IIO arrays run in real time")
         return "real"
-    if i2c is None:
+    if not bench.gyros:
         return option or "real"
-    if i2c.hardware_buses:
+    if bench.hardware_buses:
         if option == "virtual":
-            b = i2c.hardware_buses[0]
-            raise BadInput(f"--clock virtual: bus {b!r} ({i2c.buses[b].describe()}) is hardware; "
+            b = bench.hardware_buses[0]
+            raise BadInput(f"--clock virtual: bus {b!r} ({bench.buses[b].describe()}) is hardware; "
                            f"it runs in real time")
         return "real"
-    return option or i2c.emulation.clock
+    return option or bench.emulation.clock
 
 
 def _record_metadata(sources, kind: str) -> dict:
@@ -844,18 +857,25 @@ def _scan_options(f):
 @click.option("--iio", "iio", is_flag=True, help="List the Linux IIO devices (kernel drivers) instead.")
 @click.option("--iio-root", default=None, type=click.Path(file_okay=False),
               help="Sysfs folder of IIO devices (default /sys/bus/iio/devices).")
+@_overload_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/config.md, scan JSON).")
-def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, as_json: bool) -> None:
+def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, as_json: bool,
+         allow_overload: bool = False) -> None:
     """Find and identify I2C gyros (read-only probes, like i2cdetect), behind muxes too."""
-    from drivers.config import scan_buses
+    from drivers.bench import check_budget, scan_buses
+    from drivers.config import load_bench
 
     if iio or iio_root:
         _scan_iio(iio_root, as_json, bus is not None or emulate is not None)
         return
-    results = scan_buses(bus=bus, emulate=emulate)
+    bench = load_bench(emulate) if emulate is not None else None
+    budget = check_budget(bench, allow_overload=allow_overload) if bench is not None else []
+    results = scan_buses(bus=bus, bench=bench)
     if as_json:
-        _print_json({"version": 1, "buses": [r.as_dict() for r in results]})
+        _print_json({"version": 1, "buses": [r.as_dict() for r in results],
+                     "load": {b.bus: round(b.load, 4) for b in budget}})
         return
+    _print_budget(budget)
     for r in results:
         gyros = sum(1 for d in r.devices if d.part)
         click.echo(f"bus {r.bus}: {len(r.muxes)} mux(es), {gyros} gyro(s), "
@@ -893,13 +913,15 @@ def _scan_iio(root: str | None, as_json: bool, with_bus: bool) -> None:
 @_scan_options
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="bench.toml to write.")
 @click.option("--force", is_flag=True, help="Overwrite an existing file.")
-def init(bus: int | None, emulate: str | None, out: str, force: bool) -> None:
+@_overload_option
+def init(bus: int | None, emulate: str | None, out: str, force: bool, allow_overload: bool = False) -> None:
     """Write a bench config from what a scan finds (loadable by `hil record`)."""
-    from drivers.config import init_config
+    from drivers.bench import init_config
     from hil.paths import check_output
 
     check_output(out, [emulate])
-    _, results = init_config(out, bus=bus, emulate=emulate, force=force)
+    _, results, budget = init_config(out, bus=bus, emulate=emulate, force=force, allow_overload=allow_overload)
+    _print_budget(budget)
     gyros = sum(1 for r in results for d in r.devices if d.part)
     muxes = sum(len(r.muxes) for r in results)
     click.echo(f"{out}: {gyros} gyro(s), {muxes} mux(es)")

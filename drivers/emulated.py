@@ -35,13 +35,16 @@ import numpy as np
 
 from drivers import chips as _chips
 from drivers.chips import ChipSpec, MuxSpec
+from drivers.budget import combined_bits, read_bits, receive_bits, write_bits
+from drivers.config import BenchConfig, load_bench
+from hil.errors import BadInput
 
 I2C_SMBUS_BLOCK_MAX = 32  # smbus2 / Linux i2c-dev limit for block reads
 I2C_M_RD = 0x0001
 
 __all__ = [
     "VirtualClock", "RealClock", "FunctionSource", "Faults", "EmulatedGyro", "EmulatedMux",
-    "EmulatedBus",
+    "EmulatedBus", "BRINGUP_NS", "bench_clock", "clock_kind", "emulated_buses", "model_hub",
 ]
 
 
@@ -196,6 +199,19 @@ class Faults:
 # =========================================================================== devices
 
 
+def _in_windows(windows, t: int) -> tuple[bool, int]:
+    """Whether ``t`` is inside one of the ``(start, end)`` windows, and the next
+    time that answer can change."""
+    inside, nxt = False, 2 ** 62
+    for a, b in windows:
+        if a <= t < b:
+            inside = True
+            nxt = min(nxt, b)
+        elif t < a:
+            nxt = min(nxt, a)
+    return inside, nxt
+
+
 class _Device:
     """Common part of emulated devices: address, mux position, faults."""
 
@@ -212,21 +228,9 @@ class _Device:
         self._last_eval = -1
 
     def _eval_faults(self, t: int) -> None:
-        nxt = 2 ** 62
-        unreachable = False
-        gone = False
-        for a, b in self.faults.vanish:
-            if a <= t < b:
-                gone = True
-                nxt = min(nxt, b)
-            elif t < a:
-                nxt = min(nxt, a)
-        for a, b in self.faults.nack:
-            if a <= t < b:
-                unreachable = True
-                nxt = min(nxt, b)
-            elif t < a:
-                nxt = min(nxt, a)
+        gone, nxt_v = _in_windows(self.faults.vanish, t)
+        unreachable, nxt_n = _in_windows(self.faults.nack, t)
+        nxt = min(nxt_v, nxt_n)
         came_back = any(self._last_eval < b <= t for a, b in self.faults.vanish)
         self._last_eval = t
         if came_back and not gone:
@@ -770,8 +774,14 @@ class EmulatedBus:
 
     def __init__(self, devices: Iterable[EmulatedGyro] = (), muxes: Iterable[EmulatedMux] = (),
                  clock: VirtualClock | RealClock | None = None, *, nack_errno: int = errno.ENXIO,
-                 allow_collisions: bool = False, bus: int | str = "emulated"):
+                 allow_collisions: bool = False, bus: int | str = "emulated",
+                 clock_hz: int | None = None):
         self.clock = clock if clock is not None else VirtualClock()
+        # SCL clock: on a virtual clock each transaction takes its SCL periods
+        # (drivers.budget) of virtual time; None: an ideal bus
+        self.clock_hz = clock_hz
+        self._timed = clock_hz is not None and getattr(self.clock, "virtual", False)
+        self.bus_bits = 0  # SCL periods the bus has been busy
         self.devices = list(devices)
         self.muxes = {m.address: m for m in muxes}
         self.nack_errno = nack_errno
@@ -851,9 +861,15 @@ class EmulatedBus:
             raise OSError(self.nack_errno, f"no device answers at 0x{addr:02x} on bus {self.bus}")
         return dev
 
-    def _t(self) -> int:
+    def _t(self, bits: int) -> int:
+        """Time of a transaction of ``bits`` SCL periods (the bus busy for them)."""
         self.transactions += 1
-        return self.clock.tick()
+        t = self.clock.tick()
+        if self._timed:
+            before = self.bus_bits * 1_000_000_000 // self.clock_hz
+            self.bus_bits += bits
+            self.clock.advance(self.bus_bits * 1_000_000_000 // self.clock_hz - before)
+        return t
 
     # ---------------------------------------------------------------- SMBus API
 
@@ -863,27 +879,26 @@ class EmulatedBus:
         dev = self._vis.get(i2c_addr)
         if dev is None:
             dev = self._dev(i2c_addr)
-        self.transactions += 1
-        return dev.read(register, length, self.clock.tick())
+        return dev.read(register, length, self._t(read_bits(length)))
 
     def read_byte_data(self, i2c_addr: int, register: int, force=None) -> int:
-        return self._dev(i2c_addr).read(register, 1, self._t())[0]
+        return self._dev(i2c_addr).read(register, 1, self._t(read_bits(1)))[0]
 
     def read_word_data(self, i2c_addr: int, register: int, force=None) -> int:
-        b = self._dev(i2c_addr).read(register, 2, self._t())
+        b = self._dev(i2c_addr).read(register, 2, self._t(read_bits(2)))
         return b[0] | (b[1] << 8)
 
     def write_byte_data(self, i2c_addr: int, register: int, value: int, force=None) -> None:
-        self._dev(i2c_addr).write(register, [value], self._t())
+        self._dev(i2c_addr).write(register, [value], self._t(write_bits(2)))
 
     def write_i2c_block_data(self, i2c_addr: int, register: int, data, force=None) -> None:
         if len(data) > I2C_SMBUS_BLOCK_MAX:
             raise ValueError(f"Data length cannot exceed {I2C_SMBUS_BLOCK_MAX} bytes")
-        self._dev(i2c_addr).write(register, list(data), self._t())
+        self._dev(i2c_addr).write(register, list(data), self._t(write_bits(1 + len(data))))
 
     def write_byte(self, i2c_addr: int, value: int, force=None) -> None:
         dev = self._dev(i2c_addr)
-        t = self._t()
+        t = self._t(write_bits(1))
         if isinstance(dev, EmulatedMux):
             dev.check(t)
             dev.write_control(value)
@@ -894,7 +909,7 @@ class EmulatedBus:
 
     def read_byte(self, i2c_addr: int, force=None) -> int:
         dev = self._dev(i2c_addr)
-        t = self._t()
+        t = self._t(receive_bits(1))
         if isinstance(dev, EmulatedMux):
             dev.check(t)
             return dev.control
@@ -905,9 +920,10 @@ class EmulatedBus:
     def i2c_rdwr(self, *i2c_msgs) -> None:
         """Combined transactions (smbus2 ``i2c_msg``): write sets the pointer
         (and writes data), read fills the message buffer (any length)."""
-        for msg in i2c_msgs:
+        bits = combined_bits([m.len for m in i2c_msgs])
+        for i, msg in enumerate(i2c_msgs):
             dev = self._dev(msg.addr)
-            t = self._t()
+            t = self._t(bits if i == 0 else 0)
             if msg.flags & I2C_M_RD:
                 if isinstance(dev, EmulatedMux):
                     dev.check(t)
@@ -963,28 +979,19 @@ class EmulatedBus:
         ``bus`` names the bus when the config has several emulated ones;
         ``clock`` ("virtual" or "real") overrides ``[emulation].clock``;
         ``model=False`` feeds zero rates (fast, e.g. for a scan).  The bus
-        clock starts at ``-drivers.config.BRINGUP_NS`` so that chips brought
+        clock starts at ``-BRINGUP_NS`` so that chips brought
         up in that second stream from t = 0; the model hub is ``bus.model``.
         A bad config raises :class:`hil.errors.BadInput` naming the key.
         """
-        from drivers import config as _config
-
-        cfg = _config.load(path)
-        buses, hub = _config.emulated_buses(cfg, clock=clock, model=model, record=record)
+        buses, _ = emulated_buses(load_bench(path), clock=clock, model=model, record=record)
         if not buses:
-            from hil.errors import BadInput
-
             raise BadInput(f"{path}: [buses]: no emulated bus (set a bus to \"emulated\")")
         if bus is None:
             if len(buses) > 1:
-                from hil.errors import BadInput
-
                 raise BadInput(f"{path}: several emulated buses ({', '.join(buses)}); "
                                f"say which with bus=")
             bus = next(iter(buses))
         if bus not in buses:
-            from hil.errors import BadInput
-
             raise BadInput(f"{path}: [buses].{bus}: no such emulated bus (emulated: {', '.join(buses)})")
         return buses[bus]
 
@@ -1022,3 +1029,85 @@ class _Collision:
         for d in self.devs:
             if isinstance(d, EmulatedMux):
                 d.write_control(value)
+
+
+# =========================================================================== benches
+
+#: Bus clocks start this long before t = 0: chips are brought up in that time
+#: and start their FIFOs at t = 0, the start of the recording.
+BRINGUP_NS = 1_000_000_000
+
+
+def _faults_for(cfg: BenchConfig, name: str):
+    fs = cfg.faults_of(name)
+    if not fs:
+        return None
+    S = 1_000_000_000
+    kw: dict = {"nack": [], "vanish": [], "stuck": [], "spikes": [], "fifo_overflow": []}
+    for f in fs:
+        a = int(round(f.start * S))
+        if f.kind in ("nack", "vanish", "stuck"):
+            kw[f.kind].append((a, None if f.duration is None else a + int(round(f.duration * S))))
+        elif f.kind == "spikes":
+            kw["spikes"] += [(int(round(t * S)), list(f.values)) for t in f.instants()]
+        else:
+            kw["fifo_overflow"] += [int(round(t * S)) for t in f.instants()]
+    return Faults(**kw)
+
+
+def clock_kind(cfg: BenchConfig, clock: str | None) -> str:
+    """The emulated buses' clock: ``clock`` ("virtual"/"real") or ``[emulation].clock``."""
+    kind = clock or cfg.emulation.clock
+    if kind not in ("virtual", "real"):
+        raise BadInput(f"--clock: expected virtual or real, got {kind!r}")
+    return kind
+
+
+def bench_clock(kind: str, transaction_ns: int = 0):
+    """A bus clock of a bench: virtual or real, starting :data:`BRINGUP_NS` before t = 0."""
+    if kind == "virtual":
+        return VirtualClock(start_ns=-BRINGUP_NS, per_transaction_ns=transaction_ns)
+    return RealClock(start_ns=-BRINGUP_NS)
+
+
+def model_hub(cfg: BenchConfig, *, origin_ns: int = -BRINGUP_NS):
+    """The model hub feeding every emulated gyro of the config."""
+    from drivers.model_source import ModelHub
+
+    chips = [(g.name, g.odr_hz) for g in cfg.gyros if cfg.buses[g.bus].emulated]
+    if not chips:
+        return None
+    return ModelHub(cfg.emulation.scenario, chips, seed=cfg.emulation.seed, origin_ns=origin_ns)
+
+
+def emulated_buses(cfg: BenchConfig, *, clock: str | None = None, model: bool = True,
+                   record: bool = False) -> tuple[dict, object]:
+    """``({bus name: EmulatedBus}, hub)`` for the config's emulated buses.
+
+    Each bus has its own clock (buses run side by side); every chip's source
+    is the shared :class:`~drivers.model_source.ModelHub` (None with
+    ``model=False``: zero rates).
+    """
+    kind = clock_kind(cfg, clock)
+    hub = model_hub(cfg) if model else None
+    nack = getattr(errno, cfg.emulation.nack_errno)
+    out = {}
+    for name in cfg.emulated_buses:
+        muxes = [EmulatedMux(m.address, m.part, faults=_faults_for(cfg, m.name), name=m.name)
+                 for m in cfg.muxes_on(name)]
+        addr = {m.name: m.address for m in cfg.muxes_on(name)}
+        devs = []
+        for g in cfg.gyros_on(name):
+            devs.append(EmulatedGyro(g.part, g.address,
+                                     mux=None if g.mux is None else (addr[g.mux], g.channel),
+                                     source=hub.feed(g.name) if hub is not None else None,
+                                     faults=_faults_for(cfg, g.name), record=record, name=g.name))
+        try:
+            bus = EmulatedBus(devs, muxes, clock=bench_clock(kind, cfg.emulation.transaction_ns),
+                              nack_errno=nack, bus=name, clock_hz=cfg.buses[name].clock_hz)
+        except ValueError as e:  # clashes are caught by the config check; this is a backstop
+            raise BadInput(f"{cfg.path}: [buses].{name}: {e}") from None
+        bus.model = hub
+        bus.config = cfg
+        out[name] = bus
+    return out, hub
