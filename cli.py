@@ -75,6 +75,7 @@ def demo(out_dir: str) -> None:
     from pathlib import Path
 
     from fusion.demo import DEMO_GYROS, add_to_report, record_static, seed_comparison, summary_lines
+    from fusion.report_run import run_report
     from hil.model_report import model_report
 
     out = Path(out_dir)
@@ -85,7 +86,7 @@ def demo(out_dir: str) -> None:
     click.echo(f"recorded {res.duration_s:g} s of {DEMO_GYROS} emulated gyros ({scenario.name} scenario, "
                f"{scenario.sample_rate:g} Hz) with online fusion (ratekf) -> {run}")
     report_dir = out / "report"
-    rep, files, _ = _run_report(str(run), report_dir)
+    rep, files, _ = run_report(str(run), report_dir)
     seed = seed_comparison(out / "seed")
     add_to_report(files["html"], seed)
     for line in summary_lines(rep, seed):
@@ -321,31 +322,11 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @_topic_option
 def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array) -> None:
     """Fuse a log's arrays with one method; estimates and their variance go to OUT.mcap."""
-    from fusion.online import FusionSink
-    from replay.rewrite import rewrite
+    from fusion.fuse_run import fuse_log
 
-    from hil.errors import BadInput
-    from replay.ros2_import import open_log
-
-    settings = {}
-    if mask:
-        settings["mask"] = [c.strip() for c in mask.split(",") if c.strip()]
-    if ekf_output:
-        if method != "ekf":
-            raise BadInput(f"--output {ekf_output}: only for --method ekf")
-        settings["output"] = ekf_output
-    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
-        present = r.arrays()
-        sim = dict(r.metadata()).get("simulation", {})
-    missing = [a for a in arrays if a not in present]
-    if missing:
-        raise BadInput(f"{run}: no array {missing[0]!r} (arrays: {', '.join(present) or 'none'})")
-    if "scale_factor" in sim:  # the emulated gyros' own S, for averages of z
-        settings["scale_factor"] = float(sim["scale_factor"])
-    sink = FusionSink(method, arrays=arrays or None, **settings)
-    counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6"},
-                     topics=topics, stamp=stamp, as_array=as_array)
-    summary = _fuse_summary(out, method, counts, sink, plot_dir)
+    summary = fuse_log(run, out, method, arrays=arrays, mask=mask, ekf_output=ekf_output, plot_dir=plot_dir,
+                       topics=topics, stamp=stamp, as_array=as_array)
+    counts = summary["counts"]
     if as_json:
         _print_json(summary)
         return
@@ -376,33 +357,47 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @_topic_option
 def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json, junit_path, topics,
            stamp, as_array) -> None:
-    """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec."""
+    """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec.
+
+    RUN may be a folder of logs: one report per log in OUT/<log>/ and the fleet table OUT/fleet.*."""
+    from pathlib import Path
+
     from fusion.report import summary_lines
+    from fusion.report_run import run_fleet, run_report
     from hil.errors import SpecFailed
+    from replay.ros2_import import is_ros2_bag
 
     _check_junit_option(junit_path, spec_path, run)
-    rep, files, failures = _run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
-                                       topics=topics, stamp=stamp, as_array=as_array)
-    if junit_path:
-        from fusion.junit import report_suite, write_junit
-        from fusion.report import load_spec
-        from hil.config import load_toml
-
-        write_junit(junit_path, [report_suite(rep, load_spec(load_toml(spec_path), spec_path), spec_path)],
-                    inputs=(run, spec_path))
-    if as_json:
-        from pathlib import Path
-
-        click.echo(Path(files["json"]).read_text().rstrip())
+    if Path(run).is_dir() and not is_ros2_bag(run):
+        fleet, files, failures = run_fleet(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
+                                           junit_path=junit_path, progress=False if as_json else None)
+        if as_json:
+            click.echo(Path(files["json"]).read_text().rstrip())
+        else:
+            for r in fleet["rows"]:
+                click.echo(f"{r['log']} {r['array']}.{r['axis']}: best channel ARW {_g(r['best_arw_deg_per_sqrt_h'])}, "
+                           f"average {_g(r['average_arw_deg_per_sqrt_h'])} °/√h -> {r['report']}")
+            click.echo(f"fleet: {files['html']}")
     else:
-        for axis in rep["axes"]:
-            for line in summary_lines(rep, axis):
-                click.echo(line)
-        click.echo(f"report: {files['html']}")
+        rep, files, failures = run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
+                                          topics=topics, stamp=stamp, as_array=as_array, junit_path=junit_path,
+                                          progress=False if as_json else None)
+        if as_json:
+            click.echo(Path(files["json"]).read_text().rstrip())
+        else:
+            for axis in rep["axes"]:
+                for line in summary_lines(rep, axis):
+                    click.echo(line)
+            click.echo(f"report: {files['html']}")
     if failures:
         for f in failures:
-            click.echo(f"FAIL {f['series']}: {f['key']} = {f['value']} (min {f['min']}, max {f['max']})", err=True)
+            click.echo(f"FAIL {f.get('log', '') and f['log'] + ' '}{f['series']}: {f['key']} = {f['value']} "
+                       f"(min {f['min']}, max {f['max']})", err=True)
         raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
+
+
+def _g(v) -> str:
+    return "—" if v is None else f"{v:.4g}"
 
 
 def _check_junit_option(junit_path, spec_path, *inputs) -> None:
@@ -415,134 +410,6 @@ def _check_junit_option(junit_path, spec_path, *inputs) -> None:
         raise BadInput("--junit: needs --spec SPEC.toml (each limit of the spec is one test case)")
     for src in (spec_path, *inputs):
         distinct_output(src, junit_path)
-
-
-#: Fewest rows `hil report` accepts: the shortest Allan curve (τ0, 2τ0, 4τ0)
-#: needs 9 samples for one pair of averages at 4τ0.
-REPORT_MIN_ROWS = 9
-
-
-def _run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="slope", draws=3,
-                topics=(), stamp="header", as_array=None):
-    """Read the log (replay), build the report (fusion), check the spec, write the files."""
-    from fusion.report import build_report, check_spec, load_spec, write_report
-    from hil.config import load_toml
-    from hil.errors import BadInput
-    from replay.align import aligned
-    from replay.info import log_info
-    from replay.ros2_import import open_log
-
-    if draws < 1:
-        raise BadInput(f"--draws: must be >= 1, got {draws}")
-    spec = load_spec(load_toml(spec_path), spec_path) if spec_path else None
-    info = log_info(run, topics, stamp=stamp, as_array=as_array)
-    from hil.block import STATES_SUFFIX
-
-    arrays = {a["name"]: a for a in info["arrays"] if not a["name"].endswith(STATES_SUFFIX)}
-    if array is None:
-        if len(arrays) != 1:
-            raise BadInput(f"{run}: {len(arrays)} arrays in the log ({', '.join(arrays) or 'none'}); "
-                           "name one with --array")
-        array = next(iter(arrays))
-    if array not in arrays:
-        raise BadInput(f"{run}: no array {array!r} (arrays: {', '.join(arrays)})")
-    a = arrays[array]
-    if not a.get("rate_hz") or a["rows"] < REPORT_MIN_ROWS:
-        raise BadInput(f"{run}: array {array!r}: too few rows ({a['rows']}) for a report; the Allan "
-                       f"deviation and noise fit need at least {REPORT_MIN_ROWS} samples at a known rate")
-    fused = [f for f in info.get("fused", []) if f.get("array") == array]
-    if fused_method is None and fused:
-        fused_method = fused[0]["method"]
-    elif fused_method is not None and not any(f["method"] == fused_method for f in fused):
-        raise BadInput(f"{run}: no fused estimates by {fused_method!r} for array {array!r} "
-                       f"(run `hil fuse {run} --method {fused_method} -o OUT.mcap` first)")
-    fused_axes = next((f["axes"] for f in fused if f["method"] == fused_method), None)
-    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
-        sim = dict(r.metadata()).get("simulation", {})
-        S = float(sim["scale_factor"]) if "scale_factor" in sim else None
-        if a["units"] == "z" and S is None:
-            from hil.model import scale_factor
-
-            S = scale_factor(sample_rate=a["rate_hz"])
-        rep = build_report(aligned(r, array, truth=info["truth"] is not None, method=fused_method),
-                           log_path=run, array=array, channels=[c["name"] for c in a["channels"]],
-                           rate=a["rate_hz"], total_rows=a["rows"], units=a["units"], scale_factor=S,
-                           has_reference=info["truth"] is not None,
-                           settle_ns=int(float(sim.get("settle_s", "0")) * 1e9),
-                           fused_method=fused_method, fused_axes=fused_axes, draws=draws, method=coeff_method)
-    failures = check_spec(rep, spec, spec_path) if spec else []
-    if spec:
-        rep["spec"] = {"file": spec_path, "passed": not failures, "failures": failures}
-    files = write_report(rep, out_dir)
-    return rep, files, failures
-
-
-def _fuse_summary(out: str, method: str, counts: dict, sink, plot_dir: str | None) -> dict:
-    """Counts, diagnostics and (when the log has the truth) the error of each array's estimate."""
-    from pathlib import Path
-
-    from fusion.metrics import mse_against
-    from hil.block import STATES_SUFFIX, concat_estimates
-    from replay.reader import LogReader
-
-    summary = {"version": 1, "output": out, "method": method, "counts": counts, "arrays": {}, "plots": []}
-    with LogReader(out) as r:
-        truth = list(r.truth())
-        sim = dict(r.metadata()).get("simulation", {})
-        settle_ns = int(float(sim.get("settle_s", "0")) * 1e9)
-        for array in r.arrays():
-            ests = list(r.estimates(array, method))
-            if not ests:
-                continue
-            est = concat_estimates(ests)
-            entry = {"estimates": est.n, "diagnostics": _jsonable(sink.diagnostics.get(array, {}))}
-            if truth:
-                import numpy as np
-
-                tt = np.concatenate([b.t_ns for b in truth])
-                tv = np.concatenate([b.values for b in truth])
-                entry["mse"] = mse_against(est, tt, tv, truth[0].axes, settle_ns=settle_ns)
-                if plot_dir:
-                    from fusion.plots import plot_estimate
-
-                    Path(plot_dir).mkdir(parents=True, exist_ok=True)
-                    summary["plots"].append(plot_estimate(est, tt, tv, truth[0].axes,
-                                                          Path(plot_dir) / f"{array}-{method}.png",
-                                                          settle_ns=settle_ns))
-            summary["arrays"][array] = entry
-            if plot_dir and method == "ekf" and f"{array}{STATES_SUFFIX}" in r.arrays():
-                summary["plots"].append(_plot_ekf_states(r, array, Path(plot_dir)))
-    return summary
-
-
-def _plot_ekf_states(reader, array: str, plot_dir):
-    """Seed Figs. 3–4: the EKF's nine states on the array average against the truth
-    model's states of the first channel (logged by `hil simulate --states`)."""
-    import numpy as np
-
-    from fusion.average import noise_variance
-    from fusion.ekf import run_ekf
-    from fusion.online import block_rate
-    from fusion.plots import plot_states
-    from hil.block import STATES_SUFFIX, concat
-
-    block = concat(list(reader.blocks(array)))
-    zbar = block.values.mean(axis=1)
-    R = float(np.nanmean(noise_variance(block.values))) / block.values.shape[1]
-    out = run_ekf(block.t_ns, zbar, R, block_rate(block), store_states=True)
-    true = concat(list(reader.blocks(f"{array}{STATES_SUFFIX}")))
-    first = block.channels[0]
-    cols = [true.channels.index(f"{first}.x{i + 1}") for i in range(9)]
-    return plot_states(block.t_ns, out.states, true.t_ns, true.values[:, cols],
-                       plot_dir / f"{array}-ekf-states.png",
-                       title=f"{array}: seed EKF states (average of {block.values.shape[1]} gyros) "
-                             f"against the truth model ({first})")
-
-
-def _jsonable(obj):
-    from hil.paths import strict_json
-
-    return strict_json(obj)
 
 
 def _int_list(ctx, param, value):

@@ -729,9 +729,10 @@ def mdev(y, rate=1.0, taus="octave", *, m=None, ci=ONE_SIGMA, noise="auto",
 # --------------------------------------------------------------------------- streaming
 
 _PIECE = 1 << 16   # samples handed to the streaming kernel at a time
+_SPILL_ROWS = 1 << 16   # phase points read back at a time for the long τ of a spill
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _ring_window_diff(ring, mask, j, m):
     s = 0.0
     for k in range(m):
@@ -739,61 +740,89 @@ def _ring_window_diff(ring, mask, j, m):
     return s
 
 
-@numba.njit(cache=True)
-def _stream_piece(ring, mask, total, piece, ms, next_j, d, sums, zbuf, zcount, zacc, zfill):
-    """Append `piece` to the ring (samples total … total+len−1) and advance every τ:
-    the same update of W_{j+m} − W_j as the batch kernel, restarted from a direct
-    window sum every `seg` terms, plus the first block sums for noise ID."""
+@numba.njit(cache=True, nogil=True)
+def _stream_piece(ring, mask, total, piece, ms, n_ring, next_j, d, sums, zbuf, zoff, zcap, zcount, zacc,
+                  zfill):
+    """Append `piece` to the ring (samples total … total+len−1) and advance the first
+    `n_ring` τ: the same update of W_{j+m} − W_j as the batch kernel, restarted from a
+    direct window sum every `seg` terms; for every τ, the first `zcap[k]` block sums
+    (noise identification) into zbuf[zoff[k]:]."""
     L = piece.shape[0]
     for i in range(L):
         ring[(total + i) & mask] = piece[i]
     end = total + L
-    zmax = zbuf.shape[1]
     for k in range(ms.shape[0]):
         m = ms[k]
-        seg = max(4096, 16 * m)
-        j = next_j[k]
-        dk = d[k]
-        s = 0.0
-        while j <= end - 2 * m:
-            if j % seg == 0:
-                dk = _ring_window_diff(ring, mask, j, m)
-            else:
-                i = j - 1
-                dk += ((ring[(i + 2 * m) & mask] - ring[(i + m) & mask])
-                       - (ring[(i + m) & mask] - ring[i & mask]))
-            s += dk * dk
-            j += 1
-        sums[k] += s
-        next_j[k] = j
-        d[k] = dk
+        if k < n_ring:
+            seg = max(4096, 16 * m)
+            j = next_j[k]
+            dk = d[k]
+            s = 0.0
+            while j <= end - 2 * m:
+                if j % seg == 0:
+                    dk = _ring_window_diff(ring, mask, j, m)
+                else:
+                    i = j - 1
+                    dk += ((ring[(i + 2 * m) & mask] - ring[(i + m) & mask])
+                           - (ring[(i + m) & mask] - ring[i & mask]))
+                s += dk * dk
+                j += 1
+            sums[k] += s
+            next_j[k] = j
+            d[k] = dk
         i = 0
-        while zcount[k] < zmax and i < L:
+        while zcount[k] < zcap[k] and i < L:
             zacc[k] += piece[i]
             zfill[k] += 1
             i += 1
             if zfill[k] == m:
-                zbuf[k, zcount[k]] = zacc[k]
+                zbuf[zoff[k] + zcount[k]] = zacc[k]
                 zcount[k] += 1
                 zacc[k] = 0.0
                 zfill[k] = 0
 
 
+@numba.njit(cache=True, nogil=True)
+def _phase_sums(chunks, lag_index, ms, j0, ns, sums):
+    """Add Σ_j (P_{j+2m} − 2 P_{j+m} + P_j)² over the phase rows j0 … j0+C−1 for each m:
+    chunks[l] holds P from j0 + lags[l] on (NaN past the end), lag_index[k] = (l of 0,
+    l of m, l of 2m)."""
+    C = chunks.shape[1]
+    for k in range(ms.shape[0]):
+        a, b, c = lag_index[k, 0], lag_index[k, 1], lag_index[k, 2]
+        stop = min(C, ns[k] - j0)
+        s = 0.0
+        for j in range(stop):
+            v = chunks[c, j] - 2.0 * chunks[b, j] + chunks[a, j]
+            s += v * v
+        sums[k] += s
+
+
 class StreamingAllan:
     """Overlapping Allan deviation of a rate record that arrives in chunks.
 
-    Memory is fixed by the largest averaging factor (a ring of 2·max(m) + 64 Ki
-    samples plus ≤ 16 Ki block sums per τ for noise identification), not by the
-    record length; `result()` equals `oadev` on the concatenated record (to
-    rounding, ~1e-12 relative) for the same τ.
+    Memory is fixed by the largest averaging factor held in memory, not by the
+    record length: a ring of 2·min(max m, ``ring_m``) samples plus one piece,
+    and the first ≤ 16 Ki block sums per τ for noise identification (fewer when
+    ``samples``, the expected record length, says the record has fewer).
+    Averaging factors above ``ring_m`` are computed in :meth:`result` from the
+    running phase P_j = Σ_{i<j} (y_i − c), which :meth:`update` appends to a
+    temporary file in ``spill_dir`` (8 bytes per sample, deleted on close): the
+    second difference P_{j+2m} − 2P_{j+m} + P_j is the same W_{j+m} − W_j.
+    `result()` equals `oadev` on the concatenated record (to rounding, ~1e-12
+    relative) for the same τ.
 
         acc = StreamingAllan(rate=200.0, max_m=2**20)
         acc.consume(chunks)          # or acc.update(chunk) repeatedly
         res = acc.result()           # AllanResult, kind "oadev"
+
+    ``block_sums=False`` keeps no block sums: the caller passes ``z_of_m`` to
+    :meth:`result` (the report derives a subset average's from its channels').
     """
 
     def __init__(self, rate, taus="octave", *, m=None, max_m: int = 1 << 20,
-                 ci: float = ONE_SIGMA, noise="auto", edf="greenhall"):
+                 ci: float = ONE_SIGMA, noise="auto", edf="greenhall", samples: int | None = None,
+                 ring_m: int | None = None, spill_dir=None, block_sums: bool = True):
         self.rate = _check_rate(rate)
         if m is not None:
             ms = np.unique(np.asarray(m, dtype=np.int64).ravel())
@@ -809,17 +838,36 @@ class StreamingAllan:
         self.ci, self.noise, self.edf = ci, noise, edf
         if not (noise is None or noise == "auto"):
             _noise_alpha(noise)
-        size = 1 << int(math.ceil(math.log2(2 * int(ms[-1]) + _PIECE + 1)))
+        self._n_ring = int(ms.size if ring_m is None else np.searchsorted(ms, int(ring_m), side="right"))
+        ring_max = int(ms[self._n_ring - 1]) if self._n_ring else 1
+        # pieces no longer than the ring's history: the ring then needs 2 m + piece ≤ 4 m
+        self._piece = max(1024, min(_PIECE, 1 << int(math.ceil(math.log2(2 * ring_max)))))
+        size = 1 << int(math.ceil(math.log2(2 * ring_max + self._piece + 1)))
         self._ring = np.zeros(size)
         self._mask = size - 1
         self._total = 0
         self._next_j = np.zeros(ms.size, dtype=np.int64)
         self._d = np.zeros(ms.size)
         self._sums = np.zeros(ms.size)
-        self._zbuf = np.zeros((ms.size, _ID_MAX_POINTS))
+        cap = np.full(ms.size, _ID_MAX_POINTS, dtype=np.int64)
+        if samples is not None:
+            cap = np.minimum(cap, int(samples) // ms + 1)
+        if not block_sums:
+            cap[:] = 0
+        self._zcap = cap
+        self._zoff = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
+        self._zbuf = np.zeros(int(cap.sum()))
         self._zcount = np.zeros(ms.size, dtype=np.int64)
         self._zacc = np.zeros(ms.size)
         self._zfill = np.zeros(ms.size, dtype=np.int64)
+        self._spill = None
+        if self._n_ring < ms.size:
+            import tempfile
+
+            self._spill = tempfile.TemporaryFile(dir=spill_dir, prefix="allan-phase-")
+            self._phase = 0.0
+            self._offset = None
+            self._spill.write(np.zeros(1).tobytes())  # P_0 = 0
 
     @property
     def n_samples(self) -> int:
@@ -828,11 +876,18 @@ class StreamingAllan:
     def update(self, chunk) -> None:
         """Add the next rate samples (1-D array) of the record."""
         y = _as_rate_samples(chunk, where=f"rate samples from {self._total}")
-        for a in range(0, y.shape[0], _PIECE):
-            piece = y[a:a + _PIECE]
-            _stream_piece(self._ring, self._mask, self._total, piece, self.m, self._next_j,
-                          self._d, self._sums, self._zbuf, self._zcount, self._zacc,
-                          self._zfill)
+        if self._spill is not None:
+            if self._offset is None:  # keeps the phase small: c = mean of the first chunk
+                self._offset = float(y[:_PIECE].mean())
+            p = np.cumsum(y - self._offset)
+            p += self._phase
+            self._phase = float(p[-1])
+            self._spill.write(p.tobytes())
+        for a in range(0, y.shape[0], self._piece):
+            piece = y[a:a + self._piece]
+            _stream_piece(self._ring, self._mask, self._total, piece, self.m, self._n_ring, self._next_j,
+                          self._d, self._sums, self._zbuf, self._zoff, self._zcap, self._zcount,
+                          self._zacc, self._zfill)
             self._total += piece.shape[0]
 
     def consume(self, chunks: Iterable) -> "StreamingAllan":
@@ -841,19 +896,52 @@ class StreamingAllan:
             self.update(chunk)
         return self
 
-    def result(self) -> AllanResult:
-        """Deviation over everything consumed so far (τ with ≥ 2 terms)."""
+    def block_sums(self, mm: int):
+        """The first block sums of ``mm`` samples kept for noise identification
+        (None when fewer than the identification needs)."""
+        k = int(np.searchsorted(self.m, mm))
+        c = int(self._zcount[k])
+        return self._zbuf[self._zoff[k]:self._zoff[k] + c] if c >= _ID_MIN_POINTS else None
+
+    def _long_sums(self, long_k) -> None:
+        """Sums of the τ above the ring from the spilled phase (once, at the end)."""
+        ms = self.m[long_k]
+        ns = terms("oadev", self._total, ms)
+        lags = sorted({0, *ms.tolist(), *(2 * ms).tolist()})
+        where = {lag: i for i, lag in enumerate(lags)}
+        lag_index = np.array([[where[0], where[int(mm)], where[2 * int(mm)]] for mm in ms], dtype=np.int64)
+        sums = np.zeros(ms.size)
+        points = self._total + 1
+        chunks = np.empty((len(lags), _SPILL_ROWS))
+        self._spill.flush()
+        for j0 in range(0, int(ns.max()), _SPILL_ROWS):
+            chunks.fill(np.nan)
+            for li, lag in enumerate(lags):
+                a = j0 + lag
+                count = min(_SPILL_ROWS, points - a)
+                if count > 0:
+                    self._spill.seek(8 * a)
+                    chunks[li, :count] = np.frombuffer(self._spill.read(8 * count), dtype=np.float64)
+            _phase_sums(chunks, lag_index, ms, j0, ns, sums)
+        self._sums[long_k] = sums
+        self._spill.seek(0, 2)
+
+    def result(self, z_of_m=None) -> AllanResult:
+        """Deviation over everything consumed so far (τ with ≥ 2 terms); ``z_of_m``:
+        block sums for noise identification instead of the kept ones."""
         ns = terms("oadev", self._total, self.m)
         keep = ns >= 2
         if not keep.any():
             raise BadInput(f"record too short for any τ: {self._total} samples at "
                            f"{self.rate:g} Hz")
-        index = {int(mm): k for k, mm in enumerate(self.m)}
-
-        def z_of_m(mm):
-            k = index[mm]
-            c = int(self._zcount[k])
-            return self._zbuf[k, :c] if c >= _ID_MIN_POINTS else None
-
+        long_k = np.flatnonzero(keep & (np.arange(self.m.size) >= self._n_ring))
+        if long_k.size:
+            self._long_sums(long_k)
         return _result("oadev", self.rate, self.m[keep], ns[keep], self._sums[keep],
-                       self._total, self.ci, self.noise, self.edf, z_of_m)
+                       self._total, self.ci, self.noise, self.edf, z_of_m or self.block_sums)
+
+    def close(self) -> None:
+        """Delete the spill file (also done when the object is collected)."""
+        if self._spill is not None:
+            self._spill.close()
+            self._spill = None

@@ -93,6 +93,11 @@ class Fuser:
             raise BadInput(f"ekf output {self.output!r}: expected 'x6' or 'x8'")
         self.avg = Averager(channels, array=array, **avg)
         self.filters = []
+        #: store_states (ekf): the posterior states of every row, per axis, in ``states``
+        #: ([n, 9] arrays, one per block) at the times in ``states_t``
+        self.store_states = bool(settings.pop("store_states", False)) and method == "ekf"
+        self.states_t: list[np.ndarray] = []
+        self.states: list[list[np.ndarray]] = [[] for _ in self.avg.axes]
         if method == "ekf":
             if units != "z":
                 raise BadInput(f"method 'ekf' filters the demodulator output z; array {array!r} has units {units!r}")
@@ -101,11 +106,12 @@ class Fuser:
 
             base = EKFSettings().replace(**settings) if settings else EKFSettings()
             if engine == "numba":
-                self.filters = [SeedEKF(self.sample_rate, base) for _ in self.avg.axes]
+                self.filters = [SeedEKF(self.sample_rate, base, store_states=self.store_states) for _ in self.avg.axes]
             elif engine == "filterpy":
                 from fusion.ekf_filterpy import SeedEKFReference
 
-                self.filters = [SeedEKFReference(self.sample_rate, base) for _ in self.avg.axes]
+                self.filters = [SeedEKFReference(self.sample_rate, base, store_states=self.store_states)
+                                for _ in self.avg.axes]
             else:
                 raise BadInput(f"EKF engine {engine!r}: expected 'numba' or 'filterpy'")
         elif method == "ratekf":
@@ -184,6 +190,10 @@ class Fuser:
                     value[:, i], var[:, i], v8[:, i], var8[:, i] = o.omega_x8, o.var_x8, o.omega_x6, o.var_x6
                 flags[:, i] |= o.flags
                 nis.append(o.nis)
+                if self.store_states:
+                    self.states[i].append(o.states)
+            if self.store_states:
+                self.states_t.append(t)
             other = "ekf_x8" if self.output == "x6" else "ekf_x6"
             diag.update(counts=[f.counts for f in self.filters], nis_sum=[float(np.nansum(x)) for x in nis],
                         nis_n=[int(np.sum(np.isfinite(x))) for x in nis], S=self.filters[0].S)

@@ -56,6 +56,10 @@ class FusionSink:
                                               array=block.array, units=block.units, **self.settings)
         return f
 
+    def fuser(self, array: str):
+        """The :class:`fusion.api.Fuser` of an array (None before its first rows)."""
+        return self._fusers.get(array)
+
     def process(self, block: SampleBlock) -> list[EstimateBlock]:
         if (block.array not in self.arrays) if self.arrays is not None else block.array.endswith(STATES_SUFFIX):
             return []

@@ -35,6 +35,9 @@ COEFF_KEYS = ("Q_urad", "N_deg_per_sqrt_h", "N_rad_per_s_sqrt_hz", "B_deg_per_h"
               "K_rad_per_s2_sqrt_hz", "R_deg_per_h2")
 #: Points kept per series for the time-series plot.
 PLOT_POINTS = 4000
+#: Largest averaging factor (samples) whose Allan sums are kept in memory; longer
+#: τ are read back from a temporary file of the running phase (docs/allan.md, cost model).
+RING_M = 1 << 15
 
 
 @dataclass
@@ -95,14 +98,18 @@ class ReportBuilder:
         # Subset series only need the short-τ part for their ARW: cap their ring.
         sub_m = min(max_m, max(1, 1 << int(math.floor(math.log2(max(1.0, 100.0 * self.rate))))))
 
-        def acc(mm):
-            return StreamingAllan(self.rate, "octave", max_m=mm)
+        def acc(mm, block_sums=True):
+            return StreamingAllan(self.rate, "octave", max_m=mm, samples=self.total_rows, ring_m=RING_M,
+                                  block_sums=block_sums)
 
         self.series = [_Series(ch, "channel", acc(max_m)) for ch in self.channels]
         self.series.append(_Series("average", "average", acc(max_m)))
         self.fused = _Series(fused_name, "fused", acc(max_m)) if fused_name else None
         self.plan = subset_plan(len(self.channels), draws, seed)
-        self.subsets = [_Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m)) for k, idx in self.plan]
+        # A subset average's block sums (noise identification) are the mean of its
+        # channels' block sums: the subsets keep none of their own.
+        self.subsets = [_Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m, False))
+                        for k, idx in self.plan]
         self.rows = 0
         self.rows_without_reference = 0
         self.t_first: int | None = None
@@ -197,18 +204,33 @@ class ReportBuilder:
                       np.concatenate(s.plot_v) if s.plot_v else np.empty(0)),
         }
 
+    def _subset_blocks(self, idx):
+        """z_of_m of a subset average: the mean of its channels' block sums."""
+        chans = [self.series[int(i)].allan for i in idx]
+
+        def z_of_m(m):
+            zs = [c.block_sums(m) for c in chans]
+            return None if zs[0] is None else np.mean(np.stack(zs), axis=0)
+        return z_of_m
+
+    def close(self) -> None:
+        """Delete the Allan accumulators' spill files."""
+        for s in self.series + self.subsets + ([self.fused] if self.fused else []):
+            s.allan.close()
+
     def _improvement(self) -> dict:
         from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
         ks, mses, arws = [], [], []
-        for (k, _idx), s in zip(self.plan, self.subsets):
+        for (k, idx), s in zip(self.plan, self.subsets):
             if s.count == 0:
                 continue
             mse = s.sq_sum / s.count
             if not self.has_reference:
                 mse -= (s.total / s.count) ** 2
             try:
-                arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(), terms="QNBK").N)
+                arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(z_of_m=self._subset_blocks(idx)),
+                                                            terms="QNBK").N)
             except BadInput:
                 arw = math.nan
             ks.append(k)
@@ -462,7 +484,7 @@ _TABLE_KEYS = (("N_deg_per_sqrt_h", "N °/√h"), ("B_deg_per_h", "B °/h"), ("K
                ("Q_urad", "Q µrad"), ("R_deg_per_h2", "R °/h²"), ("N_rad_per_s_sqrt_hz", "N rad/s/√Hz"))
 
 
-def _num(v) -> str:
+def csv_cell(v) -> str:
     """One CSV cell: a plain number (shortest round-trip form; numpy scalars too) or
     empty for a missing / non-finite value."""
     if v is None or isinstance(v, bool):
@@ -496,18 +518,18 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True) -> dict:
         for m in ("fit", "slope"):
             c = s["coefficients"][m]
             rows.append(",".join([s["name"], s["axis"], s["kind"], m] +
-                                 [_num(c.get(k)) for k, _ in _TABLE_KEYS] + [_num(s["mse"])]))
+                                 [csv_cell(c.get(k)) for k, _ in _TABLE_KEYS] + [csv_cell(s["mse"])]))
     (out / "coefficients.csv").write_text("\n".join(rows) + "\n")
     files["coefficients_csv"] = str(out / "coefficients.csv")
     lines = ["series,axis,tau_s,sigma,sigma_lo,sigma_hi,edf"]
     for s in report["series"]:
-        lines += [",".join([s["name"], s["axis"]] + [_num(x) for x in (t, v, lo, hi, e)])
+        lines += [",".join([s["name"], s["axis"]] + [csv_cell(x) for x in (t, v, lo, hi, e)])
                   for t, v, lo, hi, e in zip(s["tau"], s["sigma"], s["sigma_lo"], s["sigma_hi"], s["edf"])]
     (out / "allan.csv").write_text("\n".join(lines) + "\n")
     files["allan_csv"] = str(out / "allan.csv")
     lines = ["axis,k,draws,mse,mse_min,mse_max,mse_ratio,arw_deg_per_sqrt_h,arw_ratio"]
     for axis, imp in report["improvement"].items():
-        lines += [",".join([axis] + [_num(r[c]) for c in ("k", "draws", "mse", "mse_min", "mse_max", "mse_ratio",
+        lines += [",".join([axis] + [csv_cell(r[c]) for c in ("k", "draws", "mse", "mse_min", "mse_max", "mse_ratio",
                                                           "arw_deg_per_sqrt_h", "arw_ratio")])
                   for r in imp["table"]]
     (out / "improvement.csv").write_text("\n".join(lines) + "\n")
@@ -623,12 +645,15 @@ def summary_lines(report: dict, axis: str | None = None) -> list[str]:
 
 
 #: Rows handed to the builders at a time: low-rate logs come in blocks of one
-#: row (10 ms messages), which would otherwise cost Python calls per sample.
+#: row (10 ms messages), which would otherwise cost Python calls per sample;
+#: at most CHUNK_CELLS channel-samples (64 Ki rows up to 16 channels), which
+#: bounds the temporaries of wide arrays.
 CHUNK_ROWS = 1 << 16
+CHUNK_CELLS = 1 << 20
 
 
-def _rechunk(stream):
-    """Join consecutive (block, truth, fused) items into pieces of ≥ CHUNK_ROWS rows."""
+def _rechunk(stream, chunk_rows: int = CHUNK_ROWS):
+    """Join consecutive (block, truth, fused) items into pieces of ≥ chunk_rows rows."""
     from hil.block import concat
 
     pend, rows = [], 0
@@ -642,7 +667,7 @@ def _rechunk(stream):
     for item in stream:
         pend.append(item)
         rows += item[0].n
-        if rows >= CHUNK_ROWS:
+        if rows >= chunk_rows:
             yield joined()
             pend, rows = [], 0
     if pend:
@@ -670,19 +695,23 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
                                        has_reference=has_reference, settle_ns=settle_ns, draws=draws, seed=seed,
                                        fused_name=f"{fused_method}" if fused_method and axis in fused_axes else None)
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
-    for block, truth, fused in _rechunk(stream):
-        v = block.values * k
-        for axis, idx in groups.items():
-            ref = None
-            if has_reference and truth is not None:
-                ref = truth[:, "xyz".index(axis)] if axis in "xyz" else truth[:, 2]
-            f = fused[:, fused_axes.index(axis)] if fused is not None and axis in fused_axes else None
-            builders[axis].update(v[:, idx], block.t_ns, ref, f)
-        bar.update(block.n)
-    bar.close()
-    results = []
-    for axis in axes:
-        r = builders[axis].result(method=method)
-        r["axis"] = axis
-        results.append(r)
+    try:
+        for block, truth, fused in _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels))))):
+            v = block.values * k
+            for axis, idx in groups.items():
+                ref = None
+                if has_reference and truth is not None:
+                    ref = truth[:, "xyz".index(axis)] if axis in "xyz" else truth[:, 2]
+                f = fused[:, fused_axes.index(axis)] if fused is not None and axis in fused_axes else None
+                builders[axis].update(v[:, idx], block.t_ns, ref, f)
+            bar.update(block.n)
+        bar.close()
+        results = []
+        for axis in axes:
+            r = builders[axis].result(method=method)
+            r["axis"] = axis
+            results.append(r)
+    finally:
+        for b in builders.values():
+            b.close()
     return merge(results, log_path)
