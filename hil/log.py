@@ -490,7 +490,8 @@ class LogWriter:
 
     @property
     def message_count(self) -> int:
-        return self._mcap.message_count
+        """Messages logged so far (written, or held for log-time order)."""
+        return self._mcap.message_count + len(self._held)
 
 
 def _default_axes(axes, c: int) -> tuple[str, ...]:
