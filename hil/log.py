@@ -145,8 +145,10 @@ class LogWriter:
         self._streams: dict[str, _Stream] = {}
         self._events_cid: int | None = None
         self._chunk_wall: float | None = None
-        # messages waiting for log-time order: (log_time, order, cid, publish, parts, size, wall)
+        # messages waiting for log-time order: (log_time, order, cid, publish, parts, size, wall,
+        # sequence); the sequence number is the write order of the topic (row order)
         self._held: list[tuple] = []
+        self._sequence: dict[int, int] = {}
         self._held_bytes = 0
         self._order = 0
         self._last_log_time = 0
@@ -405,7 +407,9 @@ class LogWriter:
 
     def _message(self, cid: int, log_time: int, publish: int, parts, size) -> None:
         """Queue a message; :meth:`_release` writes the queue in log-time order."""
-        heapq.heappush(self._held, (log_time, self._order, cid, publish, parts, size, time.monotonic()))
+        seq = self._sequence.get(cid, 0)
+        self._sequence[cid] = seq + 1
+        heapq.heappush(self._held, (log_time, self._order, cid, publish, parts, size, time.monotonic(), seq))
         self._order += 1
         self._held_bytes += size
 
@@ -429,14 +433,14 @@ class LogWriter:
         limit = 1 << 63 if everything else self._horizon()
         held, m = self._held, self._mcap
         while held and (held[0][0] < limit or self._held_bytes > MAX_HELD_BYTES):
-            log_time, _, cid, publish, parts, size, wall = heapq.heappop(held)
+            log_time, _, cid, publish, parts, size, wall, seq = heapq.heappop(held)
             self._held_bytes -= size
             c0 = m.chunk_start_time
             if c0 is not None and log_time - c0 >= self.flush_ns:
                 m.flush_chunk()
             if m.chunk_pending == 0:
                 self._chunk_wall = wall
-            m.add_message(cid, log_time, publish, parts, size=size)
+            m.add_message(cid, log_time, publish, parts, sequence=seq, size=size)
             if m.chunk_pending == 0:
                 self._chunk_wall = None
             self._last_log_time = max(self._last_log_time, log_time)
