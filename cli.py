@@ -637,9 +637,9 @@ def _overload_option(f):
                         help="Accept an I2C bus over 100 % load (its FIFOs overflow, counted as events).")(f)
 
 
-def _print_budget(loads, err: bool = False) -> None:
+def _print_budget(loads) -> None:
     for b in loads:
-        click.echo(b.describe(), err=err)
+        click.echo(b.describe())
 
 
 @cli.group()
@@ -725,7 +725,7 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
         if fuse_method not in METHODS:
             raise BadInput(f"--fuse: unknown fusion method {fuse_method!r} (methods: {', '.join(METHODS)})")
     bench = load_bench(config, port=port, reconnect=recon)
-    _print_budget(check_budget(bench, allow_overload=allow_overload), err=True)
+    budget = check_budget(bench, allow_overload=allow_overload)
     kind = _record_clock(clock_kind, bench)
     _warm_for_record(bench, fuse_method)  # before any port or bus is opened
     bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
@@ -777,6 +777,7 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
             extra += (f", {lost['rows_lost']} rows lost"
                       + (f" (+{lost['rows_lost_at_end']} at the end)" if lost["rows_lost_at_end"] else ""))
         click.echo(f"{res.path}: {name}: {n} samples × {res.channels[name]} channels{extra}")
+    _print_budget(budget)
     if res.interrupted:
         click.echo(f"{res.path}: interrupted after {res.duration_s:.3f} s; the log is finalized", err=True)
 

@@ -185,7 +185,8 @@ def _toml_value(v) -> str:
 
 
 def config_from_scan(results: list, *, emulated: bool, bus_number: int | None = None,
-                     emulation: dict | None = None, name: str = "gyros", source: str = "") -> str:
+                     emulation: dict | None = None, name: str = "gyros", source: str = "",
+                     odr_cap: dict | None = None) -> str:
     """A bench config (TOML text) describing what a scan found.
 
     Every identified gyro gets its part's widest range and the ODR nearest
@@ -219,7 +220,7 @@ def config_from_scan(results: list, *, emulated: bool, bus_number: int | None = 
             if d.mux is not None:
                 lines += [f"mux = {_toml_value(mux_names[d.mux])}", f"channel = {d.channel}"]
             lines += [f"range_dps = {_toml_value(default_range(spec))}",
-                      f"odr_hz = {_toml_value(default_odr(spec))}"]
+                      f"odr_hz = {_toml_value(default_odr(spec, (odr_cap or {}).get(bname)))}"]
             n += 1
     if n == 0:
         raise DeviceError("no supported gyro found; nothing to write")
@@ -243,6 +244,8 @@ def init_config(out: str | Path, *, bus: int | None = None, emulate: str | None 
     if out.exists() and not force:
         raise BadInput(f"{out}: exists (use --force to overwrite)")
     bench = load_bench(emulate) if emulate is not None else None
+    if bench is not None:
+        check_budget(bench, allow_overload=allow_overload)
     results = scan_buses(bus=bus, bench=bench)
     emulation, name = None, "gyros"
     if bench is not None:
@@ -252,12 +255,42 @@ def init_config(out: str | Path, *, bus: int | None = None, emulate: str | None 
         if isinstance(sc, str) and sc.endswith(".toml") and not Path(sc).is_absolute():
             src = (Path(emulate).parent / sc).resolve()
             emulation["scenario"] = os.path.relpath(src, out.resolve().parent)
-    text = config_from_scan(results, emulated=emulate is not None, bus_number=bus,
-                            emulation=emulation, name=name, source=emulate or f"/dev/i2c-{bus}")
-    written = loads(text, str(out), out.resolve().parent)  # what we write must load
+    def write(cap):
+        text = config_from_scan(results, emulated=emulate is not None, bus_number=bus, emulation=emulation,
+                                name=name, source=emulate or f"/dev/i2c-{bus}", odr_cap=cap)
+        return text, loads(text, str(out), out.resolve().parent)  # what we write must load
+
+    text, written = write(None)
+    cap = _fitting_odrs(written, write)
+    if cap:
+        text, written = write(cap)
     budget = check_budget(written, allow_overload=allow_overload)
     out.write_text(text, encoding="utf-8")
     return text, results, budget
+
+
+#: the bus load ``hil init`` leaves at most when it picks ODRs (room for retries,
+#: recoveries and a slower adapter than the count assumes)
+INIT_LOAD = 0.8
+
+
+def _fitting_odrs(cfg: BenchConfig, write) -> dict:
+    """``{bus: ODR cap}`` for the buses whose chips at their default ODRs would load
+    them past :data:`INIT_LOAD`: the fastest cap among the parts' ODRs that fits."""
+    from drivers.budget import bus_loads
+
+    caps: dict = {}
+    for b in bus_loads(cfg):
+        if b.load <= INIT_LOAD:
+            continue
+        odrs = sorted({o for g in cfg.gyros_on(b.bus) for o in _chips.part(g.part).supported_odrs()
+                       if o < max(x.odr_hz for x in cfg.gyros_on(b.bus))}, reverse=True)
+        for cap in odrs:
+            _, trial = write({**caps, b.bus: cap})
+            if next(x for x in bus_loads(trial) if x.bus == b.bus).load <= INIT_LOAD:
+                caps[b.bus] = cap
+                break
+    return caps
 
 
 # =========================================================================== bus budget

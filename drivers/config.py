@@ -289,9 +289,14 @@ def default_range(spec) -> float:
     return max(r.dps for r in spec.ranges)
 
 
-def default_odr(spec) -> float:
-    """The part's supported ODR nearest 1 kHz."""
-    return min(spec.supported_odrs(), key=lambda o: (abs(o - 1000.0), o))
+def default_odr(spec, cap: float | None = None) -> float:
+    """The part's supported ODR nearest 1 kHz (with ``cap``: nearest it, at most it;
+    the slowest one when none is that slow)."""
+    odrs = spec.supported_odrs()
+    if cap is None:
+        return min(odrs, key=lambda o: (abs(o - 1000.0), o))
+    below = [o for o in odrs if o <= cap]
+    return max(below) if below else min(odrs)
 
 
 def _hexes(xs) -> str:

@@ -891,6 +891,8 @@ class I2CSource:
         out = []
         for tr in self._truth.take_truth(self.clock.now_ns()):
             keep = tr.t_ns >= self.offset  # rows before the recording started are not logged
+            if self.until_ns is not None:  # nor after its end (a busy bus reads past it)
+                keep &= tr.t_ns < self.offset + self.until_ns
             if keep.all():
                 out.append(tr)
             elif keep.any():

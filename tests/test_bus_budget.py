@@ -129,10 +129,10 @@ def test_overloaded_bus_overflows_at_the_predicted_rate(capsys, tmp_path):
     loses a full FIFO)."""
     out = tmp_path / "over.mcap"
     seconds = 6.0
-    code, _, err = run_cli(["record", OVERLOADED, "--duration", f"{seconds}s", "-o", out,
-                            "--allow-overload", "--clock", "virtual"], capsys)
+    code, stdout, err = run_cli(["record", OVERLOADED, "--duration", f"{seconds}s", "-o", out,
+                                 "--allow-overload", "--clock", "virtual"], capsys)
     assert code == 0, err
-    assert "load 246" in err  # printed, not refused
+    assert "bus main: load 246" in stdout  # printed, not refused
     (b,) = bus_loads(load_bench(OVERLOADED))
     with LogReader(out) as r:
         events = list(r.events())

@@ -64,7 +64,7 @@ def test_round_trip_16_mpu6050_60s_exactly_the_model_samples(tmp_path, capsys):
     assert code == 0, err
     arrays, events, devices, config_text, truth = read_log(out)
     b = arrays["board16"]
-    assert b.n == 60_000 and len(b.channels) == 48  # 60 s x 1 kHz: none lost, none duplicated
+    assert b.n == 15_000 and len(b.channels) == 48  # 60 s x 250 Hz: none lost, none duplicated
     assert np.all(np.diff(b.seq) == 1) and np.all(np.diff(b.t_ns) > 0)
     assert not (b.status & (Status.MISSING | Status.GAP_BEFORE)).any()
     assert not events
@@ -74,7 +74,7 @@ def test_round_trip_16_mpu6050_60s_exactly_the_model_samples(tmp_path, capsys):
     hub = model_hub(cfg)
     total = 0
     for i, g in enumerate(cfg.gyros):
-        t_model, rates = hub.table(g.name, 62_000)
+        t_model, rates = hub.table(g.name, 15_500)
         spec = chips.part(g.part)
         want = expected_counts(rates, spec, g.range_dps)
         col = slice(3 * i, 3 * i + 3)
@@ -84,13 +84,13 @@ def test_round_trip_16_mpu6050_60s_exactly_the_model_samples(tmp_path, capsys):
         lsb = spec.range_for(g.range_dps).rad_per_lsb
         assert np.max(np.abs(b.values[:, col] - rates[k0:k0 + b.n])) <= lsb
         # rows sit within one sample period of the model's instants
-        assert np.max(np.abs(b.t_ns - t_model[k0:k0 + b.n])) <= 1_000_000
+        assert np.max(np.abs(b.t_ns - t_model[k0:k0 + b.n])) <= 4_000_000
         total += b.n
-    assert total == 16 * 60_000
+    assert total == 16 * 15_000
     # the true rate is logged beside it, at the model's instants
     tr = np.concatenate([t.values for t in truth])
     tt = np.concatenate([t.t_ns for t in truth])
-    assert tt[0] >= 0 and np.all(np.diff(tt) > 0) and abs(tt.shape[0] - 60_000) <= 2
+    assert tt[0] >= 0 and np.all(np.diff(tt) > 0) and abs(tt.shape[0] - 15_000) <= 2
     np.testing.assert_allclose(tr[:, 2], 1.0 * np.sin(2 * np.pi * 2.0 * tt * 1e-9), atol=1e-12)
 
 
@@ -115,7 +115,7 @@ duration = "3s"
     assert code == 0, err
     arrays, events, devices, _, _ = read_log(out)
     b = arrays["board16"]
-    assert b.n == 10_000
+    assert b.n == 2_500
     rt = b.t_ns / S
     for i in range(16):
         miss = (b.status[:, 3 * i] & Status.MISSING) != 0
@@ -145,10 +145,10 @@ def test_mixed_parts_identities_and_rates(tmp_path, capsys):
     code, stdout, err = run_cli(["record", MIXED, "--duration", "5s", "-o", out], capsys)
     assert code == 0, err
     arrays, events, devices, _, _ = read_log(out)
-    assert set(arrays) == {"mixed_1000Hz", "mixed_833Hz", "mixed_800Hz"}
-    assert abs(arrays["mixed_1000Hz"].n - 5000) <= 1 and abs(arrays["mixed_833Hz"].n - 4165) <= 1
-    assert abs(arrays["mixed_800Hz"].n - 4000) <= 1
-    assert arrays["mixed_1000Hz"].channels == ("mpu.x", "mpu.y", "mpu.z", "bmi.x", "bmi.y", "bmi.z",
+    assert set(arrays) == {"mixed_main_1000Hz", "mixed_main_833Hz", "mixed_aux"}  # two buses
+    assert abs(arrays["mixed_main_1000Hz"].n - 5000) <= 1 and abs(arrays["mixed_main_833Hz"].n - 4165) <= 1
+    assert abs(arrays["mixed_aux"].n - 4000) <= 1
+    assert arrays["mixed_main_1000Hz"].channels == ("mpu.x", "mpu.y", "mpu.z", "bmi.x", "bmi.y", "bmi.z",
                                                "icm.x", "icm.y", "icm.z")
     for a in arrays.values():
         assert not (a.status & Status.MISSING).any()
@@ -171,8 +171,8 @@ def test_mixed_parts_identities_and_rates(tmp_path, capsys):
 
 
 def test_emulated_bus_from_toml_serves_the_model():
-    bus = EmulatedBus.from_toml(MIXED)
-    assert sorted(d.name for d in bus.devices) == ["bmi", "icm", "l3g", "lsm", "mpu"]
+    bus = EmulatedBus.from_toml(MIXED, bus="main")
+    assert sorted(d.name for d in bus.devices) == ["bmi", "icm", "lsm", "mpu"]  # l3g is on bus "aux"
     drv = GyroDriver(bus, "BMI088-gyro", 0x68, name="bmi", mux=(0x70, 1), range_dps=500, odr_hz=1000,
                      selector=MuxSelector(bus), clock=bus.clock)
     drv.start()
@@ -199,6 +199,6 @@ def test_ctrl_c_stops_with_the_log_finalized(tmp_path):
     assert p.returncode in (0, 130), stderr
     arrays, *_ = read_log(out)
     b = arrays["board16"]
-    assert 500 <= b.n <= 10_000 and np.all(np.diff(b.seq) == 1)
+    assert 125 <= b.n <= 2_500 and np.all(np.diff(b.seq) == 1)
     with LogReader(out) as r:
         assert r.finalized

@@ -1,6 +1,7 @@
 """`hil scan` / `hil init` on emulated benches: every chip found, with part and mux channel."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -37,20 +38,21 @@ def test_scan_finds_every_chip_of_the_examples(path, capsys):
     code, out, err = run_cli(["scan", "--emulate", path, "--json"], capsys)
     assert code == 0, err
     doc = json.loads(out)
-    assert doc["version"] == 1 and len(doc["buses"]) == 1
-    bus = doc["buses"][0]
+    assert doc["version"] == 1 and len(doc["buses"]) == len(tomllib.loads(path.read_text())["buses"])
     found = sorted((int(d["address"], 16), None if d["mux"] is None else int(d["mux"], 16), d["channel"], d["part"])
-                   for d in bus["devices"])
+                   for bus in doc["buses"] for d in bus["devices"])
     gyros, muxes = wired(path)
     assert found == gyros
-    assert sorted(int(m["address"], 16) for m in bus["muxes"]) == muxes
-    assert all(m["part"] == "TCA9548A" and m["channels"] == 8 for m in bus["muxes"])
+    assert sorted(int(m["address"], 16) for bus in doc["buses"] for m in bus["muxes"]) == muxes
+    assert all(m["part"] == "TCA9548A" and m["channels"] == 8 for bus in doc["buses"] for m in bus["muxes"])
+    assert set(doc["load"]) == {b["bus"] for b in doc["buses"]} and all(0 < v < 1 for v in doc["load"].values())
 
 
 def test_scan_text_output(capsys):
     code, out, _ = run_cli(["scan", "--emulate", EXAMPLES[1]], capsys)
     assert code == 0
-    assert "1 mux(es), 5 gyro(s)" in out
+    assert "bus main: 1 mux(es), 4 gyro(s)" in out and "bus aux: 0 mux(es), 1 gyro(s)" in out
+    assert re.search(r"bus main: load \d+\.\d % of 400 kHz", out) and "bus aux: load" in out
     assert "0x68   0x70/1  BMI088-gyro  who-am-i 0x0f" in out
     assert "0x6b     bus   L3GD20H  who-am-i 0xd7" in out
 
@@ -95,6 +97,8 @@ def test_init_then_record(tmp_path, capsys):
         blocks = list(r.blocks("board16"))
         devices = r.devices()
     n = sum(b.n for b in blocks)
-    assert n == 2000 and all(len(b.channels) == 48 for b in blocks)
+    # init picks the fastest ODR that leaves the bus at most 80 % loaded: 250 Hz for 16 MPU-6050
+    assert "odr_hz = 250.0" in cfg.read_text() and "odr_hz = 1000" not in cfg.read_text()
+    assert n == 500 and all(len(b.channels) == 48 for b in blocks)
     assert not any(np.isnan(b.values).any() for b in blocks)
     assert sorted(d["part"] for d in devices) == ["MPU-6050"] * 16
