@@ -35,7 +35,7 @@ from hil.recorder import VirtualClock, record  # noqa: E402
 
 def bench_text(n_chips: int = 22) -> str:
     lines = ['[bench]\nname = "live66"\n', '[buses]\nmain = "emulated"\n',
-             '[defaults]\npart = "MPU-6050"\nrange_dps = 500\nodr_hz = 1000\n',
+             '[defaults]\npart = "MPU-6050"\nrange_dps = 500\nodr_hz = 250\n',  # 88 % of the 400 kHz bus
              '[[muxes]]\nname = "mux0"\naddress = 0x70\n', '[[muxes]]\nname = "mux1"\naddress = 0x71\n']
     for i in range(n_chips):
         lines.append(f'[[gyros]]\nname = "g{i:02d}"\nmux = "mux{i // 16}"\nchannel = {(i % 16) // 2}\n'
@@ -92,7 +92,7 @@ def run(text: str, seconds: float, out: Path, view: LiveView | None) -> tuple[fl
     t0 = time.perf_counter()
     res = record(srcs, out, seconds, clock=VirtualClock(), sinks=sinks, config_text=text, progress=False)
     wall = time.perf_counter() - t0
-    if res.samples["live66"] != int(seconds * 1000) or sources[0].stats()["missing"]:
+    if res.samples["live66"] != int(seconds * 250) or sources[0].stats()["missing"]:
         raise SystemExit(f"samples lost: {res.samples} {sources[0].stats()}")
     return wall, res.samples
 
@@ -116,7 +116,7 @@ def main(seconds: float = 10.0, repeats: int = 3) -> float:
             frames = client.frames
             client.close()
     a, b = min(plain), min(live)
-    print(f"66 channels x 1 kHz, {seconds:g} s on the virtual clock, fusion 'average', best of {repeats}: "
+    print(f"66 channels x 250 Hz, {seconds:g} s on the virtual clock, fusion 'average', best of {repeats}: "
           f"without live view {a:.2f} s wall ({seconds / a:.1f}x real time), with live view and one "
           f"subscribed client {b:.2f} s ({seconds / b:.1f}x real time, {frames} messages received); "
           f"overhead ratio {b / a:.3f} (no sample lost in either)")

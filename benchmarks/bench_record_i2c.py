@@ -30,19 +30,18 @@ from hil.recorder import VirtualClock, record  # noqa: E402
 
 
 def bench_text(n_chips: int = 64, odr: float = 1000.0, spread: bool = False) -> str:
-    lines = ['[bench]\nname = "bench64"\n', '[buses]\nmain = "emulated"\n',
+    # 6 chips at 1 kHz load a 400 kHz bus to 93 % (drivers.budget): one bus, one mux each
+    per_bus = 6
+    buses = (n_chips + per_bus - 1) // per_bus
+    lines = ['[bench]\nname = "bench64"\n',
+             "[buses]\n" + "".join(f'b{k} = "emulated"\n' for k in range(buses)),
              f'[defaults]\npart = "MPU-6050"\nrange_dps = 500\nodr_hz = {odr}\n']
-    muxes = (n_chips + 15) // 16
-    for m in range(muxes):
-        lines.append(f'[[muxes]]\nname = "mux{m}"\naddress = 0x{0x70 + m:02x}\n')
-    i = 0
-    for m in range(muxes):
-        for ch in range(8):
-            for a in (0x68, 0x69):
-                if i < n_chips:
-                    lines.append(f'[[gyros]]\nname = "g{i:02d}"\nmux = "mux{m}"\nchannel = {ch}\n'
-                                 f'address = 0x{a:02x}\n')
-                    i += 1
+    for k in range(buses):
+        lines.append(f'[[muxes]]\nname = "mux{k}"\nbus = "b{k}"\naddress = 0x70\n')
+    for i in range(n_chips):
+        k, j = divmod(i, per_bus)
+        lines.append(f'[[gyros]]\nname = "g{i:02d}"\nbus = "b{k}"\nmux = "mux{k}"\nchannel = {j // 2}\n'
+                     f'address = 0x{(0x68, 0x69)[j % 2]:02x}\n')
     lines.append('[emulation]\nseed = 3\nclock = "virtual"\n'
                  'stimulus.z = { type = "sine", amplitude = 0.5, frequency = 2.0 }\n'
                  'errors.arw = 8.7266e-05\nerrors.bias_spread = 8.7266e-04\n')
@@ -63,14 +62,15 @@ def main(seconds: float = 20.0, spread: bool = False) -> float:
         res = record(sources, out, seconds, clock=VirtualClock(), config_text=text, progress=False)
         wall = time.perf_counter() - t0
         size = out.stat().st_size
-    rows = res.samples["bench64"]
-    stats = sources[0].stats()
+    rows = sum(res.samples.values())
+    channels = sum(res.channels.values())
+    missing = sum(s.stats()["missing"] for s in sources)
     hub = sources[0]._truth
     truth_channels = sum(g.emu.model.channels for g in hub.groups.values())
     print(f"64 x MPU-6050 @ 1 kHz, hil record path, virtual clock, manufacturing spread "
           f"{'ON' if spread else 'OFF'} ({truth_channels} truth-model channels for 192 gyro axes): "
           f"{res.duration_s:.1f} s recorded in {wall:.2f} s wall = {res.duration_s / wall:.1f}x real time "
-          f"({rows} rows x {res.channels['bench64']} channels, {stats['missing']} missing, "
+          f"({rows} rows x {channels} channels over {len(sources)} buses, {missing} missing, "
           f"MCAP {size / 1e6:.1f} MB; bring-up {setup:.2f} s wall not counted)")
     return res.duration_s / wall
 

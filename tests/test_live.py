@@ -289,9 +289,10 @@ def test_missing_samples_are_left_out_of_the_average():
 # -- recording and replay with the live view on ---------------------------------------
 
 def bench64_text(seconds_clock="virtual") -> str:
-    """At least 64 channels: 22 MPU-6050 (x, y, z: 66 channels) behind two TCA9548A."""
+    """At least 64 channels: 22 MPU-6050 (x, y, z: 66 channels) behind two TCA9548A, at
+    250 Hz: 88 % of the 400 kHz bus (at 1 kHz they would need 3.4 buses' worth)."""
     lines = ['[bench]\nname = "live64"\n', '[buses]\nmain = "emulated"\n',
-             '[defaults]\npart = "MPU-6050"\nrange_dps = 500\nodr_hz = 1000\n',
+             '[defaults]\npart = "MPU-6050"\nrange_dps = 500\nodr_hz = 250\n',
              '[[muxes]]\nname = "mux0"\naddress = 0x70\n', '[[muxes]]\nname = "mux1"\naddress = 0x71\n']
     for i in range(22):
         m, ch, a = i // 16, (i % 16) // 2, (0x68, 0x69)[i % 2]
@@ -303,7 +304,7 @@ def bench64_text(seconds_clock="virtual") -> str:
 
 
 def test_64_channel_recording_with_live_view_loses_no_samples(tmp_path):
-    """66 channels at 1 kHz with online fusion, a client subscribed to every topic:
+    """66 channels at 250 Hz with online fusion, a client subscribed to every topic:
     every sample is in the log, and the log's samples and estimates are the bits
     of the same recording without the live view."""
     from drivers import config as bench_config
@@ -362,7 +363,7 @@ def test_64_channel_recording_with_live_view_loses_no_samples(tmp_path):
         finally:
             client.close()
     ref, ref_stats = run(tmp_path / "plain.mcap")
-    n = int(seconds * 1000)
+    n = int(seconds * 250)
     assert res.channels["live64"] == 66
     assert res.samples["live64"] == ref.samples["live64"] == n
     assert stats == ref_stats and stats["missing"] == 0 and stats["gaps"] == 0
@@ -389,7 +390,6 @@ def test_cli_refuses_a_remote_address_without_the_flag(tmp_path, capsys, command
         from hil.recorder import VirtualClock, record
         from drivers import config as bench_config
         from drivers.bench import i2c_sources
-    from drivers.bench import i2c_sources
 
         cfg = bench_config.loads(bench64_text(), "live64.toml")
         record(i2c_sources(cfg, clock="virtual", duration_s=0.05), run, 0.05, clock=VirtualClock(),
