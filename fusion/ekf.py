@@ -54,11 +54,13 @@ A congruence plus a positive semi-definite term: P stays symmetric positive
 definite by construction (RK4 applied to the Riccati ODE itself does not: with
 the near-deterministic sense states it drifts indefinite within a few samples).
 The measurement update is the Joseph form
-``P⁺ = (I - K hᵀ) P (I - K hᵀ)ᵀ + K R Kᵀ``, then P is symmetrised.
+``P⁺ = (I - K hᵀ) P (I - K hᵀ)ᵀ + K R Kᵀ``, computed on the upper triangle and
+mirrored (P stays exactly symmetric).
 
 The hot loop uses the sparsity of F: rows 1, 3, 5, 6, 8 of F·M are rows of M,
 row 7 is zero, and only rows 2, 4, 9 take arithmetic (11 non-zeros); W has
-rank 4 (columns of Φ times the noise gains).
+rank 4 (columns of Φ times the noise gains). P⁻ is symmetric: only its upper
+triangle is computed (fusion/ekf_kernel.py).
 
 Bad input, handled in the kernel and counted (never a silent NaN):
 - a NaN measurement or a non-positive R: no update, the state is propagated to

@@ -30,12 +30,18 @@ from fusion.ekf_common import FLAG_GAP, FLAG_NO_UPDATE
 
 
 @numba.njit(cache=True, inline="always")
+def jacobian_entries(x, s, cf):
+    """(a0, a1, c1, c0, f24, f26, f42, f46, f94): the constant coefficients of F and its five
+    state- and time-dependent entries at (x, s = sin(w0 t)) (DESIGN.md §3, 1-based (2,4), …)."""
+    A = cf[6]
+    c0 = cf[5]
+    return cf[0], cf[1], cf[4], c0, -A * x[5], -A * x[3], A * x[5], A * x[1], c0 * s
+
+
+@numba.njit(cache=True, inline="always")
 def fx(x, s, cf, dx):
     """dx = f(t, x) in the u-variables (DESIGN.md §3, noise-free)."""
-    a0 = cf[0]
-    a1 = cf[1]
-    c1 = cf[4]
-    c0 = cf[5]
+    a0, a1, c1, c0 = cf[0], cf[1], cf[4], cf[5]
     A = cf[6]
     T0 = cf[8]
     dx[0] = x[1]
@@ -51,16 +57,7 @@ def fx(x, s, cf, dx):
 @numba.njit(cache=True, inline="always")
 def dense_fm(x, s, cf, M, out):
     """out = F(t, x) · M with the sparse Jacobian (DESIGN.md §3, u-variables)."""
-    a0 = cf[0]
-    a1 = cf[1]
-    c1 = cf[4]
-    c0 = cf[5]
-    A = cf[6]
-    f24 = -A * x[5]
-    f26 = -A * x[3]
-    f42 = A * x[5]
-    f46 = A * x[1]
-    f94 = c0 * s
+    a0, a1, c1, c0, f24, f26, f42, f46, f94 = jacobian_entries(x, s, cf)
     for j in range(9):
         out[0, j] = M[1, j]
         out[1, j] = -a0 * M[0, j] - a1 * M[1, j] + f24 * M[3, j] + f26 * M[5, j]
@@ -92,43 +89,15 @@ def spd(P, L):
     return True
 
 @numba.njit(cache=True, inline="always")
-def joseph_update(x, P, zk, Rk, p, K, Ps, Pa):
-    """Update x, P with z = x8 + v, E[v²] = Rk, in Joseph form, then symmetrise P; returns the NIS.
+def joseph_update(x, P, zk, Rk, p, K, a):
+    """Update x, P with z = x8 + v, E[v²] = Rk, in Joseph form; returns the NIS.
 
-    A NaN zk or an Rk outside (0, ∞) leaves x and P as they are and returns NaN.
-    """
-    if not (zk == zk and Rk > 0.0 and Rk < np.inf):
-        return np.nan
-    for i in range(9):
-        p[i] = P[i, 7]
-    Sv = p[7] + Rk
-    innov = zk - x[7]
-    for i in range(9):
-        K[i] = p[i] / Sv
-        x[i] += K[i] * innov
-    # A = (I - K hᵀ) P  (into Ps), B = A (I - K hᵀ)ᵀ + K R Kᵀ (into Pa)
-    for i in range(9):
-        for jj in range(9):
-            Ps[i, jj] = P[i, jj] - K[i] * P[7, jj]
-    for i in range(9):
-        for jj in range(9):
-            Pa[i, jj] = Ps[i, jj] - Ps[i, 7] * K[jj] + K[i] * Rk * K[jj]
-    for i in range(9):
-        for jj in range(i, 9):
-            v = 0.5 * (Pa[i, jj] + Pa[jj, i])
-            P[i, jj] = v
-            P[jj, i] = v
-    return innov * innov / Sv
-
-
-@numba.njit(cache=True, inline="always")
-def joseph_update_upper(x, P, zk, Rk, p, K, a):
-    """:func:`joseph_update` computing only the upper triangle of P⁺ and mirroring it.
-
-    Row i of (I - K hᵀ) P is P[i, :] - K_i p with p = P hᵀ = P[:, 7] (P symmetric),
+    P⁺ = (I - K hᵀ) P (I - K hᵀ)ᵀ + K R Kᵀ, its upper triangle computed and
+    mirrored (P⁺ exactly symmetric). Row i of (I - K hᵀ) P is P[i, :] - K_i p with p = P hᵀ = P[:, 7] (P symmetric),
     its column 8 is a_i = p_i - K_i p_8, so the Joseph form entry by entry is
     P⁺_ij = (P_ij - K_i p_j) - a_i K_j + K_i R K_j: the same congruence plus a
     positive semi-definite term, written for j ≥ i only (45 entries, not 2 × 81).
+    A NaN zk or an Rk outside (0, ∞) leaves x and P as they are and returns NaN.
     """
     if not (zk == zk and Rk > 0.0 and Rk < np.inf):
         return np.nan
@@ -193,14 +162,32 @@ def substeps(dt_ns, nseg, h_nom_ns):
 
 
 @numba.njit(cache=True, inline="always")
+def interval(tk, tstate, period_ns, gap_factor, h_nom_ns, counts):
+    """(nseg, flag, seg, m) of the interval from the state's time to the sample at tk:
+    segments and gap flag (:func:`gap_segments`), the segment length in s and its sub-steps."""
+    dt_ns = tk - tstate[0]
+    nseg, flag = gap_segments(dt_ns, period_ns, gap_factor, counts)
+    return nseg, flag, dt_ns * 1e-9 / nseg, substeps(dt_ns, nseg, h_nom_ns)
+
+
+@numba.njit(cache=True, inline="always")
+def finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out, store_states,
+               check_spd):
+    """The state reaches the sample's time; measurement step; row k written. Returns 1 if
+    check_spd and P is not positive definite, else 0."""
+    tstate[0] = t_ns[k]
+    nis, fl = measure(x, P, z[k], R[k], w9, counts)
+    store_row(out, states_out, k, x, P, inv_S, nis, flag | fl, b0, store_states)
+    if check_spd and not spd(P, L):
+        return 1
+    return 0
+
+
+@numba.njit(cache=True, inline="always")
 def add_half_w(P, hs, cf):
     """P += hs·W, W = G Q Gᵀ (rows and columns 2, 4, 6, 7, 9; DESIGN.md §3)."""
-    b1 = cf[2]
-    b0 = cf[3]
-    q2 = cf[9]
-    q4 = cf[10]
-    q6 = cf[11]
-    q8 = cf[12]
+    b1, b0 = cf[2], cf[3]
+    q2, q4, q6, q8 = cf[9], cf[10], cf[11], cf[12]
     P[1, 1] += hs * q2
     P[3, 3] += hs * q4
     P[5, 5] += hs * b1 * b1 * q6
@@ -211,14 +198,10 @@ def add_half_w(P, hs, cf):
 
 
 @numba.njit(cache=True, inline="always")
-def measure(x, P, zk, Rk, p, K, Ps, Pa, counts, upper):
+def measure(x, P, zk, Rk, w9, counts):
     """(nis, flag) of the measurement step z = x8 + v: the Joseph update (counts[0]),
-    or none for a NaN sample or a bad variance (FLAG_NO_UPDATE, counts[1]).
-    ``upper``: the upper-triangle form (Pa unused, Ps[0] the scratch vector)."""
-    if upper:
-        nis = joseph_update_upper(x, P, zk, Rk, p, K, Ps[0])
-    else:
-        nis = joseph_update(x, P, zk, Rk, p, K, Ps, Pa)
+    or none for a NaN sample or a bad variance (FLAG_NO_UPDATE, counts[1]); w9: float64[3, 9] scratch."""
+    nis = joseph_update(x, P, zk, Rk, w9[0], w9[1], w9[2])
     if nis == nis:
         counts[0] += 1
         return nis, 0
@@ -231,15 +214,10 @@ def propagate_dense(x, P, tau0, seg, m, cf, w9, W):
     """x, P over one segment of m RK4 sub-steps from the carrier time tau0: the full 9×9
     tangent recursion M of the RK4 map, then P <- M P Mᵀ + (seg/2)(M W Mᵀ + W).
 
-    w9: float64[4, 9] and W: float64[6, 9, 9] scratch.
+    w9: float64[4, 9] and W: float64[5, 9, 9] scratch.
     """
-    w0 = cf[7]
-    b1 = cf[2]
-    b0 = cf[3]
-    q2 = cf[9]
-    q4 = cf[10]
-    q6 = cf[11]
-    q8 = cf[12]
+    w0, b1, b0 = cf[7], cf[2], cf[3]
+    q2, q4, q6, q8 = cf[9], cf[10], cf[11], cf[12]
     xs, xa, dx, g6 = w9[0], w9[1], w9[2], w9[3]
     M, Ms, Ma, Km, Ps = W[0], W[1], W[2], W[3], W[4]
     h = seg / m
@@ -253,40 +231,33 @@ def propagate_dense(x, P, tau0, seg, m, cf, w9, W):
     for j in range(m):
         sm = math.sin(w0 * (tau0 + (j + 0.5) * h))
         s1 = math.sin(w0 * (tau0 + (j + 1) * h))
-        # stage 1
-        fx(x, s0, cf, dx)
-        dense_fm(x, s0, cf, M, Km)
-        for i in range(9):
-            xa[i] = dx[i]
-            xs[i] = x[i] + hh * dx[i]
-            for jj in range(9):
-                Ma[i, jj] = Km[i, jj]
-                Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
-        # stage 2
-        fx(xs, sm, cf, dx)
-        dense_fm(xs, sm, cf, Ms, Km)
-        for i in range(9):
-            xa[i] += 2.0 * dx[i]
-            xs[i] = x[i] + hh * dx[i]
-            for jj in range(9):
-                Ma[i, jj] += 2.0 * Km[i, jj]
-                Ms[i, jj] = M[i, jj] + hh * Km[i, jj]
-        # stage 3
-        fx(xs, sm, cf, dx)
-        dense_fm(xs, sm, cf, Ms, Km)
-        for i in range(9):
-            xa[i] += 2.0 * dx[i]
-            xs[i] = x[i] + h * dx[i]
-            for jj in range(9):
-                Ma[i, jj] += 2.0 * Km[i, jj]
-                Ms[i, jj] = M[i, jj] + h * Km[i, jj]
-        # stage 4
-        fx(xs, s1, cf, dx)
-        dense_fm(xs, s1, cf, Ms, Km)
-        for i in range(9):
-            x[i] += h6 * (xa[i] + dx[i])
-            for jj in range(9):
-                M[i, jj] += h6 * (Ma[i, jj] + Km[i, jj])
+        # the four stages: at (x, M), then at xs = x + c·k, Ms = M + c·K with c = h/2, h/2, h;
+        # xa, Ma accumulate k1 + 2 k2 + 2 k3 (and K likewise)
+        for st in range(4):
+            ts = s0 if st == 0 else (sm if st < 3 else s1)
+            xi = x if st == 0 else xs
+            Mi = M if st == 0 else Ms
+            fx(xi, ts, cf, dx)
+            dense_fm(xi, ts, cf, Mi, Km)
+            if st == 3:
+                for i in range(9):
+                    x[i] += h6 * (xa[i] + dx[i])
+                    for jj in range(9):
+                        M[i, jj] += h6 * (Ma[i, jj] + Km[i, jj])
+                break
+            c = h if st == 2 else hh
+            for i in range(9):
+                if st == 0:
+                    xa[i] = dx[i]
+                else:
+                    xa[i] += 2.0 * dx[i]
+                xs[i] = x[i] + c * dx[i]
+                for jj in range(9):
+                    if st == 0:
+                        Ma[i, jj] = Km[i, jj]
+                    else:
+                        Ma[i, jj] += 2.0 * Km[i, jj]
+                    Ms[i, jj] = M[i, jj] + c * Km[i, jj]
         s0 = s1
     # P <- M P Mᵀ + (seg/2)(M W Mᵀ + W), W = G Q Gᵀ
     for i in range(9):
@@ -321,22 +292,15 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
     """
     b0 = cf[3]
     w9 = np.empty((4, 9))
-    W = np.empty((6, 9, 9))
+    W = np.empty((5, 9, 9))
     L = np.zeros((9, 9))
     bad_spd = 0
     for k in range(t_ns.shape[0]):
-        dt_ns = t_ns[k] - tstate[0]
-        nseg, flag = gap_segments(dt_ns, period_ns, gap_factor, counts)
-        seg = dt_ns * 1e-9 / nseg
-        m = substeps(dt_ns, nseg, h_nom_ns)
+        nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
         for g in range(nseg):
             propagate_dense(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, w9, W)
-        tstate[0] = t_ns[k]
-        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[4], W[5], counts, False)
-        flag |= fl
-        if check_spd and not spd(P, L):
-            bad_spd += 1
-        store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states)
+        bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out,
+                              store_states, check_spd)
     return bad_spd
 
 
@@ -359,22 +323,20 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
 #
 #   P⁻ = M (P + (seg/2) W) Mᵀ + (seg/2) W,
 #
-# algebraically the same as M P Mᵀ + (seg/2)(M W Mᵀ + W), with M applied from
-# the left twice (Y = M·X, then M·Yᵀ) by one sparse routine. The carrier
+# algebraically the same as M P Mᵀ + (seg/2)(M W Mᵀ + W): Y = M·P' row by row
+# from the non-zeros of M, then only the upper triangle of Y·Mᵀ (P⁻ is
+# symmetric; 45 dot products of at most 8 terms). The measurement update is
+# the Joseph form on the upper triangle (joseph_update). The carrier
 # sin(w0·t) at the 2m + 1 half-sub-step times comes from one sin/cos per segment
 # and a rotation by w0·h/2. Nothing is allocated per sample. The results agree
 # with the dense kernel above to rounding (tests/test_ekf.py asserts 1e-9).
 
-#: Rows of M held in the block B (0-based: x1, x2, x3, x4, x8, x9) and its columns.
-BLOCK_ROWS = (0, 1, 2, 3, 7, 8)
-BLOCK_COLS = (0, 1, 2, 3, 5, 6, 7, 8)
-
+# B holds the rows x1, x2, x3, x4, x8, x9 of M (0-based 0, 1, 2, 3, 7, 8) over the
+# columns x1, x2, x3, x4, x6, u, x8, x9 (0-based 0, 1, 2, 3, 5, 6, 7, 8).
 
 #: Floating-point flags of the fast kernel: fused multiply-add only (no reassociation,
 #: NaN and infinity keep their meaning: the NaN-sample test relies on it).
 FMA = {"contract"}
-ROWS_B = np.array(BLOCK_ROWS, np.int64)
-COLS_B = np.array(BLOCK_COLS, np.int64)
 #: Row 6 of M at a stage over the block's columns is E6 + m56·E7.
 E6 = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
 E7 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
@@ -386,16 +348,9 @@ def stage(Bi, B, N, O, mode, m56, xs, s, cf, wacc, wout):
     mode 1: N += wacc·K,    O = B + wout·K
     mode 2: O = N + wacc·K                   (O is B: the sub-step's result)
     """
-    a0 = cf[0]
-    a1 = cf[1]
-    c1 = cf[4]
-    c0 = cf[5]
-    A = cf[6]
-    f24 = -A * xs[5]
-    f26 = -A * xs[3]
-    f42 = A * xs[5]
-    f46 = A * xs[1]
-    f94 = c0 * s
+    a0, a1, c1, c0, f24, f26, f42, f46, f94 = jacobian_entries(xs, s, cf)
+    # The six rows are written out, not looped over: the mode branches below repeat
+    # one shape on purpose, so that each column's values stay in registers.
     for j in range(8):
         r6 = E6[j] + m56 * E7[j]
         i0 = Bi[0, j]
@@ -585,30 +540,23 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
     b0 = cf[3]
     w9 = np.empty((3, 9))
     Bw = np.empty((4, 6, 8))
-    W = np.empty((4, 9, 9))
+    Y = np.empty((9, 9))
     L = np.zeros((9, 9))
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
     cd = 1.0
     for k in range(t_ns.shape[0]):
-        dt_ns = t_ns[k] - tstate[0]
-        nseg, flag = gap_segments(dt_ns, period_ns, gap_factor, counts)
-        seg = dt_ns * 1e-9 / nseg
-        m = substeps(dt_ns, nseg, h_nom_ns)
+        nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
         hh = 0.5 * (seg / m)
         if hh != hh_last:
             sd = math.sin(w0 * hh)
             cd = math.cos(w0 * hh)
             hh_last = hh
         for g in range(nseg):
-            propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw, W[0])
-        tstate[0] = t_ns[k]
-        nis, fl = measure(x, P, z[k], R[k], w9[0], w9[1], W[2], W[3], counts, True)
-        flag |= fl
-        if check_spd and not spd(P, L):
-            bad_spd += 1
-        store_row(out, states_out, k, x, P, inv_S, nis, flag, b0, store_states)
+            propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw, Y)
+        bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out,
+                              store_states, check_spd)
     return bad_spd
 
 

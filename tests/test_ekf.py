@@ -408,3 +408,33 @@ def test_bad_timestamps_and_settings():
         SeedEKF(FS, q2=-1.0)
     with pytest.raises(BadInput, match="engine"):
         run_ekf(t_ns, z, SIGMA**2, FS, engine="nope")
+
+
+# -- the engine registry -----------------------------------------------------------------------
+
+
+def test_engine_registry_builds_each_engine_and_the_modules_form_no_cycle():
+    """make_ekf is the one place engines are chosen: each named engine filters the same data to
+    the same estimates; an unknown name is BadInput naming the known ones. fusion.ekf_common and
+    fusion.ekf_filterpy import nothing of fusion.ekf (ekf imports them, not the other way)."""
+    import ast
+    from pathlib import Path
+
+    from fusion import ekf
+    from fusion.ekf import ENGINES, make_ekf
+
+    t_ns, z = _noisy_seed(300, seed=12)
+    outs = {e: make_ekf(FS, engine=e).process(t_ns, z, SIGMA**2) for e in ENGINES}
+    assert set(ENGINES) == {"numba", "numba-dense", "filterpy"}
+    assert [type(make_ekf(FS, engine=e)).engine for e in ENGINES] == ["numba", "numba", "filterpy"]
+    for e in ENGINES[1:]:
+        assert _rel(outs[e].omega_x6, outs["numba"].omega_x6) < 1e-9, e
+        assert _rel(outs[e].var_x8, outs["numba"].var_x8) < 1e-9, e
+    with pytest.raises(BadInput, match="'numba', 'numba-dense' or 'filterpy'"):
+        make_ekf(FS, engine="scipy")
+    here = Path(ekf.__file__).parent
+    for name in ("ekf_common.py", "ekf_filterpy.py", "ekf_kernel.py", "ratekf_kernel.py"):
+        tree = ast.parse((here / name).read_text())
+        imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        assert "fusion.ekf" not in imported, name
