@@ -10,6 +10,14 @@ plots, files). allantools computes only the six overlapping Allan deviations
 against the one statistic a user would otherwise compute.
 
     python benchmarks/bench_report.py [--samples 1e6] [--channels 6]
+
+Bounded memory (issue 18): ``--memory 1h,6h`` writes 64 channels of the static
+scenario at 100 Hz for each duration with ``hil simulate``, runs ``hil report``
+on each in a child process and prints the child's peak RSS (VmHWM of
+/proc/self/status, read by the child as it ends), its time, and the ratio of
+the two peaks (the bound must not depend on the length):
+
+    python benchmarks/bench_report.py --memory 1h,6h [--channels 64] [--dir DIR]
 """
 
 from __future__ import annotations
@@ -53,11 +61,57 @@ def write_log(path: Path, n: int, channels: int) -> np.ndarray:
     return np.concatenate(out)
 
 
+CHILD = """
+import sys, time
+import cli
+t0 = time.perf_counter()
+cli.cli.main(args=sys.argv[1:], standalone_mode=False)
+wall = time.perf_counter() - t0
+hwm = next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]
+print(f"VMHWM_KB {hwm} WALL_S {wall:.2f}", file=sys.stderr)
+"""
+
+
+def memory(durations: str, channels: int, where: str | None) -> None:
+    import os
+    import subprocess
+
+    root = __file__.rsplit("/benchmarks/", 1)[0]
+    with tempfile.TemporaryDirectory(dir=where) as d:
+        peaks = {}
+        for dur in durations.split(","):
+            log = Path(d) / f"static-{dur}.mcap"
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", "import cli; cli.main()", "simulate", "--scenario", "static",
+                            "--duration", dur, "--channels", str(channels), "-o", str(log)], check=True, cwd=root,
+                           stdout=subprocess.DEVNULL)
+            t_sim = time.perf_counter() - t0
+            r = subprocess.run([sys.executable, "-c", CHILD, "report", str(log), "-o", str(Path(d) / f"rep-{dur}")],
+                               cwd=root, capture_output=True, text=True)
+            if r.returncode != 0:
+                raise SystemExit(r.stderr)
+            line = next(x for x in r.stderr.splitlines() if x.startswith("VMHWM_KB"))
+            _, kb, _, wall = line.split()
+            peaks[dur] = int(kb) / 1024
+            print(f"{channels} ch x {dur} at 100 Hz ({os.path.getsize(log) / 1e6:.0f} MB log, simulated in "
+                  f"{t_sim:.0f} s): hil report peak RSS {peaks[dur]:.0f} MB (target <= 500), {float(wall):.1f} s wall; "
+                  f"load average {os.getloadavg()[0]:.1f}")
+            log.unlink()
+        vals = list(peaks.values())
+        if len(vals) > 1:
+            print(f"peak RSS ratio longest/shortest: {vals[-1] / vals[0]:.3f} (target within 10 %)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=float, default=1e6)
     ap.add_argument("--channels", type=int, default=6)
+    ap.add_argument("--memory", default=None, help="durations, e.g. 1h,6h: peak RSS of hil report on 64 ch")
+    ap.add_argument("--dir", default=None, help="where the --memory logs go (default: the temp folder)")
     args = ap.parse_args()
+    if args.memory:
+        memory(args.memory, 64 if args.channels == 6 else args.channels, args.dir)
+        return
     n, c = int(args.samples), args.channels
     import allantools
 

@@ -32,6 +32,7 @@ Public API (one signature per statistic, one result type):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Iterable
@@ -574,8 +575,15 @@ def edf_greenhall(alpha: int, d: int, m: int, n_phase: int,
                   overlapping: bool = True, modified: bool = False) -> float:
     """Equivalent degrees of freedom by Greenhall & Riley 2003 (§3–4) for a
     variance of d-th differences (d = 2: Allan) at averaging factor m over
-    n_phase phase points; S = m for overlapping estimators, F = 1 for modified."""
-    alpha = int(alpha)
+    n_phase phase points; S = m for overlapping estimators, F = 1 for modified.
+
+    A pure function of its integer arguments, remembered: the curves of one
+    report (every channel, the average, the subsets) share their (α, m, N)."""
+    return _edf_greenhall(int(alpha), int(d), int(m), int(n_phase), bool(overlapping), bool(modified))
+
+
+@functools.lru_cache(maxsize=4096)
+def _edf_greenhall(alpha: int, d: int, m: int, n_phase: int, overlapping: bool, modified: bool) -> float:
     if alpha + 2 * d <= 1:
         raise BadInput(f"edf: noise exponent α={alpha} is not defined for d={d} "
                        "(needs α + 2d > 1)")

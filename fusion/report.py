@@ -110,6 +110,7 @@ class ReportBuilder:
         # channels' block sums: the subsets keep none of their own.
         self.subsets = [_Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m, False))
                         for k, idx in self.plan]
+        self._blocks: dict[int, np.ndarray | None] = {}
         self.rows = 0
         self.rows_without_reference = 0
         self.t_first: int | None = None
@@ -206,11 +207,12 @@ class ReportBuilder:
 
     def _subset_blocks(self, idx):
         """z_of_m of a subset average: the mean of its channels' block sums."""
-        chans = [self.series[int(i)].allan for i in idx]
-
         def z_of_m(m):
-            zs = [c.block_sums(m) for c in chans]
-            return None if zs[0] is None else np.mean(np.stack(zs), axis=0)
+            if m not in self._blocks:  # every channel's block sums of m, as rows (None: too few)
+                zs = [s.allan.block_sums(m) for s in self.series[:len(self.channels)]]
+                self._blocks[m] = None if zs[0] is None else np.stack(zs)
+            z = self._blocks[m]
+            return None if z is None else z[idx].mean(axis=0)
         return z_of_m
 
     def close(self) -> None:
