@@ -469,16 +469,22 @@ def _noise_alphas(ms, z_of_m, noise) -> np.ndarray:
     """α per m: given (name or int) or identified per τ; τ with too few averaged
     points take the last identified α (the next shorter τ), else white rate (0)."""
     if noise is None or (isinstance(noise, str) and noise == "auto"):
-        out = np.zeros(len(ms), dtype=np.int64)
-        last = 0
-        for i, m in enumerate(ms):
-            z = z_of_m(int(m))
-            if z is not None and z.shape[0] >= _ID_MIN_POINTS:
-                last = identify_noise(z)
-            out[i] = last
-        return out
+        return carry_alphas([identify_noise(z) if z is not None and z.shape[0] >= _ID_MIN_POINTS else None
+                             for z in (z_of_m(int(m)) for m in ms)])
     alpha = _noise_alpha(noise)
     return np.full(len(ms), alpha, dtype=np.int64)
+
+
+def carry_alphas(identified) -> np.ndarray:
+    """α per τ from the identified ones (None where too few averaged points): a τ
+    without one takes the last identified α (the next shorter τ), else white rate (0)."""
+    out = np.zeros(len(identified), dtype=np.int64)
+    last = 0
+    for i, a in enumerate(identified):
+        if a is not None:
+            last = int(a)
+        out[i] = last
+    return out
 
 
 def _noise_alpha(noise) -> int:
@@ -686,10 +692,10 @@ def _edf_array(kind, method, alphas, ms, n_samples) -> np.ndarray:
     raise BadInput(f"edf method: unknown {method!r} (use 'greenhall' or 'simple')")
 
 
-def _result(kind, rate, ms, ns, sums, n_samples, ci, noise, edf, z_of_m) -> AllanResult:
+def _result(kind, rate, ms, ns, sums, n_samples, ci, noise, edf, z_of_m, alphas=None) -> AllanResult:
     power = 4 if kind == "mdev" else 2
     dev = np.sqrt(sums / (2.0 * ms.astype(np.float64) ** power * ns))
-    alphas = _noise_alphas(ms, z_of_m, noise)
+    alphas = _noise_alphas(ms, z_of_m, noise) if alphas is None else np.asarray(alphas, dtype=np.int64)
     edfs = _edf_array(kind, edf, alphas, ms, n_samples)
     lo, hi = confidence_interval(dev, edfs, ci)
     return AllanResult(taus=ms / rate, m=ms, dev=dev, dev_lo=lo, dev_hi=hi,
@@ -850,7 +856,8 @@ class StreamingAllan:
         ring_max = int(ms[self._n_ring - 1]) if self._n_ring else 1
         # pieces no longer than the ring's history: the ring then needs 2 m + piece ≤ 4 m
         self._piece = max(1024, min(_PIECE, 1 << int(math.ceil(math.log2(2 * ring_max)))))
-        size = 1 << int(math.ceil(math.log2(2 * ring_max + self._piece + 1)))
+        # before a piece is written the oldest sample still needed is total − 2m + 1
+        size = 1 << int(math.ceil(math.log2(2 * ring_max + self._piece)))
         self._ring = np.zeros(size)
         self._mask = size - 1
         self._total = 0
@@ -934,9 +941,10 @@ class StreamingAllan:
         self._sums[long_k] = sums
         self._spill.seek(0, 2)
 
-    def result(self, z_of_m=None) -> AllanResult:
+    def result(self, z_of_m=None, alphas=None) -> AllanResult:
         """Deviation over everything consumed so far (τ with ≥ 2 terms); ``z_of_m``:
-        block sums for noise identification instead of the kept ones."""
+        block sums for noise identification instead of the kept ones; ``alphas``: the
+        noise exponents per τ of the result, already identified (see carry_alphas)."""
         ns = terms("oadev", self._total, self.m)
         keep = ns >= 2
         if not keep.any():
@@ -946,7 +954,11 @@ class StreamingAllan:
         if long_k.size:
             self._long_sums(long_k)
         return _result("oadev", self.rate, self.m[keep], ns[keep], self._sums[keep],
-                       self._total, self.ci, self.noise, self.edf, z_of_m or self.block_sums)
+                       self._total, self.ci, self.noise, self.edf, z_of_m or self.block_sums, alphas)
+
+    def taus_m(self) -> np.ndarray:
+        """The averaging factors `result()` gives now (those with ≥ 2 terms)."""
+        return self.m[terms("oadev", self._total, self.m) >= 2]
 
     def close(self) -> None:
         """Delete the spill file (also done when the object is collected)."""

@@ -37,7 +37,7 @@ COEFF_KEYS = ("Q_urad", "N_deg_per_sqrt_h", "N_rad_per_s_sqrt_hz", "B_deg_per_h"
 PLOT_POINTS = 4000
 #: Largest averaging factor (samples) whose Allan sums are kept in memory; longer
 #: τ are read back from a temporary file of the running phase (docs/allan.md, cost model).
-RING_M = 1 << 15
+RING_M = 1 << 14
 
 
 @dataclass
@@ -110,7 +110,6 @@ class ReportBuilder:
         # channels' block sums: the subsets keep none of their own.
         self.subsets = [_Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m, False))
                         for k, idx in self.plan]
-        self._blocks: dict[int, np.ndarray | None] = {}
         self.rows = 0
         self.rows_without_reference = 0
         self.t_first: int | None = None
@@ -205,15 +204,23 @@ class ReportBuilder:
                       np.concatenate(s.plot_v) if s.plot_v else np.empty(0)),
         }
 
-    def _subset_blocks(self, idx):
-        """z_of_m of a subset average: the mean of its channels' block sums."""
-        def z_of_m(m):
-            if m not in self._blocks:  # every channel's block sums of m, as rows (None: too few)
-                zs = [s.allan.block_sums(m) for s in self.series[:len(self.channels)]]
-                self._blocks[m] = None if zs[0] is None else np.stack(zs)
-            z = self._blocks[m]
-            return None if z is None else z[idx].mean(axis=0)
-        return z_of_m
+    def _subset_alphas(self) -> list:
+        """Noise exponents per τ of every subset average, identified from the mean of
+        its channels' block sums (one τ at a time: one stack of block sums in memory)."""
+        from fusion.allan import carry_alphas, identify_noise
+
+        ms = [s.allan.taus_m() for s in self.subsets]
+        ident = [[None] * len(m) for m in ms]
+        for m in sorted({int(x) for mm in ms for x in mm}):
+            zs = [s.allan.block_sums(m) for s in self.series[:len(self.channels)]]
+            if zs[0] is None:
+                continue
+            z = np.stack(zs)
+            for i, ((_k, idx), mm) in enumerate(zip(self.plan, ms)):
+                pos = np.flatnonzero(mm == m)
+                if pos.size:
+                    ident[i][int(pos[0])] = identify_noise(z[idx].mean(axis=0))
+        return [carry_alphas(a) for a in ident]
 
     def close(self) -> None:
         """Delete the Allan accumulators' spill files."""
@@ -224,14 +231,15 @@ class ReportBuilder:
         from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
         ks, mses, arws = [], [], []
-        for (k, idx), s in zip(self.plan, self.subsets):
+        alphas = self._subset_alphas()
+        for (k, _idx), s, alpha in zip(self.plan, self.subsets, alphas):
             if s.count == 0:
                 continue
             mse = s.sq_sum / s.count
             if not self.has_reference:
                 mse -= (s.total / s.count) ** 2
             try:
-                arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(z_of_m=self._subset_blocks(idx)),
+                arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(alphas=alpha),
                                                             terms="QNBK").N)
             except BadInput:
                 arw = math.nan
@@ -648,10 +656,10 @@ def summary_lines(report: dict, axis: str | None = None) -> list[str]:
 
 #: Rows handed to the builders at a time: low-rate logs come in blocks of one
 #: row (10 ms messages), which would otherwise cost Python calls per sample;
-#: at most CHUNK_CELLS channel-samples (64 Ki rows up to 16 channels), which
+#: at most CHUNK_CELLS channel-samples (64 Ki rows up to 4 channels), which
 #: bounds the temporaries of wide arrays.
 CHUNK_ROWS = 1 << 16
-CHUNK_CELLS = 1 << 20
+CHUNK_CELLS = 1 << 18
 
 
 def _rechunk(stream, chunk_rows: int = CHUNK_ROWS):
