@@ -137,7 +137,7 @@ def record_i2c_under_load(tmp_path, seconds: float, n_hogs: int) -> dict:
     lost = summary["losses"][arr["name"]]
     # chip-samples with no data, counted from the log: rows minus samples of each chip's x
     missing = sum(arr["rows"] - c["samples"] for c in arr["channels"] if c["name"].endswith(".x"))
-    fig = {"rows": rows, "expected": int(round(seconds * 1000.0)), "backwards": backwards,
+    fig = {"rows": rows, "expected": int(round(seconds * 250.0)), "backwards": backwards,  # 250 Hz example
            "info_drops": arr["drops"], "non_monotonic": arr["non_monotonic"], "losses": lost,
            "info_losses": arr["recorder_losses"], "missing_in_log": missing}
     print(f"i2c, {n_hogs} hogs, {seconds:g} s: {rows} rows (expected {fig['expected']}), "
