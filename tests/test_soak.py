@@ -99,4 +99,4 @@ def test_soak_real_time_i2c_recording(tmp_path):
     assert arr["drops"] == 0 and lost["missing"] == 0 and lost["gaps"] == 0
     assert arr["non_monotonic"] == 0 and backwards == 0
     assert w["max_stall_s"] <= 1.0
-    assert abs(arr["rows"] - SOAK_S * 1000) <= 1
+    assert abs(arr["rows"] - SOAK_S * 250) <= 1  # the example runs at 250 Hz
