@@ -131,7 +131,7 @@ def main() -> None:
     mse = lambda e: float(np.mean((e[sel] - om1[:n][sel]) ** 2))  # noqa: E731
     print(f"{n} samples, 4 sub-steps/sample, µs per update (median of {RUNS}), wall / CPU time of the thread:")
     print(f"  SeedEKF (numba, block form)       {t_fast * 1e6:8.2f} / {c_fast * 1e6:8.2f}")
-    print(f"  SeedEKF dense kernel (before)     {t_dense * 1e6:8.2f} / {c_dense * 1e6:8.2f}   -> block form "
+    print(f"  SeedEKF dense kernel (reference) {t_dense * 1e6:8.2f} / {c_dense * 1e6:8.2f}   -> block form "
           f"{t_dense / t_fast:.2f}x / {c_dense / c_fast:.2f}x faster")
     print(f"  filterpy, exact RK4 tangent       {t_exact * 1e6:8.1f} / {c_exact * 1e6:8.1f}   -> ratio "
           f"{t_exact / t_fast:5.0f}x / {c_exact / c_fast:5.0f}x  "
