@@ -96,9 +96,10 @@ def fleet_logs(folder) -> list[Path]:
     return logs
 
 
-def fleet_row(log: Path, rep: dict, out: Path, failures: list) -> list[dict]:
+def fleet_row(log: Path, rep: dict, out: Path, failures: list, checked: bool = False) -> list[dict]:
     """One summary row per axis of a log's report: the best channel, the mean channel,
-    the average and the fused series by the report's coefficient method."""
+    the average and the fused series by the report's coefficient method; ``checked``:
+    the report was checked against a spec (else ``spec`` is None)."""
     method = rep["coefficient_method"]
     rows = []
     for axis in rep["axes"]:
@@ -125,7 +126,7 @@ def fleet_row(log: Path, rep: dict, out: Path, failures: list) -> list[dict]:
             "average_arw_deg_per_sqrt_h": coeff(avg, "N_deg_per_sqrt_h"),
             "fused": None if fused is None else fused["name"],
             "fused_arw_deg_per_sqrt_h": coeff(fused, "N_deg_per_sqrt_h"),
-            "spec": None if "spec" not in rep else ("pass" if not failures else "fail"),
+            "spec": None if not checked else ("pass" if not failures else "fail"),
         })
     return rows
 
@@ -148,7 +149,7 @@ def run_fleet(folder, out_dir, spec_path=None, array=None, fused_method=None, co
         sub = out / (log.stem if log.is_file() else log.name)
         rep, _files, fails = run_report(str(log), sub, spec_path, array, fused_method, coeff_method, draws,
                                         progress=progress)
-        rows += fleet_row(log, rep, sub, fails)
+        rows += fleet_row(log, rep, sub, fails, checked=spec_path is not None)
         failures += [dict(f, log=log.name) for f in fails]
         if junit_path:
             from fusion.junit import report_suite

@@ -139,6 +139,7 @@ def test_fleet_report_writes_one_report_per_log_and_a_table(tmp_path):
         assert float(r["average_arw_deg_per_sqrt_h"]) == avg["coefficients"]["slope"]["N_deg_per_sqrt_h"]
         arws = [s["coefficients"]["slope"]["N_deg_per_sqrt_h"] for s in rep["series"] if s["kind"] == "channel"]
         assert float(r["best_arw_deg_per_sqrt_h"]) == min(arws)
+    assert all(r["spec"] == "" for r in rows)   # no --spec: no verdict
     assert "bench2.mcap" in Path(files["html"]).read_text()
     # one table row per log, and a seed log with the same array name is a different row
     assert json.loads(Path(files["json"]).read_text())["rows"][1]["report"].endswith("bench1")
