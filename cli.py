@@ -25,6 +25,16 @@ def _print_json(obj) -> None:
     click.echo(json.dumps(strict_json(obj), indent=2, sort_keys=False, allow_nan=False))
 
 
+def _json_option(help_text: str = "Print a JSON summary (docs/cli-json.md)."):
+    return click.option("--json", "as_json", is_flag=True, help=help_text)
+
+
+def _out_option(help_text: str, **kw):
+    """``-o/--out`` naming a file (``dir_okay=False``) unless ``kw`` says otherwise."""
+    kw.setdefault("type", click.Path(dir_okay=False))
+    return click.option("-o", "--out", "out", required=kw.pop("required", True), help=help_text, **kw)
+
+
 def _topic_option(f):
     """``--topic T`` (repeatable), ``--stamp``, ``--as-array``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
     f = click.option("--as-array", "as_array", default=None,
@@ -116,22 +126,19 @@ def model(out_dir: str | None, as_json: bool) -> None:
 @click.option("--seed", type=click.IntRange(0, 2**63 - 1), default=0, show_default=True,
               help="Seed of every random draw.")
 @click.option("--states", is_flag=True, help="Also log the truth model's nine states per channel.")
-@click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap or RUN.csv.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+@_out_option("RUN.mcap or RUN.csv.")
+@_json_option("Print a JSON summary.")
 def simulate(scenario: str, duration: float, gyros: int | None, seed: int, states: bool, out: str,
              as_json: bool) -> None:
     """Emulated recording with no transport, virtual clock, truth Ω logged too."""
-    from hil.paths import check_output
-    from hil.scenario import load_scenario
-    from hil.simulate import simulate as run
+    from hil.simulate import run_simulate
 
-    check_output(out, [scenario])
-    res = run(load_scenario(scenario), duration, out, gyros=gyros, seed=seed, states=states)
+    res = run_simulate(scenario, duration, out, gyros=gyros, seed=seed, states=states)
     if as_json:
-        _print_json({"version": 1, **res.summary()})
-    else:
-        click.echo(f"{res.path}: {len(res.channels)} channels × {res.samples} samples "
-                   f"({res.duration:g} s), S = {res.scale_factor:.6f}")
+        return _print_json({"version": 1, **res.summary()})
+    click.echo(f"{res.path}: {len(res.channels)} channels × {res.samples} samples "
+               f"({res.duration:g} s), S = {res.scale_factor:.6f}")
+
 
 @cli.command()
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
@@ -236,75 +243,30 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
 @click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
 @click.option("--live-wait", default=None, callback=_duration,
               help="With --live: wait up to this long for a client to subscribe before streaming.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+@_json_option("Print a JSON summary.")
 @_topic_option
 def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, fmt, as_json: bool,
            topics, stamp, as_array, live: str | None = None, live_allow_remote: bool = False,
            live_wait: float | None = None) -> None:
     """Re-emit a log's SampleBlocks in log-time order, paced at --speed (or --max)."""
-    import time
-
     from hil.errors import BadInput
-    from replay.ros2_import import open_log
+    from replay.play import replay as run_replay
 
-    if t_from is not None and t_to is not None and t_to <= t_from:
-        raise BadInput(f"--to {t_to:g} s must be after --from {t_from:g} s")
     if fmt and as_json:
         raise BadInput("--format streams samples to stdout; --json prints a summary: use one")
-    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
-        first = next(iter(r.messages()), None)
-        if first is None:
-            raise BadInput(f"{run}: no messages")
-        t0 = None if t_from is None else first.log_time + int(round(t_from * 1e9))
-        t1 = None if t_to is None else first.log_time + int(round(t_to * 1e9))
-        chans = [c.strip() for c in channels.split(",")] if channels else None
-        blocks = samples = 0
-        span = [None, None]
-        view = _live_view(live, live_allow_remote)
-        if view is not None:
-            view.announce([array] if array else r.arrays())
-            if live_wait:
-                view.wait_for_client(live_wait)
-        wall = time.monotonic()
-        stream = None
-        if fmt:
-            from replay.stream import SampleStream
-
-            if fmt == "csv" and array is None and len(r.arrays()) > 1:
-                raise BadInput(f"{run}: --format csv streams one array; name one with --array "
-                               f"({', '.join(r.arrays())})")
-            stream = SampleStream(sys.stdout, fmt)
-        it = r.blocks(array, chans, t0, t1, speed=None if as_fast else speed)
-        if view is not None:
-            it = view.tee(it, r.events(t0, t1))
-        for b in it:
-            if stream is not None:
-                try:
-                    stream.write(b)
-                except BrokenPipeError:  # the reader of the pipe is gone (e.g. `| head`)
-                    import os
-
-                    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-                    return
-            blocks += 1
-            samples += b.n * len(b.channels)
-            span[0] = int(b.t_ns[0]) if span[0] is None else span[0]
-            span[1] = int(b.t_ns[-1])
-        wall = time.monotonic() - wall
-        if view is not None:
-            view.close()
-    log_s = (span[1] - span[0]) / 1e9 if blocks else 0.0
-    summary = {"version": 1, "path": run, "blocks": blocks, "channel_samples": samples,
-               "log_seconds": log_s, "wall_seconds": wall, "finalized": r.finalized}
+    res = run_replay(run, array=array, channels=channels, t_from=t_from, t_to=t_to, speed=None if as_fast else speed,
+                     fmt=fmt, view=_live_view(live, live_allow_remote), live_wait=live_wait, topics=topics,
+                     stamp=stamp, as_array=as_array)
+    if res.broken_pipe:
+        return None
     if fmt:
-        click.echo(f"{run}: streamed {samples} channel-samples in {blocks} blocks as {fmt}", err=True)
-        return
+        return click.echo(f"{run}: streamed {res.channel_samples} channel-samples in {res.blocks} blocks as {fmt}",
+                          err=True)
     if as_json:
-        _print_json(summary)
-    else:
-        click.echo(f"{run}: replayed {blocks} blocks, {samples} channel-samples, {log_s:.3f} s of log "
-                   f"in {wall:.3f} s ({log_s / wall if wall > 0 else float('inf'):.1f}× real time)")
+        return _print_json(res.summary())
+    rate = res.log_seconds / res.wall_seconds if res.wall_seconds > 0 else float("inf")
+    click.echo(f"{run}: replayed {res.blocks} blocks, {res.channel_samples} channel-samples, "
+               f"{res.log_seconds:.3f} s of log in {res.wall_seconds:.3f} s ({rate:.1f}× real time)")
 
 
 @cli.command()
@@ -823,13 +785,11 @@ def _record_clock(option: str | None, bench, i2c) -> str:
     return option or i2c.emulation.clock
 
 
-def _record_metadata(sources, kind: str) -> dict:
-    meta = {"bench": {"clock": kind, "sources": ",".join(getattr(s, "name", "?") for s in sources)}}
-    for s in sources:
-        hub = getattr(s, "_truth", None)
-        if hub is not None and hasattr(hub, "describe"):
-            meta["emulation"] = hub.describe()
-    return meta
+def _record_metadata(sources, kind: str):
+    from hil.metadata import Bench, RunMetadata
+
+    emulation = [e for e in (s.emulation() for s in sources) if e is not None]
+    return RunMetadata(bench=Bench(kind, tuple(s.name for s in sources)), emulation=(emulation or [None])[-1])
 
 
 def _scan_options(f):

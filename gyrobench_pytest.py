@@ -90,6 +90,7 @@ def record_virtual(config_path, out, duration, *, fuse: str | None = None, block
     """Record an emulated I2C bench on the virtual clock (``hil record --clock virtual``)."""
     from drivers.bench import build_sources, check_i2c, load_bench
     from hil.errors import BadInput
+    from hil.metadata import Bench, RunMetadata
     from hil.recorder import VirtualClock, record
 
     seconds = _duration_s(duration)
@@ -109,7 +110,7 @@ def record_virtual(config_path, out, duration, *, fuse: str | None = None, block
         from fusion.online import FusionSink
 
         sinks.append(FusionSink(fuse))
-    meta = {"bench": {"clock": "virtual", "sources": ",".join(getattr(s, "name", "?") for s in sources)}}
+    meta = RunMetadata(bench=Bench("virtual", tuple(s.name for s in sources)))
     record(sources, out, seconds, clock=VirtualClock(tick_ns), sinks=sinks, config_text=bench.text,
            config_name=Path(config_path).name, progress=False, metadata=meta)
     return Path(out)

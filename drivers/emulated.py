@@ -35,6 +35,7 @@ import numpy as np
 
 from drivers import chips as _chips
 from drivers.chips import ChipSpec, MuxSpec
+from hil.clock import RealClock, VirtualClock  # the bus's clock (re-exported: drivers.emulated API)
 
 I2C_SMBUS_BLOCK_MAX = 32  # smbus2 / Linux i2c-dev limit for block reads
 I2C_M_RD = 0x0001
@@ -43,69 +44,6 @@ __all__ = [
     "VirtualClock", "RealClock", "FunctionSource", "Faults", "EmulatedGyro", "EmulatedMux",
     "EmulatedBus",
 ]
-
-
-# =========================================================================== clocks
-
-
-class VirtualClock:
-    """A deterministic clock in ns, advanced explicitly.
-
-    ``per_transaction_ns`` is added on every bus transaction (0: the bus is
-    infinitely fast and time moves only by :meth:`advance`/:meth:`sleep_until`).
-    """
-
-    virtual = True
-
-    def __init__(self, start_ns: int = 0, per_transaction_ns: int = 0):
-        self.t = int(start_ns)
-        self.per_transaction_ns = int(per_transaction_ns)
-
-    def now_ns(self) -> int:
-        return self.t
-
-    def advance(self, dt_ns: int) -> int:
-        self.t += int(dt_ns)
-        return self.t
-
-    def sleep_until(self, t_ns: int) -> None:
-        if t_ns > self.t:
-            self.t = int(t_ns)
-
-    def sleep(self, dt_ns: int) -> None:
-        self.t += max(0, int(dt_ns))
-
-    def tick(self) -> int:
-        self.t += self.per_transaction_ns
-        return self.t
-
-
-class RealClock:
-    """Host time (``time.monotonic_ns``) relative to construction, starting at ``start_ns``."""
-
-    virtual = False
-
-    def __init__(self, start_ns: int = 0):
-        self._t0 = time.monotonic_ns() - int(start_ns)
-
-    def now_ns(self) -> int:
-        return time.monotonic_ns() - self._t0
-
-    def advance(self, dt_ns: int) -> int:  # real time cannot be pushed
-        self.sleep(dt_ns)
-        return self.now_ns()
-
-    def sleep_until(self, t_ns: int) -> None:
-        dt = t_ns - self.now_ns()
-        if dt > 0:
-            time.sleep(dt / 1e9)
-
-    def sleep(self, dt_ns: int) -> None:
-        if dt_ns > 0:
-            time.sleep(dt_ns / 1e9)
-
-    def tick(self) -> int:
-        return self.now_ns()
 
 
 # =========================================================================== sources
@@ -853,7 +791,7 @@ class EmulatedBus:
 
     def _t(self) -> int:
         self.transactions += 1
-        return self.clock.tick()
+        return self.clock.transaction()
 
     # ---------------------------------------------------------------- SMBus API
 
@@ -864,7 +802,7 @@ class EmulatedBus:
         if dev is None:
             dev = self._dev(i2c_addr)
         self.transactions += 1
-        return dev.read(register, length, self.clock.tick())
+        return dev.read(register, length, self.clock.transaction())
 
     def read_byte_data(self, i2c_addr: int, register: int, force=None) -> int:
         return self._dev(i2c_addr).read(register, 1, self._t())[0]

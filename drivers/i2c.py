@@ -26,7 +26,7 @@ from __future__ import annotations
 import errno
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -34,37 +34,13 @@ import numpy as np
 from drivers import chips as _chips
 from drivers.chips import ChipSpec
 from hil.block import SampleBlock, Status
+from hil.clock import RealClock
+from hil.events import Event
+from hil.protocols import Source
 
 SMBUS_BLOCK_MAX = 32
 #: errnos that mean "this device (or the bus to it) failed" (fault-codes.rst)
 BUS_FAULT_ERRNOS = frozenset({errno.ENXIO, errno.EREMOTEIO, errno.EIO, errno.ETIMEDOUT})
-
-
-# =========================================================================== clock / events
-
-
-class MonotonicClock:
-    """Host time for real buses: ``now_ns``/``sleep_until`` on ``time.monotonic_ns``."""
-
-    virtual = False
-
-    def now_ns(self) -> int:
-        return time.monotonic_ns()
-
-    def sleep_until(self, t_ns: int) -> None:
-        dt = t_ns - time.monotonic_ns()
-        if dt > 0:
-            time.sleep(dt / 1e9)
-
-
-@dataclass(frozen=True)
-class Event:
-    """Something that happened to a device: ``level`` is info/warning/error."""
-
-    t_ns: int
-    level: str
-    source: str
-    text: str
 
 
 class WrongChip(OSError):
@@ -169,7 +145,7 @@ class GyroDriver:
         self.selector = selector or MuxSelector(bus)
         if mux is not None:
             self.selector.add(mux[0])
-        self.clock = clock or MonotonicClock()
+        self.clock = clock or RealClock(origin_ns=0)  # raw time.monotonic_ns on real buses
         self.range = spec.range_for(range_dps if range_dps is not None else spec.ranges[-1].dps)
         odr_hz = odr_hz if odr_hz is not None else spec.supported_odrs()[len(spec.supported_odrs()) // 2]
         self.config = spec.encode(self.range.dps, odr_hz, lpf)  # validates range/ODR/lpf
@@ -483,7 +459,8 @@ class I2CArray:
         return tuple(ch for g in self.groups for ch in g.channels)
 
     def _event(self, level: str, source: str, text: str) -> None:
-        self.events.append(Event(int(self.clock.now_ns()), level, source, text))
+        """``level``: info, warning or error (the log's info, warn, error)."""
+        self.events.append(Event(int(self.clock.now_ns()), "device", text, _LOG_LEVEL[level], source))
 
     def drain_events(self) -> list[Event]:
         ev, self.events = self.events, []
@@ -727,7 +704,7 @@ def probe(bus, address: int, selector: MuxSelector | None = None,
 _LOG_LEVEL = {"info": "info", "warning": "warn", "error": "error"}
 
 
-class I2CSource:
+class I2CSource(Source):
     """An :class:`I2CArray` as a :func:`hil.recorder.record` source.
 
     Time: the recording starts at clock time ``offset`` (set by :meth:`start`,
@@ -737,7 +714,7 @@ class I2CSource:
     on a real one ``lookahead_ns`` more is polled, sleeping between chip
     reads, so parts without a FIFO are read often enough between recorder
     ticks) and returns the rows every healthy chip has delivered plus the
-    array's events as :class:`hil.log.Event` (kind ``"device"``).  Sample and
+    array's events as :class:`hil.events.Event` (kind ``"device"``).  Sample and
     event times are clock times.  When ``now_ns`` reaches ``until_ns`` every
     chip is read a last time and every row is returned.
 
@@ -829,12 +806,13 @@ class I2CSource:
             st = b.status[:, ::3]
             self.missing += int(np.count_nonzero(st & np.uint8(Status.MISSING)))
             self.gaps += int(np.count_nonzero(st & _GAP))
-        from hil.log import Event as LogEvent
-
         # bring-up happens before t = 0; its events are logged at the start
-        events = [LogEvent(max(e.t_ns, 0), "device", e.text, _LOG_LEVEL.get(e.level, "warn"), e.source)
-                  for e in arr.drain_events()]
+        events = [replace(e, t_ns=max(e.t_ns, 0)) for e in arr.drain_events()]
         return blocks, events
+
+    def emulation(self) -> dict | None:
+        describe = getattr(self._truth, "describe", None)  # a model hub (drivers.model_source) describes itself
+        return describe() if describe is not None else None
 
     def take_truth(self) -> list:
         if self._truth is None:

@@ -61,7 +61,8 @@ import numpy as np
 
 from hil.block import SampleBlock, Status
 from hil.errors import BadInput, DeviceError
-from hil.log import Event
+from hil.events import Event
+from hil.protocols import Source
 
 __all__ = ["SYSFS_ROOT", "DEV_ROOT", "ScanType", "ScanElement", "ScanLayout", "parse_type",
            "format_type", "scan_layout", "decode_scans", "IIODeviceInfo", "discover", "find_device",
@@ -488,7 +489,7 @@ class IIOConfig:
 # =========================================================================== the source
 
 
-class IIOSource:
+class IIOSource(Source):
     """An IIO gyro as a recorder source (see :mod:`hil.recorder`).
 
     Buffered mode (``mode = "buffer"``): the buffer is stopped, the gyro axes

@@ -39,7 +39,8 @@ from drivers.serial_protocol import CsvLineDecoder, FrameDecoder, SampleFormat, 
 from hil.block import SampleBlock, Status
 from hil.config import Section
 from hil.errors import BadInput, DeviceError
-from hil.log import Event
+from hil.events import Event
+from hil.protocols import Source
 
 __all__ = [
     "SerialConfig",
@@ -644,7 +645,7 @@ _DAMAGE = ("cobs_errors", "length_errors", "oversize", "malformed", "mismatched"
            "bad_lines", "too_long")
 
 
-class SerialSource:
+class SerialSource(Source):
     """A serial array as a recorder source (see :mod:`hil.recorder`).
 
     The port is opened (and its stale input discarded) when the source is

@@ -48,8 +48,10 @@ def record_static(out_dir: str | Path, *, seconds: float = DEMO_SECONDS, gyros: 
     """Record the demo's static array into ``out_dir/demo.mcap``; returns (recorder result, path, scenario)."""
     from fusion.online import FusionSink
     from hil.emulator import ArraySource, EmulatedArray
+    from hil.metadata import RunMetadata
     from hil.recorder import VirtualClock, record
     from hil.scenario import load_scenario
+    from hil.simulate import simulation_metadata
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -58,7 +60,7 @@ def record_static(out_dir: str | Path, *, seconds: float = DEMO_SECONDS, gyros: 
     src = ArraySource(EmulatedArray(scenario, gyros=gyros, seed=seed))
     res = record([src], run, seconds, clock=VirtualClock(1_000_000_000), sinks=[FusionSink("ratekf")],
                  config_text=scenario.text, config_name="scenario.toml",
-                 metadata={"simulation": {"scenario": scenario.name, "seed": str(seed), "settle_s": "0"}})
+                 metadata=RunMetadata(simulation=simulation_metadata(src.emu, seed, settle_s=0.0)))
     return res, run, scenario
 
 

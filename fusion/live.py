@@ -34,6 +34,7 @@ import numpy as np
 
 from hil.block import EstimateBlock, SampleBlock
 from hil.errors import BadInput
+from hil.protocols import Sink, Source
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -422,7 +423,7 @@ def _listener(subscribed: threading.Event):
     return Listener()
 
 
-class LiveSink:
+class LiveSink(Sink):
     """A recorder sink (hil.recorder) that publishes each block on a :class:`LiveView`
     and passes it to an inner sink (a fusion sink), whose estimates it publishes and returns."""
 
@@ -438,14 +439,14 @@ class LiveSink:
         return out
 
     def flush(self) -> list[EstimateBlock]:
-        out = list(getattr(self.inner, "flush", lambda: [])()) if self.inner is not None else []
+        out = list(self.inner.flush()) if self.inner is not None else []
         for est in out:
             self.view.publish_estimate(est)
         self.view.flush()
         return out
 
 
-class _WatchedSource:
+class _WatchedSource(Source):
     """Forwards a recorder source and publishes its events on the live view."""
 
     def __init__(self, source, view: LiveView) -> None:
@@ -463,7 +464,7 @@ class _WatchedSource:
         return blocks, events
 
     def take_truth(self):
-        take = getattr(self.source, "take_truth", None)
+        take = getattr(self.source, "take_truth", None)  # the wrapped object may be any poll-able source
         return take() if take is not None else []
 
     def close(self) -> None:

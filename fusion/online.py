@@ -13,6 +13,7 @@ import numpy as np
 
 from hil.block import STATES_SUFFIX, EstimateBlock, SampleBlock
 from hil.errors import BadInput
+from hil.protocols import Sink
 
 
 def block_rate(block: SampleBlock) -> float | None:
@@ -24,7 +25,7 @@ def block_rate(block: SampleBlock) -> float | None:
     return 1e9 / float(np.median(d)) if d.size else None
 
 
-class FusionSink:
+class FusionSink(Sink):
     """Fuse every array (or those named in ``arrays``) with one method, block by block.
 
     Arrays of truth-model states (``STATES_SUFFIX``) are left alone unless named."""

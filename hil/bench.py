@@ -29,6 +29,7 @@ from pathlib import Path
 
 from hil.config import Section, load_toml, tomllib
 from hil.errors import BadInput
+from hil.protocols import Source
 from hil.scenario import Scenario, builtin_names, load_scenario
 
 __all__ = ["BusConf", "MuxConf", "GyroConf", "FaultConf", "EmulationConf", "BenchConfig",
@@ -519,10 +520,10 @@ def load_bench(path: str | Path) -> BenchConfig:
 # --------------------------------------------------------------------------- progress
 
 
-class MeteredSource:
+class MeteredSource(Source):
     """A recorder source wrapped to count what it delivers, for a progress line.
 
-    Forwards ``devices``/``poll``/``close``/``take_truth``/``name``; counts
+    Forwards the :class:`hil.protocols.Source` methods and ``name``; counts
     channel-samples, samples marked MISSING (no data: a device down) and
     GAP_BEFORE flags (samples lost before them) with numpy reductions per
     block, and updates a shared :class:`BenchMeter`.
@@ -554,17 +555,19 @@ class MeteredSource:
         return blocks, events
 
     def take_truth(self):
-        take = getattr(self.source, "take_truth", None)
-        return take() if take is not None else []
+        return self.source.take_truth()
+
+    def limit(self, duration_ns: int) -> None:
+        self.source.limit(duration_ns)
+
+    def drain(self, end_ns: int):
+        return self.source.drain(end_ns)
+
+    def loss_counters(self):
+        return self.source.loss_counters()
 
     def close(self) -> None:
         self.source.close()
-
-    def __getattr__(self, name: str):
-        # the optional recorder-source methods, when the wrapped source has them
-        if name in ("limit", "drain", "loss_counters"):
-            return getattr(self.source, name)
-        raise AttributeError(name)
 
 
 class BenchMeter:

@@ -12,14 +12,20 @@ t = (k + 1)/rate; its timestamp in ns is rounded from that.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from fractions import Fraction
 
 import numpy as np
 
-from hil.block import SampleBlock
+from hil.block import STATES_SUFFIX, SampleBlock
 from hil.errormodel import ErrorProcess
+from hil.errors import BadInput
 from hil.model import GyroParams, TruthModel, param_matrix, scale_factor
+from hil.protocols import Source
 from hil.scenario import Scenario
 from hil.stimulus import AXES
+
+#: Gyros up to which an emulated array writes one ``device`` metadata record each.
+MAX_DEVICE_RECORDS = 256
 
 
 @dataclass(frozen=True)
@@ -82,8 +88,6 @@ class EmulatedArray:
         s = np.array([scale_factor(p, sc.sample_rate, sc.internal_rate) for p in plist])
         self.S = np.broadcast_to(s, (C,)).copy()
         if not np.all(np.isfinite(self.S)) or np.any(np.abs(self.S) < 1e-9):
-            from hil.errors import BadInput
-
             raise BadInput(f"{sc.source}: [model]/[spread]: the gyro's scale factor S is "
                            f"{float(np.min(np.abs(self.S))):.3g}; a rate cannot be read from z "
                            "(check A, c0, T0 and the drive/sense coefficients)")
@@ -96,8 +100,6 @@ class EmulatedArray:
         self._last = np.zeros(C)  # last output of the previous block (a stuck fault at a block edge)
 
     def _fault_column(self, fault) -> int:
-        from hil.errors import BadInput
-
         if isinstance(fault.channel, int):
             if not 0 <= fault.channel < len(self.channels):
                 raise BadInput(f"{self.scenario.source}: faults: channel index {fault.channel} out of range "
@@ -158,36 +160,53 @@ class EmulatedArray:
         return block, truth
 
 
-class ArraySource:
+class ArraySource(Source):
     """An :class:`EmulatedArray` as a recorder source (no transport).
 
-    ``poll(now_ns)`` returns every sample whose time is ≤ now_ns; with
-    ``truth=True`` the true rate goes out too, as ``truth_blocks`` picked up
-    by :meth:`take_truth` (the recorder logs it on /truth).
+    ``poll(now_ns)`` returns every sample whose time is ≤ now_ns, with the true
+    rate Ω at the same instants kept for :meth:`take_truth` (the recorder logs
+    it on /truth). ``states=True`` also returns the truth model's nine states
+    per channel as a block of the array ``<array>/states`` (x1..x9 × channels).
     """
 
-    def __init__(self, emu: EmulatedArray) -> None:
-        from fractions import Fraction
-
+    def __init__(self, emu: EmulatedArray, *, states: bool = False) -> None:
         self.emu = emu
         self.name = emu.array
+        self.states = bool(states)
         self.truth: list[Truth] = []
         r = Fraction(emu.sample_rate).limit_denominator(1000)
         self._rate_num, self._rate_den = r.numerator, r.denominator
 
     def devices(self) -> list[dict]:
+        """One record per gyro; none beyond MAX_DEVICE_RECORDS gyros (the metadata would outweigh the data)."""
+        if self.emu.gyros > MAX_DEVICE_RECORDS:
+            return []
         return [{"name": f"g{i:02d}", "part": "emulated-vibratory", "bus": "none",
                  "channels": [c for c in self.emu.channels if c.startswith(f"g{i:02d}.")]}
                 for i in range(self.emu.gyros)]
 
+    def due(self, now_ns: int) -> int:
+        """Samples not yet read whose time t_k = (k + 1)/rate is ≤ ``now_ns``."""
+        return now_ns * self._rate_num // (self._rate_den * 1_000_000_000) - self.emu.seq
+
+    def end_ns(self, n: int) -> int:
+        """The first instant at which ``n`` samples are due (poll up to it to read exactly n)."""
+        return -(-n * self._rate_den * 1_000_000_000 // self._rate_num)
+
     def poll(self, now_ns: int):
-        # Samples k with t_k = (k + 1)/rate <= now.
-        n_due = now_ns * self._rate_num // (self._rate_den * 1_000_000_000) - self.emu.seq
+        n_due = self.due(now_ns)
         if n_due <= 0:
             return [], []
-        block, truth = self.emu.read(n_due, recv_ns=0)
+        block, truth = self.emu.read(n_due, states=self.states, recv_ns=0)
         self.truth.append(truth)
-        return [block], []
+        if not self.states:
+            return [block], []
+        xs = truth.states  # [n, 9, C]
+        n, _, C = xs.shape
+        names = [f"{ch}.x{i + 1}" for i in range(9) for ch in self.emu.channels]
+        states = SampleBlock.from_values(f"{self.emu.array}{STATES_SUFFIX}", names, truth.t_ns,
+                                         xs.reshape(n, 9 * C), seq=block.seq, units="z")
+        return [block, states], []
 
     def take_truth(self) -> list[Truth]:
         out, self.truth = self.truth, []

@@ -41,6 +41,7 @@ import numpy as np
 
 from hil.block import EstimateBlock, SampleBlock
 from hil.errors import BadInput
+from hil.events import Event
 
 # ---------------------------------------------------------------------------
 # Names and constants
@@ -202,17 +203,6 @@ class RateBlock:
     @property
     def n(self) -> int:
         return int(self.t_ns.shape[0])
-
-
-@dataclass(frozen=True)
-class Event:
-    """A fault or bench event (``/events``, rcl_interfaces/msg/Log)."""
-
-    t_ns: int
-    kind: str
-    text: str
-    level: str = "warn"
-    source: str = ""
 
 
 @dataclass(frozen=True)

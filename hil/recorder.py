@@ -2,33 +2,26 @@
 
 DESIGN.md §2: a device (real or emulated) hands SampleBlocks to the recorder,
 which logs them and passes them to online fusion sinks, whose estimates are
-logged too. The recorder knows nothing of buses or chips: a *source* is any
-object with
+logged too. The recorder knows nothing of buses or chips: it calls the methods
+of hil.protocols — a :class:`~hil.protocols.Source` (``devices``, ``poll``,
+``close``; ``take_truth``, ``limit``, ``drain``, ``loss_counters`` with no-op
+defaults), a :class:`~hil.protocols.Sink` (``process``, ``flush``) and a
+:class:`~hil.protocols.Clock` (hil.clock: ``VirtualClock`` advances by a fixed
+tick per poll, as fast as the CPU allows, deterministic; ``RealClock`` follows
+``time.monotonic_ns`` and sleeps between polls).
 
-    devices() -> list[dict]                     identities for the log metadata
-    poll(now_ns) -> (list[SampleBlock], list[Event])   everything available up to now_ns
-    close() -> None
-    take_truth() -> list[Truth]                 optional: true rates of emulated sources
+Ctrl-C (SIGINT) and SIGTERM stop the recording with the log finalized. A
+transport failure (``DeviceError`` from a source) is logged as an event, the
+log is finalized, and the error is raised again (exit 3).
 
-and a *sink* any object with ``process(block) -> list[EstimateBlock]`` (and
-optionally ``flush() -> list[EstimateBlock]`` at the end).
+Real-time streams use ``limit``/``drain`` so a recording of D seconds holds
+D × rate rows of device time (rows sampled before the start and after the end
+left out; every lost row counted), and their ``loss_counters`` are written to
+the log as a ``losses`` metadata record per source (docs/log-format.md), which
+``hil info`` reports beside its own count.
 
-Clocks: :class:`VirtualClock` advances by a fixed tick per poll, as fast as the
-CPU allows (deterministic); :class:`RealClock` follows ``time.monotonic_ns`` and
-sleeps between polls. Ctrl-C (SIGINT) and SIGTERM stop the recording with the
-log finalized. A transport failure (``DeviceError`` from a source) is logged as
-an event, the log is finalized, and the error is raised again (exit 3).
-
-Real-time streams may also have
-
-    limit(duration_ns) -> None                  the recording holds this much device time
-    drain(end_ns) -> (list[SampleBlock], list[Event])   after the end: rows still in transit
-    loss_counters() -> dict[str, int]           what was lost, by cause
-
-so a recording of D seconds holds D × rate rows of device time (rows sampled
-before the start and after the end left out; every lost row counted), and the
-counters are written to the log as a ``losses`` metadata record per source
-(docs/log-format.md), which ``hil info`` reports beside its own count.
+:class:`Pipeline` is the one block → log → sinks → flush loop; replay.rewrite
+(``hil fuse``) runs a log through it too.
 """
 
 from __future__ import annotations
@@ -37,52 +30,54 @@ import contextlib
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
+from hil.clock import RealClock, VirtualClock
 from hil.errors import DeviceError
-from hil.log import Event, LogWriter, finalize_on_signals
+from hil.events import Event
+from hil.log import LogWriter, finalize_on_signals
+from hil.metadata import Recording, RunMetadata
 from hil.progress import Progress
+from hil.protocols import Clock, Sink, Source
 
 
-class VirtualClock:
-    """Deterministic time: each :meth:`tick` advances by ``tick_ns``."""
+class Pipeline:
+    """Blocks and events → the log, each block → every sink → its estimates → the log.
 
-    kind = "virtual"
+    Counts what went through: ``samples``/``channels`` per array, ``blocks``,
+    ``events`` and the sinks' ``estimates`` (rows)."""
 
-    def __init__(self, tick_ns: int = 10_000_000) -> None:
-        self.tick_ns = int(tick_ns)
-        self.now_ns = 0
+    def __init__(self, log: LogWriter, sinks: "tuple[Sink, ...] | list[Sink]" = ()) -> None:
+        self.log = log
+        self.sinks = list(sinks)
+        self.samples: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        self.blocks = 0
+        self.events = 0
+        self.estimates = 0
 
-    def tick(self) -> int:
-        self.now_ns += self.tick_ns
-        return self.now_ns
+    def write(self, blocks=(), events=()) -> None:
+        log = self.log
+        for ev in events:
+            log.write_event(ev.t_ns, ev.kind, ev.text, level=ev.level, source=ev.source)
+            self.events += 1
+        for block in blocks:
+            log.write_block(block)
+            self.blocks += 1
+            self.samples[block.array] = self.samples.get(block.array, 0) + block.n
+            self.channels[block.array] = len(block.channels)
+            for sink in self.sinks:
+                self._estimates(sink.process(block))
 
-    def wall_ns(self) -> int:
-        return time.time_ns()
+    def flush(self) -> None:
+        """Log what the sinks still hold (also after a transport failure: nothing is lost)."""
+        for sink in self.sinks:
+            self._estimates(sink.flush())
 
-
-class RealClock:
-    """Wall time since the start; :meth:`tick` sleeps until the next poll instant."""
-
-    kind = "real"
-
-    def __init__(self, tick_ns: int = 10_000_000) -> None:
-        self.tick_ns = int(tick_ns)
-        self._t0 = time.monotonic_ns()
-        self._next = self.tick_ns
-        self.now_ns = 0
-
-    def tick(self) -> int:
-        now = time.monotonic_ns() - self._t0
-        if now < self._next:
-            time.sleep((self._next - now) / 1e9)
-            now = time.monotonic_ns() - self._t0
-        self._next = max(self._next + self.tick_ns, now)
-        self.now_ns = now
-        return now
-
-    def wall_ns(self) -> int:
-        return time.time_ns()
+    def _estimates(self, ests) -> None:
+        for est in ests:
+            self.log.write_estimate_block(est)
+            self.estimates += est.n
 
 
 @dataclass
@@ -103,22 +98,27 @@ class RecordResult:
                 "interrupted": self.interrupted, "error": self.error, "losses": self.losses}
 
 
-def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text: str | None = None,
-           config_name: str = "bench.toml", metadata: dict | None = None, progress: bool | None = None,
-           log_kwargs: dict | None = None) -> RecordResult:
-    """Record every source for ``duration_s`` seconds of clock time into ``out``."""
+def record(sources: "list[Source]", out, duration_s: float, *, clock: Clock | None = None,
+           sinks: "tuple[Sink, ...] | list[Sink]" = (), config_text: str | None = None,
+           config_name: str = "bench.toml", metadata: RunMetadata | None = None, devices: list | None = None,
+           progress: bool | None = None, log_kwargs: dict | None = None) -> RecordResult:
+    """Record every source for ``duration_s`` seconds of clock time into ``out``.
+
+    ``metadata``: the run's records (hil.metadata); the recorder fills in
+    ``recording``. ``devices``: the device records, if not the sources' own."""
     clock = clock or VirtualClock()
-    devices = [d for s in sources for d in s.devices()]
-    meta = {"recording": {"clock": clock.kind, "duration_s": repr(float(duration_s))}, **(metadata or {})}
+    if devices is None:
+        devices = [d for s in sources for d in s.devices()]
+    meta = replace(metadata or RunMetadata(), recording=Recording(clock.kind, float(duration_s)))
     result = RecordResult(str(out), 0.0)
     end_ns = int(round(duration_s * 1e9))
     log = LogWriter(out, config_toml=config_text, config_name=config_name, devices=devices,
-                    metadata=meta, **(log_kwargs or {}))
+                    metadata=meta.records(), **(log_kwargs or {}))
+    loop = Pipeline(log, sinks)
     bar = Progress(duration_s, f"record -> {out}", " s", enabled=progress)
     stop: list[int] = []
     for src in sources:
-        if hasattr(src, "limit"):
-            src.limit(end_ns)
+        src.limit(end_ns)
     try:
         with _stop_on_signals(stop, log):
             now = 0
@@ -129,25 +129,23 @@ def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text
                         blocks, events = src.poll(now)
                     except DeviceError as e:
                         # Logged, then the file is finalized below and the error raised again.
-                        log.write_event(now, "transport", str(e), level="error", source=getattr(src, "name", ""))
-                        result.events += 1
+                        loop.write((), [Event(now, "transport", str(e), "error", src.name)])
                         result.error = str(e)
                         break
-                    _write(log, result, blocks, events, sinks)
-                    for truth in getattr(src, "take_truth", lambda: [])():
+                    loop.write(blocks, events)
+                    for truth in src.take_truth():
                         log.write_truth(truth.t_ns, truth.omega, axes=("x", "y", "z"))
-                bar.update(clock.tick_ns / 1e9, _drops(result))
+                bar.update(clock.tick_ns / 1e9, _drops(loop))
             if result.error is None and not stop and now >= end_ns:
                 for src in sources:
-                    if hasattr(src, "drain"):
-                        _write(log, result, *src.drain(end_ns), sinks)
-            _flush_sinks(log, result, sinks)
+                    loop.write(*src.drain(end_ns))
+            loop.flush()
             result.duration_s = now / 1e9
             result.interrupted = bool(stop)
     except KeyboardInterrupt:
         # A second signal: the log was finalized by the handler as it stood.
         result.interrupted = True
-        result.duration_s = clock.now_ns / 1e9
+        result.duration_s = clock.now_ns() / 1e9
     finally:
         bar.close()
         for src in sources:
@@ -155,25 +153,13 @@ def record(sources, out, duration_s: float, *, clock=None, sinks=(), config_text
         if not log.closed:
             _log_losses(log, result, sources)
             log.close()
+        result.samples, result.channels = loop.samples, loop.channels
+        result.events, result.estimates = loop.events, loop.estimates
     if result.error is not None:
         err = DeviceError(f"{result.error} (log finalized: {out})")
         err.result = result  # the summary so far, for `record --json`
         raise err
     return result
-
-
-def _write(log: LogWriter, result: RecordResult, blocks, events, sinks) -> None:
-    for ev in events:
-        log.write_event(ev.t_ns, ev.kind, ev.text, level=ev.level, source=ev.source)
-        result.events += 1
-    for block in blocks:
-        log.write_block(block)
-        result.samples[block.array] = result.samples.get(block.array, 0) + block.n
-        result.channels[block.array] = len(block.channels)
-        for sink in sinks:
-            for est in sink.process(block):
-                log.write_estimate_block(est)
-                result.estimates += est.n
 
 
 @contextlib.contextmanager
@@ -198,29 +184,21 @@ def _stop_on_signals(stop: list, log: LogWriter):
         yield
 
 
-def _flush_sinks(log: LogWriter, result: RecordResult, sinks) -> None:
-    """Log what the sinks still hold (also after a transport failure: nothing is lost)."""
-    for sink in sinks:
-        for est in getattr(sink, "flush", lambda: [])():
-            log.write_estimate_block(est)
-            result.estimates += est.n
-
-
 def _log_losses(log: LogWriter, result: RecordResult, sources) -> None:
     """The sources' loss counters, in the summary and as ``losses`` metadata."""
     for src in sources:
-        counters = getattr(src, "loss_counters", None)
+        counters = src.loss_counters()
         if counters is None:
             continue
-        c = {k: int(v) for k, v in counters().items()}
-        name = getattr(src, "name", "")
+        c = {k: int(v) for k, v in counters.items()}
+        name = src.name
         result.losses[name] = c
         log.add_metadata("losses", {"array": name, **{k: str(v) for k, v in c.items()}})
 
 
-def _drops(result: RecordResult) -> str:
-    total = sum(result.samples.values())
-    return f"{total} samples/ch, {result.events} events"
+def _drops(loop: Pipeline) -> str:
+    total = sum(loop.samples.values())
+    return f"{total} samples/ch, {loop.events} events"
 
 
-__all__ = ["Event", "RealClock", "RecordResult", "VirtualClock", "record"]
+__all__ = ["Pipeline", "RealClock", "RecordResult", "VirtualClock", "record"]

@@ -1,8 +1,10 @@
 """``hil simulate``: record an emulated array with no transport, on a virtual clock.
 
-The scenario's array (hil.emulator) is advanced block by block and every block
-is logged with the true rate Ω beside it (and, if asked, the truth model's
-states, for plotting the EKF against them).
+The scenario's array (hil.emulator) goes through the recorder as an
+:class:`~hil.emulator.ArraySource`, like ``hil demo``: every block is logged
+with the true rate Ω beside it (and, if asked, the truth model's states, for
+plotting the EKF against them), with the ``recording`` and ``simulation`` run
+metadata (hil.metadata).
 """
 
 from __future__ import annotations
@@ -13,13 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.block import STATES_SUFFIX
-from hil.emulator import EmulatedArray
+from hil.clock import VirtualClock
+from hil.emulator import ArraySource, EmulatedArray
 from hil.errors import BadInput
-from hil.log import LogWriter
-from hil.paths import csv_rows
+from hil.metadata import RunMetadata, Simulation
+from hil.paths import check_output, csv_rows
 from hil.progress import Progress
-from hil.scenario import Scenario
+from hil.recorder import record
+from hil.scenario import Scenario, load_scenario
+from hil.stimulus import AXES
 
 #: Samples per simulated block: 0.1 s of data, but at least 2000 samples so a
 #: low-rate array is not advanced one sample per Python call.
@@ -62,44 +66,49 @@ def simulate(scenario: Scenario, duration: float, out: str | Path, *, gyros: int
     if n_total < 1:
         raise BadInput(f"duration {duration} s is shorter than one sample at {emu.sample_rate} Hz")
     per_block = max(BLOCK_MIN_SAMPLES, int(round(BLOCK_SECONDS * emu.sample_rate)))
-    devices = [{"name": f"g{i:02d}", "part": "emulated-vibratory", "bus": "none",
-                "channels": [c for c in emu.channels if c.startswith(f"g{i:02d}.")]}
-               for i in range(emu.gyros)] if emu.gyros <= 256 else []
-    meta = {"simulation": {"scenario": scenario.name, "seed": str(seed), "gyros": str(emu.gyros),
-                           "sample_rate_hz": repr(emu.sample_rate), "output": scenario.output,
-                           "scale_factor": repr(emu.nominal_S), "settle_s": repr(scenario.settle),
-                           "clock": "virtual"}}
-    sink = (LogWriter(out, config_toml=scenario.text or None, config_name="scenario.toml",
-                      devices=devices, metadata=meta) if suffix == ".mcap" else _CsvSink(out, emu))
-    with sink as log, Progress(n_total, f"simulate {scenario.name}", " samples", enabled=progress) as bar:
-        done = 0
-        while done < n_total:
-            n = min(per_block, n_total - done)
-            block, truth = emu.read(n, states=states)
-            log.write_block(block)
-            log.write_truth(truth.t_ns, truth.omega, axes=("x", "y", "z"))
-            if states and suffix == ".mcap":
-                _write_states(log, emu, truth, block.seq)
-            done += n
-            bar.update(n)
+    meta = RunMetadata(simulation=simulation_metadata(emu, seed))
+    if suffix == ".mcap":
+        # one poll per block of samples; the log re-blocks on its own time grid
+        src = ArraySource(emu, states=states)
+        tick_ns = int(round(per_block * 1e9 / emu.sample_rate))
+        record([src], out, src.end_ns(n_total) / 1e9,
+               clock=VirtualClock(tick_ns), config_text=scenario.text or None, config_name="scenario.toml",
+               metadata=meta, progress=progress)
+    else:
+        _write_csv(out, emu, n_total, per_block, progress)
     return SimulationResult(str(out), n_total, emu.channels, n_total / emu.sample_rate, emu.nominal_S)
 
 
-def _write_states(log: LogWriter, emu: EmulatedArray, truth, seq: np.ndarray) -> None:
-    """Truth-model states as one sample array per state (x1..x9 × channels)."""
-    xs = truth.states  # [n, 9, C]
-    n, _, C = xs.shape
-    names = [f"{ch}.x{i + 1}" for i in range(9) for ch in emu.channels]
-    log.write_samples(f"{emu.array}{STATES_SUFFIX}", names, truth.t_ns,
-                      np.ascontiguousarray(xs.reshape(n, 9 * C)), seq=seq, units="z")
+def run_simulate(scenario: str, duration: float, out: str | Path, **kw) -> SimulationResult:
+    """``hil simulate``: the scenario by name or file, into a new file ``out`` (hil.paths.check_output)."""
+    check_output(out, [scenario])
+    return simulate(load_scenario(scenario), duration, out, **kw)
+
+
+def simulation_metadata(emu: EmulatedArray, seed: int, *, settle_s: float | None = None) -> Simulation:
+    """The ``simulation`` record of a log of ``emu`` (hil.metadata)."""
+    sc = emu.scenario
+    return Simulation(sc.name, int(seed), emu.gyros, float(emu.sample_rate), sc.output, float(emu.nominal_S),
+                      float(sc.settle if settle_s is None else settle_s))
+
+
+def _write_csv(out, emu: EmulatedArray, n_total: int, per_block: int, progress: bool | None) -> None:
+    """The CSV table of :func:`simulate`: blocks read as the log's are, one row per sample instant."""
+    with _CsvSink(out, emu) as sink, Progress(n_total, f"simulate {emu.scenario.name}", " samples",
+                                              enabled=progress) as bar:
+        done = 0
+        while done < n_total:
+            n = min(per_block, n_total - done)
+            block, truth = emu.read(n)
+            sink.write(block, truth)
+            done += n
+            bar.update(n)
 
 
 class _CsvSink:
     """The CSV layout of :func:`simulate` (one row per sample instant)."""
 
     def __init__(self, path: str | Path, emu: EmulatedArray) -> None:
-        from hil.stimulus import AXES
-
         self.emu = emu
         self.axes = [AXES.index(a) for a in emu.scenario.axes]
         self.f = open(path, "w", encoding="utf-8", newline="")
@@ -108,17 +117,12 @@ class _CsvSink:
             cols += [f"{ch}/S" for ch in emu.channels]
         self.f.write(f"# gyrobench simulate: scenario {emu.scenario.name}, units {emu.units}, "
                      f"S = {emu.nominal_S!r}\n" + ",".join(cols) + "\n")
-        self._pending = None
 
-    def write_block(self, block) -> None:
-        self._pending = block
-
-    def write_truth(self, t_ns, omega, axes=None) -> None:
-        block = self._pending
-        cols = [omega[:, self.axes], block.values]
+    def write(self, block, truth) -> None:
+        cols = [truth.omega[:, self.axes], block.values]
         if self.emu.units == "z":
             cols.append(block.values / self.emu.S)
-        self.f.write(csv_rows(t_ns, np.hstack(cols)))
+        self.f.write(csv_rows(truth.t_ns, np.hstack(cols)))
 
     def __enter__(self):
         return self

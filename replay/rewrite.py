@@ -2,14 +2,18 @@
 
 ``rewrite(in_path, out_path, sinks)`` copies the sample blocks, truth, events,
 metadata and attachments of a log into a new one, handing every sample block
-to each sink (``process(block) -> [EstimateBlock]``, then ``flush()``) and
-logging what they return. ``hil fuse`` is this with a fusion sink. Memory
-stays bounded: blocks are streamed.
+to each sink (hil.protocols.Sink: ``process(block) -> [EstimateBlock]``, then
+``flush()``) and logging what they return — the recorder's own loop
+(hil.recorder.Pipeline). ``hil fuse`` is this with a fusion sink. Memory stays
+bounded: blocks are streamed.
 """
 
 from __future__ import annotations
 
 from hil.log import LogWriter
+from hil.paths import distinct_output
+from hil.recorder import Pipeline
+from replay.ros2_import import open_log
 
 
 def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header",
@@ -19,36 +23,22 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
     Estimates already in the log are kept, except those of ``drop_methods``
     (the methods the sinks compute again). ``in_path`` may be a ROS 2 IMU bag
     (``topics``/``stamp``/``as_array``: replay.ros2_import.open_log)."""
-    from hil.paths import distinct_output
-    from replay.ros2_import import open_log
-
     distinct_output(in_path, out_path)
-    counts = {"blocks": 0, "samples": 0, "truth": 0, "events": 0, "estimates": 0}
+    truth = 0
     with open_log(in_path, topics, stamp=stamp, as_array=as_array) as r:
         meta = {name: md for name, md in r.metadata() if name not in ("device", "gyrobench")}
         atts = [(a["name"], a["data"], a["media_type"]) for a in r.attachments()]
         with LogWriter(out_path, devices=r.devices(), metadata=meta, attachments=atts) as w:
+            loop = Pipeline(w, sinks)
             for tb in r.truth():
                 w.write_truth(tb.t_ns, tb.values, axes=tb.axes, recv_ns=tb.recv_ns)
-                counts["truth"] += tb.n
-            for ev in r.events():
-                w.write_event(ev.t_ns, ev.kind, ev.text, level=ev.level, source=ev.source)
-                counts["events"] += 1
+                truth += tb.n
+            loop.write((), r.events())
             for eb in r.estimates():
                 if eb.method not in drop_methods:
                     w.write_estimate_block(eb)
             info = [(a, len(r.array_channels(a))) for a in r.arrays()]
-            for block in r.blocks():
-                w.write_block(block)
-                counts["blocks"] += 1
-                counts["samples"] += block.n
-                for sink in sinks:
-                    for est in sink.process(block):
-                        w.write_estimate_block(est)
-                        counts["estimates"] += est.n
-            for sink in sinks:
-                for est in getattr(sink, "flush", lambda: [])():
-                    w.write_estimate_block(est)
-                    counts["estimates"] += est.n
-    counts["arrays"] = dict(info)
-    return counts
+            loop.write(r.blocks())
+            loop.flush()
+    return {"blocks": loop.blocks, "samples": sum(loop.samples.values()), "truth": truth,
+            "events": loop.events, "estimates": loop.estimates, "arrays": dict(info)}

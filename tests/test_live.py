@@ -17,7 +17,7 @@ import websocket  # websocket-client, in the [test] extra
 from fusion.live import BUCKET_NS, TOPICS, Decimator, LiveView, bind_address, parse_address
 from hil.block import SampleBlock, Status
 from hil.errors import BadInput
-from hil.log import Event
+from hil.events import Event
 
 ROOT = Path(__file__).resolve().parents[1]
 
