@@ -23,6 +23,13 @@ and compares
 
 Prints every difference and exits 1 if there is any, 0 if none.
 
+A live writer also emits a stream's pending rows once no new rows came for a
+wall-clock while (docs/log-format.md, flushing), so on a heavily loaded
+machine one message of ``hil record`` can come out cut in two at one revision
+and not at the other (the same rows, other message boundaries): a difference
+reported only as "N messages vs N+1" on the sample and fused topics of
+board.mcap is that; run again on a quieter machine to tell.
+
     .venv/bin/python benchmarks/compare_outputs.py [BASE [HEAD]] [--duration 10s] [--keep DIR]
 
 BASE defaults to 3b68765 (the revision the refactor started from), HEAD to HEAD.

@@ -15,8 +15,6 @@ recorder's own loss counters (the log's ``losses`` metadata) as
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
 from hil.block import Status
@@ -250,9 +248,4 @@ def format_info(info: dict) -> str:
     for a in info["attachments"]:
         lines.append(f"  attachment {a['name']} ({a['media_type']}, {a['bytes']} bytes)")
     return "\n".join(lines)
-
-
-def info_json(path) -> str:
-    """``log_info`` as JSON text."""
-    return json.dumps(log_info(path), indent=2)
 
