@@ -11,60 +11,12 @@ config or input file · 3 device or transport failure.
 
 from __future__ import annotations
 
-import json
 import sys
 
 import click
 
-from hil.errors import HilError
-
-
-def _print_json(obj) -> None:
-    from hil.paths import strict_json
-
-    click.echo(json.dumps(strict_json(obj), indent=2, sort_keys=False, allow_nan=False))
-
-
-def _json_option(help_text: str = "Print a JSON summary (docs/cli-json.md)."):
-    return click.option("--json", "as_json", is_flag=True, help=help_text)
-
-
-def _out_option(help_text: str, **kw):
-    """``-o/--out`` naming a file (``dir_okay=False``) unless ``kw`` says otherwise."""
-    kw.setdefault("type", click.Path(dir_okay=False))
-    return click.option("-o", "--out", "out", required=kw.pop("required", True), help=help_text, **kw)
-
-
-def _topic_option(f):
-    """``--topic T`` (repeatable), ``--stamp``, ``--as-array``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
-    f = click.option("--as-array", "as_array", default=None,
-                     help="ROS 2 bag input: read the topics as the devices of one array NAME, rows matched by stamp.")(f)
-    f = click.option("--stamp", type=click.Choice(["header", "log"]), default="header", show_default=True,
-                     help="ROS 2 bag input: sample time from header.stamp or the log time.")(f)
-    return click.option("--topic", "topics", multiple=True,
-                        help="ROS 2 bag input: read this sensor_msgs/msg/Imu topic (repeatable; default: all).")(f)
-
-
-def _duration(ctx, param, value):
-    if value is None:
-        return None
-    from hil.units import parse_duration
-
-    return parse_duration(value, f"--{param.name}")
-
-
-#: Range of ``replay --speed``: slower than 1/1000 or faster than 1e6 × real time is
-#: a typo (a pause of hours per block, or no pacing at all: use --max).
-SPEED_RANGE = (1e-3, 1e6)
-
-
-def _speed(ctx, param, value):
-    import math
-
-    if not (math.isfinite(value) and SPEED_RANGE[0] <= value <= SPEED_RANGE[1]):
-        raise click.BadParameter(f"{value!r}: must be a number within {SPEED_RANGE[0]:g} .. {SPEED_RANGE[1]:g} "
-                                 "(--max for no pacing)")
-    return value
+from hil.console import duration as _duration, json_option as _json_option, out_option as _out_option  # noqa: I001
+from hil.console import print_json as _print_json, run, speed as _speed, topic_option as _topic_option
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -82,25 +34,10 @@ def cli() -> None:
               help="Folder for the outputs.")
 def demo(out_dir: str) -> None:
     """The main job on emulated devices: record an emulated 16-gyro array, fuse, report; then the seed scenario."""
-    from pathlib import Path
+    from fusion.demo import run_demo
 
-    from fusion.demo import DEMO_GYROS, add_to_report, record_static, seed_comparison, summary_lines
-    from hil.model_report import model_report
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    rep = model_report(out / "model")
-    click.echo(f"model: S = {rep['scale_factor']:.6f}; seed §13 plots in {out / 'model'}")
-    res, run, scenario = record_static(out)
-    click.echo(f"recorded {res.duration_s:g} s of {DEMO_GYROS} emulated gyros ({scenario.name} scenario, "
-               f"{scenario.sample_rate:g} Hz) with online fusion (ratekf) -> {run}")
-    report_dir = out / "report"
-    rep, files, _ = _run_report(str(run), report_dir)
-    seed = seed_comparison(out / "seed")
-    add_to_report(files["html"], seed)
-    for line in summary_lines(rep, seed):
+    for line in run_demo(out_dir, _run_report):
         click.echo(line)
-    click.echo(f"report: {files['html']}")
 
 
 @cli.command()
@@ -112,10 +49,7 @@ def model(out_dir: str | None, as_json: bool) -> None:
     from hil.model_report import format_text, model_report
 
     report = model_report(out_dir)
-    if as_json:
-        _print_json(report)
-    else:
-        click.echo(format_text(report))
+    _print_json(report) if as_json else click.echo(format_text(report))
 
 
 @cli.command()
@@ -134,10 +68,7 @@ def simulate(scenario: str, duration: float, gyros: int | None, seed: int, state
     from hil.simulate import run_simulate
 
     res = run_simulate(scenario, duration, out, gyros=gyros, seed=seed, states=states)
-    if as_json:
-        return _print_json({"version": 1, **res.summary()})
-    click.echo(f"{res.path}: {len(res.channels)} channels × {res.samples} samples "
-               f"({res.duration:g} s), S = {res.scale_factor:.6f}")
+    _print_json({"version": 1, **res.summary()}) if as_json else click.echo(res.text())
 
 
 @cli.command()
@@ -257,16 +188,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
     res = run_replay(run, array=array, channels=channels, t_from=t_from, t_to=t_to, speed=None if as_fast else speed,
                      fmt=fmt, view=_live_view(live, live_allow_remote), live_wait=live_wait, topics=topics,
                      stamp=stamp, as_array=as_array)
-    if res.broken_pipe:
-        return None
-    if fmt:
-        return click.echo(f"{run}: streamed {res.channel_samples} channel-samples in {res.blocks} blocks as {fmt}",
-                          err=True)
-    if as_json:
-        return _print_json(res.summary())
-    rate = res.log_seconds / res.wall_seconds if res.wall_seconds > 0 else float("inf")
-    click.echo(f"{run}: replayed {res.blocks} blocks, {res.channel_samples} channel-samples, "
-               f"{res.log_seconds:.3f} s of log in {res.wall_seconds:.3f} s ({rate:.1f}× real time)")
+    _print_json(res.summary()) if as_json else res.broken_pipe or click.echo(res.text(fmt), err=bool(fmt))
 
 
 @cli.command()
@@ -918,68 +840,9 @@ def warm(as_json: bool) -> None:
                f"({', '.join(dirs)})")
 
 
-def _output_arg(argv) -> str | None:
-    """The ``-o``/``--out`` value of a command line: the file a failed write was writing."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    for i, a in enumerate(args):
-        if a in ("-o", "--out") and i + 1 < len(args):
-            return args[i + 1]
-        if a.startswith("--out="):
-            return a.split("=", 1)[1]
-    return None
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
-
-
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: runs the CLI and maps errors to exit codes.
-
-    Every failure is one line on stderr (DESIGN.md §8). Numeric RuntimeWarnings
-    raised on the way are held back: after a failure only the error line is
-    printed, after a success each distinct warning is one ``hil: warning:`` line.
-    """
-    import warnings
-
-    code = 0
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("default", RuntimeWarning)
-        try:
-            rv = cli.main(args=argv, prog_name="hil", standalone_mode=False)
-            code = rv if isinstance(rv, int) else 0
-        except click.exceptions.Abort:
-            click.echo("hil: aborted", err=True)
-            code = 130
-        except click.exceptions.Exit as e:
-            code = e.exit_code
-        except click.ClickException as e:
-            ctx = getattr(e, "ctx", None)
-            where = ctx.command_path if ctx is not None else "hil"
-            click.echo(f"{where}: error: {_one_line(e.format_message())} (see {where} --help)", err=True)
-            code = e.exit_code
-        except HilError as e:
-            click.echo(f"hil: error: {_one_line(e)}", err=True)
-            code = e.exit_code
-        except OSError as e:
-            from hil.paths import DISK_ERRNOS
-
-            name = e.filename if e.filename is not None else _output_arg(argv)
-            where = f"{name}: " if name is not None else ""
-            click.echo(f"hil: error: {where}{_one_line(e.strerror or e)}", err=True)
-            # a full disk or an I/O error is a device failure; a path that cannot be used is bad usage
-            code = 3 if e.errno in DISK_ERRNOS or e.filename is None else 2
-        except KeyboardInterrupt:
-            click.echo("hil: interrupted", err=True)
-            code = 130
-        if code == 0:
-            seen = set()
-            for w in caught:
-                text = _one_line(w.message)
-                if issubclass(w.category, RuntimeWarning) and text not in seen:
-                    seen.add(text)
-                    click.echo(f"hil: warning: {text}", err=True)
-    sys.exit(code)
+    """Console entry point: runs the CLI, maps errors to exit codes and one line on stderr (hil.console.run)."""
+    sys.exit(run(cli, argv))
 
 
 if __name__ == "__main__":

@@ -201,3 +201,22 @@ and ripple); the EKF's x̂6 carries no demodulator lag and can go below it. {htm
     text = page.read_text()
     cut = text.rfind("</body>")
     page.write_text(text[:cut] + section + text[cut:] if cut >= 0 else text + section)
+
+
+def run_demo(out_dir: str | Path, report):
+    """``hil demo``: the model's plots, the static record with online fusion, its report (``report(log, dir)``
+    → (report, files, failures), the ``hil report`` pipeline), the seed comparison; yields the lines to print."""
+    from hil.model_report import model_report
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = model_report(out / "model")
+    yield f"model: S = {rep['scale_factor']:.6f}; seed §13 plots in {out / 'model'}"
+    res, run, scenario = record_static(out)
+    yield (f"recorded {res.duration_s:g} s of {DEMO_GYROS} emulated gyros ({scenario.name} scenario, "
+           f"{scenario.sample_rate:g} Hz) with online fusion (ratekf) -> {run}")
+    rep, files, _ = report(str(run), out / "report")
+    seed = seed_comparison(out / "seed")
+    add_to_report(files["html"], seed)
+    yield from summary_lines(rep, seed)
+    yield f"report: {files['html']}"

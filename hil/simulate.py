@@ -39,6 +39,11 @@ class SimulationResult:
     duration: float
     scale_factor: float
 
+    def text(self) -> str:
+        """The line ``hil simulate`` prints."""
+        return (f"{self.path}: {len(self.channels)} channels × {self.samples} samples ({self.duration:g} s), "
+                f"S = {self.scale_factor:.6f}")
+
     def summary(self) -> dict:
         return {"path": self.path, "samples": self.samples, "channels": list(self.channels),
                 "duration_s": self.duration, "scale_factor": self.scale_factor}

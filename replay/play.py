@@ -29,6 +29,14 @@ class ReplayResult:
     finalized: bool
     broken_pipe: bool = False  # the reader of the text stream went away
 
+    def text(self, fmt: str | None = None) -> str:
+        """The line ``hil replay`` prints (on stderr after streaming as ``fmt``)."""
+        if fmt:
+            return f"{self.path}: streamed {self.channel_samples} channel-samples in {self.blocks} blocks as {fmt}"
+        rate = self.log_seconds / self.wall_seconds if self.wall_seconds > 0 else float("inf")
+        return (f"{self.path}: replayed {self.blocks} blocks, {self.channel_samples} channel-samples, "
+                f"{self.log_seconds:.3f} s of log in {self.wall_seconds:.3f} s ({rate:.1f}× real time)")
+
     def summary(self) -> dict:
         return {"version": 1, "path": self.path, "blocks": self.blocks, "channel_samples": self.channel_samples,
                 "log_seconds": self.log_seconds, "wall_seconds": self.wall_seconds, "finalized": self.finalized}

@@ -1,0 +1,131 @@
+"""What every ``hil`` command shares: option decorators, JSON printing, and the
+mapping of errors to exit codes and one line of text (DESIGN.md §8, §10).
+
+Light on purpose (click and the standard library only), so ``hil --help``
+stays fast: cli.py imports it at the top.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import warnings
+
+import click
+
+from hil.errors import HilError
+
+#: Range of ``replay --speed``: slower than 1/1000 or faster than 1e6 × real time is
+#: a typo (a pause of hours per block, or no pacing at all: use --max).
+SPEED_RANGE = (1e-3, 1e6)
+
+
+def print_json(obj) -> None:
+    from hil.paths import strict_json
+
+    click.echo(json.dumps(strict_json(obj), indent=2, sort_keys=False, allow_nan=False))
+
+
+def json_option(help_text: str = "Print a JSON summary (docs/cli-json.md)."):
+    """``--json`` (the flag ``as_json``)."""
+    return click.option("--json", "as_json", is_flag=True, help=help_text)
+
+
+def out_option(help_text: str, **kw):
+    """``-o/--out`` (``out``), a required file path unless ``kw`` says otherwise."""
+    kw.setdefault("type", click.Path(dir_okay=False))
+    return click.option("-o", "--out", "out", required=kw.pop("required", True), help=help_text, **kw)
+
+
+def topic_option(f):
+    """``--topic T`` (repeatable), ``--stamp``, ``--as-array``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
+    f = click.option("--as-array", "as_array", default=None,
+                     help="ROS 2 bag input: read the topics as the devices of one array NAME, rows matched by stamp.")(f)
+    f = click.option("--stamp", type=click.Choice(["header", "log"]), default="header", show_default=True,
+                     help="ROS 2 bag input: sample time from header.stamp or the log time.")(f)
+    return click.option("--topic", "topics", multiple=True,
+                        help="ROS 2 bag input: read this sensor_msgs/msg/Imu topic (repeatable; default: all).")(f)
+
+
+def duration(ctx, param, value):
+    """Option callback: ``10s``, ``5m``, ``2h`` → seconds (hil.units.parse_duration)."""
+    if value is None:
+        return None
+    from hil.units import parse_duration
+
+    return parse_duration(value, f"--{param.name}")
+
+
+def speed(ctx, param, value):
+    """Option callback: a replay speed within :data:`SPEED_RANGE`."""
+    if not (math.isfinite(value) and SPEED_RANGE[0] <= value <= SPEED_RANGE[1]):
+        raise click.BadParameter(f"{value!r}: must be a number within {SPEED_RANGE[0]:g} .. {SPEED_RANGE[1]:g} "
+                                 "(--max for no pacing)")
+    return value
+
+
+def output_arg(argv) -> str | None:
+    """The ``-o``/``--out`` value of a command line: the file a failed write was writing."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    for i, a in enumerate(args):
+        if a in ("-o", "--out") and i + 1 < len(args):
+            return args[i + 1]
+        if a.startswith("--out="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def run(group: click.Group, argv: list[str] | None = None) -> int:
+    """Run ``group`` on ``argv`` and return the exit code (DESIGN.md §8).
+
+    Every failure is one line on stderr. Numeric RuntimeWarnings raised on the
+    way are held back: after a failure only the error line is printed, after a
+    success each distinct warning is one ``hil: warning:`` line.
+    """
+    code = 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default", RuntimeWarning)
+        try:
+            rv = group.main(args=argv, prog_name="hil", standalone_mode=False)
+            code = rv if isinstance(rv, int) else 0
+        except click.exceptions.Abort:
+            click.echo("hil: aborted", err=True)
+            code = 130
+        except click.exceptions.Exit as e:
+            code = e.exit_code
+        except click.ClickException as e:
+            ctx = getattr(e, "ctx", None)
+            where = ctx.command_path if ctx is not None else "hil"
+            click.echo(f"{where}: error: {one_line(e.format_message())} (see {where} --help)", err=True)
+            code = e.exit_code
+        except HilError as e:
+            click.echo(f"hil: error: {one_line(e)}", err=True)
+            code = e.exit_code
+        except OSError as e:
+            from hil.paths import DISK_ERRNOS
+
+            name = e.filename if e.filename is not None else output_arg(argv)
+            where = f"{name}: " if name is not None else ""
+            click.echo(f"hil: error: {where}{one_line(e.strerror or e)}", err=True)
+            # a full disk or an I/O error is a device failure; a path that cannot be used is bad usage
+            code = 3 if e.errno in DISK_ERRNOS or e.filename is None else 2
+        except KeyboardInterrupt:
+            click.echo("hil: interrupted", err=True)
+            code = 130
+        if code == 0:
+            seen = set()
+            for w in caught:
+                text = one_line(w.message)
+                if issubclass(w.category, RuntimeWarning) and text not in seen:
+                    seen.add(text)
+                    click.echo(f"hil: warning: {text}", err=True)
+    return code
+
+
+__all__ = ["SPEED_RANGE", "duration", "json_option", "one_line", "out_option", "output_arg", "print_json", "run",
+           "speed", "topic_option"]
