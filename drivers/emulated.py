@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import errno
 import math
-import time
 from ctypes import memmove
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Sequence

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import errno
 import math
-import time
 from dataclasses import dataclass, field, replace
 from typing import Iterator, Sequence
 
