@@ -11,50 +11,12 @@ config or input file · 3 device or transport failure.
 
 from __future__ import annotations
 
-import json
 import sys
 
 import click
 
-from hil.errors import HilError
-
-
-def _print_json(obj) -> None:
-    from hil.paths import strict_json
-
-    click.echo(json.dumps(strict_json(obj), indent=2, sort_keys=False, allow_nan=False))
-
-
-def _topic_option(f):
-    """``--topic T`` (repeatable), ``--stamp``, ``--as-array``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
-    f = click.option("--as-array", "as_array", default=None,
-                     help="ROS 2 bag input: read the topics as the devices of one array NAME, rows matched by stamp.")(f)
-    f = click.option("--stamp", type=click.Choice(["header", "log"]), default="header", show_default=True,
-                     help="ROS 2 bag input: sample time from header.stamp or the log time.")(f)
-    return click.option("--topic", "topics", multiple=True,
-                        help="ROS 2 bag input: read this sensor_msgs/msg/Imu topic (repeatable; default: all).")(f)
-
-
-def _duration(ctx, param, value):
-    if value is None:
-        return None
-    from hil.units import parse_duration
-
-    return parse_duration(value, f"--{param.name}")
-
-
-#: Range of ``replay --speed``: slower than 1/1000 or faster than 1e6 × real time is
-#: a typo (a pause of hours per block, or no pacing at all: use --max).
-SPEED_RANGE = (1e-3, 1e6)
-
-
-def _speed(ctx, param, value):
-    import math
-
-    if not (math.isfinite(value) and SPEED_RANGE[0] <= value <= SPEED_RANGE[1]):
-        raise click.BadParameter(f"{value!r}: must be a number within {SPEED_RANGE[0]:g} .. {SPEED_RANGE[1]:g} "
-                                 "(--max for no pacing)")
-    return value
+from hil.console import duration as _duration, json_option as _json_option, out_option as _out_option  # noqa: I001
+from hil.console import print_json as _print_json, run, speed as _speed, topic_option as _topic_option
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -72,26 +34,10 @@ def cli() -> None:
               help="Folder for the outputs.")
 def demo(out_dir: str) -> None:
     """The main job on emulated devices: record an emulated 16-gyro array, fuse, report; then the seed scenario."""
-    from pathlib import Path
+    from fusion.demo import run_demo
 
-    from fusion.demo import DEMO_GYROS, add_to_report, record_static, seed_comparison, summary_lines
-    from fusion.report_run import run_report
-    from hil.model_report import model_report
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    rep = model_report(out / "model")
-    click.echo(f"model: S = {rep['scale_factor']:.6f}; seed §13 plots in {out / 'model'}")
-    res, run, scenario = record_static(out)
-    click.echo(f"recorded {res.duration_s:g} s of {DEMO_GYROS} emulated gyros ({scenario.name} scenario, "
-               f"{scenario.sample_rate:g} Hz) with online fusion (ratekf) -> {run}")
-    report_dir = out / "report"
-    rep, files, _ = run_report(str(run), report_dir)
-    seed = seed_comparison(out / "seed")
-    add_to_report(files["html"], seed)
-    for line in summary_lines(rep, seed):
+    for line in run_demo(out_dir):
         click.echo(line)
-    click.echo(f"report: {files['html']}")
 
 
 @cli.command()
@@ -103,10 +49,7 @@ def model(out_dir: str | None, as_json: bool) -> None:
     from hil.model_report import format_text, model_report
 
     report = model_report(out_dir)
-    if as_json:
-        _print_json(report)
-    else:
-        click.echo(format_text(report))
+    _print_json(report) if as_json else click.echo(format_text(report))
 
 
 @cli.command()
@@ -117,22 +60,16 @@ def model(out_dir: str | None, as_json: bool) -> None:
 @click.option("--seed", type=click.IntRange(0, 2**63 - 1), default=0, show_default=True,
               help="Seed of every random draw.")
 @click.option("--states", is_flag=True, help="Also log the truth model's nine states per channel.")
-@click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap or RUN.csv.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+@_out_option("RUN.mcap or RUN.csv.")
+@_json_option("Print a JSON summary.")
 def simulate(scenario: str, duration: float, gyros: int | None, seed: int, states: bool, out: str,
              as_json: bool) -> None:
     """Emulated recording with no transport, virtual clock, truth Ω logged too."""
-    from hil.paths import check_output
-    from hil.scenario import load_scenario
-    from hil.simulate import simulate as run
+    from hil.simulate import run_simulate
 
-    check_output(out, [scenario])
-    res = run(load_scenario(scenario), duration, out, gyros=gyros, seed=seed, states=states)
-    if as_json:
-        _print_json({"version": 1, **res.summary()})
-    else:
-        click.echo(f"{res.path}: {len(res.channels)} channels × {res.samples} samples "
-                   f"({res.duration:g} s), S = {res.scale_factor:.6f}")
+    res = run_simulate(scenario, duration, out, gyros=gyros, seed=seed, states=states)
+    _print_json({"version": 1, **res.summary()}) if as_json else click.echo(res.text())
+
 
 @cli.command()
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
@@ -237,75 +174,21 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
 @click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
 @click.option("--live-wait", default=None, callback=_duration,
               help="With --live: wait up to this long for a client to subscribe before streaming.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+@_json_option("Print a JSON summary.")
 @_topic_option
 def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to, fmt, as_json: bool,
            topics, stamp, as_array, live: str | None = None, live_allow_remote: bool = False,
            live_wait: float | None = None) -> None:
     """Re-emit a log's SampleBlocks in log-time order, paced at --speed (or --max)."""
-    import time
-
     from hil.errors import BadInput
-    from replay.ros2_import import open_log
+    from replay.play import replay as run_replay
 
-    if t_from is not None and t_to is not None and t_to <= t_from:
-        raise BadInput(f"--to {t_to:g} s must be after --from {t_from:g} s")
     if fmt and as_json:
         raise BadInput("--format streams samples to stdout; --json prints a summary: use one")
-    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
-        first = next(iter(r.messages()), None)
-        if first is None:
-            raise BadInput(f"{run}: no messages")
-        t0 = None if t_from is None else first.log_time + int(round(t_from * 1e9))
-        t1 = None if t_to is None else first.log_time + int(round(t_to * 1e9))
-        chans = [c.strip() for c in channels.split(",")] if channels else None
-        blocks = samples = 0
-        span = [None, None]
-        view = _live_view(live, live_allow_remote)
-        if view is not None:
-            view.announce([array] if array else r.arrays())
-            if live_wait:
-                view.wait_for_client(live_wait)
-        wall = time.monotonic()
-        stream = None
-        if fmt:
-            from replay.stream import SampleStream
-
-            if fmt == "csv" and array is None and len(r.arrays()) > 1:
-                raise BadInput(f"{run}: --format csv streams one array; name one with --array "
-                               f"({', '.join(r.arrays())})")
-            stream = SampleStream(sys.stdout, fmt)
-        it = r.blocks(array, chans, t0, t1, speed=None if as_fast else speed)
-        if view is not None:
-            it = view.tee(it, r.events(t0, t1))
-        for b in it:
-            if stream is not None:
-                try:
-                    stream.write(b)
-                except BrokenPipeError:  # the reader of the pipe is gone (e.g. `| head`)
-                    import os
-
-                    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-                    return
-            blocks += 1
-            samples += b.n * len(b.channels)
-            span[0] = int(b.t_ns[0]) if span[0] is None else span[0]
-            span[1] = int(b.t_ns[-1])
-        wall = time.monotonic() - wall
-        if view is not None:
-            view.close()
-    log_s = (span[1] - span[0]) / 1e9 if blocks else 0.0
-    summary = {"version": 1, "path": run, "blocks": blocks, "channel_samples": samples,
-               "log_seconds": log_s, "wall_seconds": wall, "finalized": r.finalized}
-    if fmt:
-        click.echo(f"{run}: streamed {samples} channel-samples in {blocks} blocks as {fmt}", err=True)
-        return
-    if as_json:
-        _print_json(summary)
-    else:
-        click.echo(f"{run}: replayed {blocks} blocks, {samples} channel-samples, {log_s:.3f} s of log "
-                   f"in {wall:.3f} s ({log_s / wall if wall > 0 else float('inf'):.1f}× real time)")
+    res = run_replay(run, array=array, channels=channels, t_from=t_from, t_to=t_to, speed=None if as_fast else speed,
+                     fmt=fmt, view=_live_view(live, live_allow_remote), live_wait=live_wait, topics=topics,
+                     stamp=stamp, as_array=as_array)
+    _print_json(res.summary()) if as_json else res.broken_pipe or click.echo(res.text(fmt), err=bool(fmt))
 
 
 @cli.command()
@@ -704,13 +587,11 @@ def _record_clock(option: str | None, bench) -> str:
     return option or bench.emulation.clock
 
 
-def _record_metadata(sources, kind: str) -> dict:
-    meta = {"bench": {"clock": kind, "sources": ",".join(getattr(s, "name", "?") for s in sources)}}
-    for s in sources:
-        hub = getattr(s, "_truth", None)
-        if hub is not None and hasattr(hub, "describe"):
-            meta["emulation"] = hub.describe()
-    return meta
+def _record_metadata(sources, kind: str):
+    from hil.metadata import Bench, RunMetadata
+
+    emulation = [e for e in (s.emulation() for s in sources) if e is not None]
+    return RunMetadata(bench=Bench(kind, tuple(s.name for s in sources)), emulation=(emulation or [None])[-1])
 
 
 def _scan_options(f):
@@ -848,68 +729,9 @@ def warm(as_json: bool) -> None:
                f"({', '.join(dirs)})")
 
 
-def _output_arg(argv) -> str | None:
-    """The ``-o``/``--out`` value of a command line: the file a failed write was writing."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    for i, a in enumerate(args):
-        if a in ("-o", "--out") and i + 1 < len(args):
-            return args[i + 1]
-        if a.startswith("--out="):
-            return a.split("=", 1)[1]
-    return None
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
-
-
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: runs the CLI and maps errors to exit codes.
-
-    Every failure is one line on stderr (DESIGN.md §8). Numeric RuntimeWarnings
-    raised on the way are held back: after a failure only the error line is
-    printed, after a success each distinct warning is one ``hil: warning:`` line.
-    """
-    import warnings
-
-    code = 0
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("default", RuntimeWarning)
-        try:
-            rv = cli.main(args=argv, prog_name="hil", standalone_mode=False)
-            code = rv if isinstance(rv, int) else 0
-        except click.exceptions.Abort:
-            click.echo("hil: aborted", err=True)
-            code = 130
-        except click.exceptions.Exit as e:
-            code = e.exit_code
-        except click.ClickException as e:
-            ctx = getattr(e, "ctx", None)
-            where = ctx.command_path if ctx is not None else "hil"
-            click.echo(f"{where}: error: {_one_line(e.format_message())} (see {where} --help)", err=True)
-            code = e.exit_code
-        except HilError as e:
-            click.echo(f"hil: error: {_one_line(e)}", err=True)
-            code = e.exit_code
-        except OSError as e:
-            from hil.paths import DISK_ERRNOS
-
-            name = e.filename if e.filename is not None else _output_arg(argv)
-            where = f"{name}: " if name is not None else ""
-            click.echo(f"hil: error: {where}{_one_line(e.strerror or e)}", err=True)
-            # a full disk or an I/O error is a device failure; a path that cannot be used is bad usage
-            code = 3 if e.errno in DISK_ERRNOS or e.filename is None else 2
-        except KeyboardInterrupt:
-            click.echo("hil: interrupted", err=True)
-            code = 130
-        if code == 0:
-            seen = set()
-            for w in caught:
-                text = _one_line(w.message)
-                if issubclass(w.category, RuntimeWarning) and text not in seen:
-                    seen.add(text)
-                    click.echo(f"hil: warning: {text}", err=True)
-    sys.exit(code)
+    """Console entry point: runs the CLI, maps errors to exit codes and one line on stderr (hil.console.run)."""
+    sys.exit(run(cli, argv))
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import errno
 import math
-import time
 from ctypes import memmove
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Sequence
@@ -37,6 +36,7 @@ from drivers import chips as _chips
 from drivers.chips import ChipSpec, MuxSpec
 from drivers.budget import combined_bits, read_bits, receive_bits, write_bits
 from drivers.config import BenchConfig, load_bench
+from hil.clock import RealClock, VirtualClock  # the bus's clock (re-exported: drivers.emulated API)
 from hil.errors import BadInput
 
 I2C_SMBUS_BLOCK_MAX = 32  # smbus2 / Linux i2c-dev limit for block reads
@@ -46,69 +46,6 @@ __all__ = [
     "VirtualClock", "RealClock", "FunctionSource", "Faults", "EmulatedGyro", "EmulatedMux",
     "EmulatedBus", "BRINGUP_NS", "bench_clock", "clock_kind", "emulated_buses", "model_hub",
 ]
-
-
-# =========================================================================== clocks
-
-
-class VirtualClock:
-    """A deterministic clock in ns, advanced explicitly.
-
-    ``per_transaction_ns`` is added on every bus transaction (0: the bus is
-    infinitely fast and time moves only by :meth:`advance`/:meth:`sleep_until`).
-    """
-
-    virtual = True
-
-    def __init__(self, start_ns: int = 0, per_transaction_ns: int = 0):
-        self.t = int(start_ns)
-        self.per_transaction_ns = int(per_transaction_ns)
-
-    def now_ns(self) -> int:
-        return self.t
-
-    def advance(self, dt_ns: int) -> int:
-        self.t += int(dt_ns)
-        return self.t
-
-    def sleep_until(self, t_ns: int) -> None:
-        if t_ns > self.t:
-            self.t = int(t_ns)
-
-    def sleep(self, dt_ns: int) -> None:
-        self.t += max(0, int(dt_ns))
-
-    def tick(self) -> int:
-        self.t += self.per_transaction_ns
-        return self.t
-
-
-class RealClock:
-    """Host time (``time.monotonic_ns``) relative to construction, starting at ``start_ns``."""
-
-    virtual = False
-
-    def __init__(self, start_ns: int = 0):
-        self._t0 = time.monotonic_ns() - int(start_ns)
-
-    def now_ns(self) -> int:
-        return time.monotonic_ns() - self._t0
-
-    def advance(self, dt_ns: int) -> int:  # real time cannot be pushed
-        self.sleep(dt_ns)
-        return self.now_ns()
-
-    def sleep_until(self, t_ns: int) -> None:
-        dt = t_ns - self.now_ns()
-        if dt > 0:
-            time.sleep(dt / 1e9)
-
-    def sleep(self, dt_ns: int) -> None:
-        if dt_ns > 0:
-            time.sleep(dt_ns / 1e9)
-
-    def tick(self) -> int:
-        return self.now_ns()
 
 
 # =========================================================================== sources
@@ -864,7 +801,7 @@ class EmulatedBus:
     def _t(self, bits: int) -> int:
         """Time of a transaction of ``bits`` SCL periods (the bus busy for them)."""
         self.transactions += 1
-        t = self.clock.tick()
+        t = self.clock.transaction()
         if self._timed:
             before = self.bus_bits * 1_000_000_000 // self.clock_hz
             self.bus_bits += bits

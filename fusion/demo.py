@@ -48,8 +48,10 @@ def record_static(out_dir: str | Path, *, seconds: float = DEMO_SECONDS, gyros: 
     """Record the demo's static array into ``out_dir/demo.mcap``; returns (recorder result, path, scenario)."""
     from fusion.online import FusionSink
     from hil.emulator import ArraySource, EmulatedArray
+    from hil.metadata import RunMetadata
     from hil.recorder import VirtualClock, record
     from hil.scenario import load_scenario
+    from hil.simulate import simulation_metadata
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -58,7 +60,7 @@ def record_static(out_dir: str | Path, *, seconds: float = DEMO_SECONDS, gyros: 
     src = ArraySource(EmulatedArray(scenario, gyros=gyros, seed=seed))
     res = record([src], run, seconds, clock=VirtualClock(1_000_000_000), sinks=[FusionSink("ratekf")],
                  config_text=scenario.text, config_name="scenario.toml",
-                 metadata={"simulation": {"scenario": scenario.name, "seed": str(seed), "settle_s": "0"}})
+                 metadata=RunMetadata(simulation=simulation_metadata(src.emu, seed, settle_s=0.0)))
     return res, run, scenario
 
 
@@ -199,3 +201,23 @@ and ripple); the EKF's x̂6 carries no demodulator lag and can go below it. {htm
     text = page.read_text()
     cut = text.rfind("</body>")
     page.write_text(text[:cut] + section + text[cut:] if cut >= 0 else text + section)
+
+
+def run_demo(out_dir: str | Path):
+    """``hil demo``: the model's plots, the static record with online fusion, its report (the
+    ``hil report`` pipeline, fusion.report_run), the seed comparison; yields the lines to print."""
+    from fusion.report_run import run_report
+    from hil.model_report import model_report
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = model_report(out / "model")
+    yield f"model: S = {rep['scale_factor']:.6f}; seed §13 plots in {out / 'model'}"
+    res, run, scenario = record_static(out)
+    yield (f"recorded {res.duration_s:g} s of {DEMO_GYROS} emulated gyros ({scenario.name} scenario, "
+           f"{scenario.sample_rate:g} Hz) with online fusion (ratekf) -> {run}")
+    rep, files, _ = run_report(str(run), out / "report")
+    seed = seed_comparison(out / "seed")
+    add_to_report(files["html"], seed)
+    yield from summary_lines(rep, seed)
+    yield f"report: {files['html']}"

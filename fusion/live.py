@@ -35,6 +35,7 @@ import numpy as np
 from hil.block import EstimateBlock, SampleBlock
 from hil.errors import BadInput
 from hil.progress import WatchedSource
+from hil.protocols import Sink
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -423,7 +424,7 @@ def _listener(subscribed: threading.Event):
     return Listener()
 
 
-class LiveSink:
+class LiveSink(Sink):
     """A recorder sink (hil.recorder) that publishes each block on a :class:`LiveView`
     and passes it to an inner sink (a fusion sink), whose estimates it publishes and returns."""
 
@@ -439,7 +440,7 @@ class LiveSink:
         return out
 
     def flush(self) -> list[EstimateBlock]:
-        out = list(getattr(self.inner, "flush", lambda: [])()) if self.inner is not None else []
+        out = list(self.inner.flush()) if self.inner is not None else []
         for est in out:
             self.view.publish_estimate(est)
         self.view.flush()

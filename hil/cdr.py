@@ -3,8 +3,8 @@
 * the message definitions embedded in every log (``SAMPLE_BLOCK_MSG`` ...), as
   ROS 2 ``.msg`` text with their dependencies appended the way rosbag2 stores
   them (:func:`ros2msg_text`);
-* the decoded message types (:class:`RateBlock`, :class:`Event`,
-  :class:`StoredSamples`);
+* the decoded message types (:class:`RateBlock`, :class:`StoredSamples`;
+  events decode to :class:`hil.events.Event`);
 * a numpy CDR encoder and decoder for those fixed layouts: one ``tobytes`` per
   array on the way out (:class:`CdrWriter`), zero-copy ``np.frombuffer`` views
   on the way in (:class:`CdrReader`).
@@ -25,6 +25,7 @@ from typing import Iterable
 import numpy as np
 
 from hil.block import EstimateBlock, SampleBlock
+from hil.events import Event
 
 #: Version of the gyrobench log layout (topics + the schemas below).
 FORMAT_VERSION = 1
@@ -144,17 +145,6 @@ class RateBlock:
     @property
     def n(self) -> int:
         return int(self.t_ns.shape[0])
-
-
-@dataclass(frozen=True)
-class Event:
-    """A fault or bench event (``/events``, rcl_interfaces/msg/Log)."""
-
-    t_ns: int
-    kind: str
-    text: str
-    level: str = "warn"
-    source: str = ""
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,9 @@ import numpy as np
 from hil.block import EstimateBlock, SampleBlock
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, FORMAT_VERSION, LEVELS, LOG_TYPE, MESSAGE_ENCODING,
                      RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE, SCHEMA_ENCODING, SCHEMAS, STORED_UNITS,
-                     Event, estimate_parts, event_parts, rate_parts, sample_parts)
+                     estimate_parts, event_parts, rate_parts, sample_parts)
 from hil.errors import BadInput
+from hil.events import Event
 from hil.mcap import DEFAULT_CHUNK_BYTES, McapFileWriter
 
 PROFILE = "ros2"

@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 import time
 
+from hil.protocols import Source
+
 
 class Progress:
     def __init__(self, total: float, label: str, unit: str = "", *, stream=None, enabled: bool | None = None):
@@ -62,16 +64,14 @@ def _si(x: float) -> str:
 # --------------------------------------------------------------------------- recording meter
 
 
-class WatchedSource:
+class WatchedSource(Source):
     """A recorder source forwarded unchanged, with :meth:`observe` called on what
     each ``poll`` returns (a progress meter, a live view).
 
-    Forwards ``name``, ``devices``, ``poll``, ``take_truth``, ``close`` and the
-    optional recorder-source methods ``limit``, ``drain``, ``loss_counters``
-    when the wrapped source has them.
+    Forwards ``name`` and every :class:`hil.protocols.Source` method. A wrapped
+    object that has only ``devices``/``poll``/``close`` (any poll-able source)
+    gets the protocol's defaults for the optional ones.
     """
-
-    _OPTIONAL = ("limit", "drain", "loss_counters")
 
     def __init__(self, source) -> None:
         self.source = source
@@ -79,6 +79,9 @@ class WatchedSource:
 
     def observe(self, blocks, events, now_ns: int) -> None:  # pragma: no cover - overridden
         """Called with each poll's blocks and events before they go on."""
+
+    def _optional(self, method: str):
+        return getattr(self.source, method, None) or getattr(Source, method).__get__(self)
 
     def devices(self):
         return self.source.devices()
@@ -89,16 +92,22 @@ class WatchedSource:
         return blocks, events
 
     def take_truth(self):
-        take = getattr(self.source, "take_truth", None)
-        return take() if take is not None else []
+        return self._optional("take_truth")()
+
+    def limit(self, duration_ns: int) -> None:
+        self._optional("limit")(duration_ns)
+
+    def drain(self, end_ns: int):
+        return self._optional("drain")(end_ns)
+
+    def emulation(self):
+        return self._optional("emulation")()
+
+    def loss_counters(self):
+        return self._optional("loss_counters")()
 
     def close(self) -> None:
         self.source.close()
-
-    def __getattr__(self, name: str):
-        if name in self._OPTIONAL:
-            return getattr(self.source, name)
-        raise AttributeError(name)
 
 
 class MeteredSource(WatchedSource):

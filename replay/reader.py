@@ -24,10 +24,11 @@ from typing import Iterator
 import numpy as np
 
 from hil.block import EstimateBlock, SampleBlock, concat
-from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE, CdrError, Event,
+from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE, CdrError,
                      RateBlock, StoredSamples, decode_estimate_block, decode_event, decode_rate_block,
                      decode_sample_block)
 from hil.errors import BadInput
+from hil.events import Event
 from hil.log import EVENTS_TOPIC, TRUTH_TOPIC, metadata_kind, sample_topic
 from hil.mcap import Channel, McapError, McapFile, Op, parse_channel, parse_message, parse_schema
 

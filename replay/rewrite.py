@@ -2,9 +2,10 @@
 
 ``rewrite(in_path, out_path, sinks)`` copies the sample blocks, truth, events,
 metadata and attachments of a log into a new one, handing every sample block
-to each sink (``process(block) -> [EstimateBlock]``, then ``flush()``) and
-logging what they return. ``hil fuse`` is this with a fusion sink. Memory
-stays bounded: blocks are streamed.
+to each sink (hil.protocols.Sink: ``process(block) -> [EstimateBlock]``, then
+``flush()``) and logging what they return — the recorder's own loop
+(hil.recorder.Pipeline). ``hil fuse`` is this with a fusion sink. Memory stays
+bounded: blocks are streamed.
 """
 
 from __future__ import annotations
@@ -12,6 +13,9 @@ from __future__ import annotations
 import heapq
 
 from hil.log import LogWriter, metadata_kind
+from hil.paths import distinct_output
+from hil.recorder import Pipeline
+from replay.ros2_import import open_log
 
 
 def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header",
@@ -21,23 +25,22 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
     Estimates already in the log are kept, except those of ``drop_methods``
     (the methods the sinks compute again). ``in_path`` may be a ROS 2 IMU bag
     (``topics``/``stamp``/``as_array``: replay.ros2_import.open_log)."""
-    from hil.paths import distinct_output
-    from replay.ros2_import import open_log
-
     distinct_output(in_path, out_path)
-    counts = {"blocks": 0, "samples": 0, "truth": 0, "events": 0, "estimates": 0}
+    truth = 0
     with open_log(in_path, topics, stamp=stamp, as_array=as_array) as r:
         meta = {name: md for name, md in r.metadata() if metadata_kind(name) not in ("device", "gyrobench")}
         atts = [(a["name"], a["data"], a["media_type"]) for a in r.attachments()]
         with LogWriter(out_path, devices=r.devices(), metadata=meta, attachments=atts) as w:
+            loop = Pipeline(w, sinks)
+
             def copy(item) -> None:
+                nonlocal truth
                 kind, x = item[1], item[2]
                 if kind == 0:
                     w.write_truth(x.t_ns, x.values, axes=x.axes, recv_ns=x.recv_ns)
-                    counts["truth"] += x.n
+                    truth += x.n
                 elif kind == 1:
-                    w.write_event(x.t_ns, x.kind, x.text, level=x.level, source=x.source)
-                    counts["events"] += 1
+                    loop.write((), (x,))
                 else:
                     w.write_estimate_block(x)
 
@@ -53,19 +56,10 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
                 while nxt is not None and nxt[0] <= block.t_ns[-1]:
                     copy(nxt)
                     nxt = next(others, None)
-                w.write_block(block)
-                counts["blocks"] += 1
-                counts["samples"] += block.n
-                for sink in sinks:
-                    for est in sink.process(block):
-                        w.write_estimate_block(est)
-                        counts["estimates"] += est.n
+                loop.write((block,))
             while nxt is not None:
                 copy(nxt)
                 nxt = next(others, None)
-            for sink in sinks:
-                for est in getattr(sink, "flush", lambda: [])():
-                    w.write_estimate_block(est)
-                    counts["estimates"] += est.n
-    counts["arrays"] = dict(info)
-    return counts
+            loop.flush()
+    return {"blocks": loop.blocks, "samples": sum(loop.samples.values()), "truth": truth,
+            "events": loop.events, "estimates": loop.estimates, "arrays": dict(info)}
