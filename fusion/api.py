@@ -26,8 +26,15 @@ the same rows block by block gives the same bits. Methods:
 
 Every estimate is a rate in rad/s. Settings common to all methods: ``mask``, ``calibration``, ``sigma`` or
 ``variances``, ``var_window``, ``var_method``, ``exclude_status``,
-``weights`` (for ekf/ratekf: the averaging in front of the filter). The rest go
-to the method (EKFSettings / RateKFSettings fields, ``engine`` for ekf).
+``weights`` (for ekf/ratekf: the averaging in front of the filter), ``fdi``
+(fault detection and isolation, fusion/fdi.py: True / a dict of
+``FDISettings`` fields / an ``FDISettings``; off by default in Python, on by
+default in the CLI). With FDI the channels it excludes are left out of every
+row they are excluded in, for every method (the filters then see the average
+of fewer channels with its larger variance σ²/n); ``FusionResult.mask`` holds
+the per-row mask and ``FusionResult.decisions`` the exclusions and
+re-admissions. The rest go to the method (EKFSettings / RateKFSettings fields,
+``engine`` for ekf).
 """
 
 from __future__ import annotations
@@ -36,10 +43,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.block import EstimateBlock, SampleBlock
+from hil.block import EstimateBlock, SampleBlock, Status
 from hil.errors import BadInput
 
 from fusion.average import DEFAULT_EXCLUDE, Averager, AverageOutput
+from fusion.fdi import MASKED, REASONS, ST_ADMITTED, ST_ONSET, ST_OUTLIERS, ST_WINDOWS, FDIMonitor, settings_from
 
 METHODS = ("raw", "average", "ivw", "ekf", "ratekf")
 
@@ -59,6 +67,8 @@ class FusionResult:
     flags: np.ndarray
     extra: dict[str, EstimateBlock] = field(default_factory=dict)
     diagnostics: dict = field(default_factory=dict)
+    mask: np.ndarray | None = None  # uint8[n, channels] FDI mask (fusion.fdi bits; 0: used), None without FDI
+    decisions: tuple = ()  # fusion.fdi.Decision: exclusions and re-admissions in these rows
 
 
 class Fuser:
@@ -75,6 +85,7 @@ class Fuser:
         self.units = units
         self.sample_rate = float(sample_rate)
         avg = {k: settings.pop(k) for k in list(settings) if k in _AVG_KEYS}
+        fdi = settings.pop("fdi", None)
         if method == "ivw":
             avg["weights"] = "ivw"
         elif method in ("average", "raw"):
@@ -92,6 +103,10 @@ class Fuser:
         if self.output not in ("x6", "x8"):
             raise BadInput(f"ekf output {self.output!r}: expected 'x6' or 'x8'")
         self.avg = Averager(channels, array=array, **avg)
+        self.fdi = None
+        fdi_settings = settings_from(fdi)
+        if fdi_settings is not None:
+            self.fdi = FDIMonitor(self.avg.channels, self.avg.groups, self.sample_rate, fdi_settings)
         self.filters = []
         if method == "ekf":
             if units != "z":
@@ -144,19 +159,46 @@ class Fuser:
         block = concat(self._held) if len(self._held) > 1 else self._held[0]
         self._held, self._held_rows = [], 0
         self.avg.estimate(block.values, block.status)
+        if self.fdi is not None:
+            w = self.avg.var_window  # the averager's variance window: the monitors' calibration rows
+            self.fdi.calibrate(*self.avg.prepare(block.values[:w], block.status[:w]))
         return self._run(block)
 
     # -- one ready block -------------------------------------------------------------
 
     def _run(self, block: SampleBlock) -> FusionResult:
-        t = block.t_ns
+        y, valid = self.avg.prepare(block.values, block.status)
+        if self.fdi is None:
+            return self._fuse(block.t_ns, y, valid)
+        stale = (block.status[:, self.avg.keep] & Status.STALE) != 0
+        m, decisions = self.fdi.process(y, valid, stale, block.t_ns)
+        res = self._fuse(block.t_ns, y, valid & (m == 0))
+        mask = np.full((block.n, len(self.avg.all_channels)), MASKED, np.uint8)
+        mask[:, self.avg.keep] = m
+        diag = dict(res.diagnostics, fdi=self.fdi_summary())
+        return FusionResult(res.estimates, res.flags, res.extra, diag, mask, tuple(decisions))
+
+    def fdi_summary(self) -> dict:
+        """The monitor's thresholds and counters (exclusions per test, outliers, rows at risk)."""
+        f = self.fdi
+        if f is None or f.thresholds is None:
+            return {}
+        per = {}
+        for j, ch in enumerate(f.channels):
+            st = f.stats[j]
+            per[ch] = {"admitted_rows": int(st[ST_ADMITTED]), "outliers": int(st[ST_OUTLIERS]),
+                       "windows": int(st[ST_WINDOWS]),
+                       "exclusions": {name: int(st[ST_ONSET[bit]]) for bit, name in REASONS.items()},
+                       "excluded": bool(f.excl[j])}
+        return {"thresholds": f.thresholds.as_dict(f.channels), "channels": per}
+
+    def _fuse(self, t, y, valid) -> FusionResult:
         axes = self.avg.axes
         if self.method in ("average", "ivw"):
-            a = self.avg.process(block.values, block.status)
+            a = self.avg.average(y, valid)
             k = self._inv_S
             return FusionResult(self._est(t, a.value * k, a.var * k * k), a.flags, {}, self._avg_diag(a))
         if self.method == "raw":
-            y, valid = self.avg._prepare(block.values, block.status)
             first = [int(g[0]) for g in self.avg.groups]
             v = np.where(valid[:, first], y[:, first], np.nan)
             var = np.broadcast_to(self.avg.sigma2[first], v.shape).copy()
@@ -166,8 +208,8 @@ class Fuser:
             flags = np.where(np.isnan(v), FLAG_NO_CHANNEL, 0).astype(np.uint8)
             k = self._inv_S
             return FusionResult(self._est(t, v * k, var * k * k), flags, {}, {"channels": [self.avg.channels[i] for i in first]})
-        a = self.avg.process(block.values, block.status)
-        n = block.n
+        a = self.avg.average(y, valid)
+        n = t.shape[0]
         value = np.empty((n, len(axes)))
         var = np.empty((n, len(axes)))
         flags = a.flags.copy()
@@ -189,7 +231,6 @@ class Fuser:
                         nis_n=[int(np.sum(np.isfinite(x))) for x in nis], S=self.filters[0].S)
             return FusionResult(self._est(t, value, var), flags, {other: self._est(t, v8, var8, other)}, diag)
         # ratekf
-        y, valid = self.avg._prepare(block.values, block.status)
         nis = []
         for i, (f, g) in enumerate(zip(self.filters, self.avg.groups)):
             if f.settings.measure == "channels":
@@ -221,7 +262,8 @@ class Fuser:
         if self.method == "ekf":
             other = "ekf_x8" if self.output == "x6" else "ekf_x6"
             extra[other] = self._est(np.empty(0, np.int64), e, e, other)
-        return FusionResult(est, np.empty((0, a), np.uint8), extra, {})
+        mask = None if self.fdi is None else np.empty((0, len(self.avg.all_channels)), np.uint8)
+        return FusionResult(est, np.empty((0, a), np.uint8), extra, {}, mask)
 
 
 def concat_results(parts: list[FusionResult]) -> FusionResult:
@@ -236,7 +278,10 @@ def concat_results(parts: list[FusionResult]) -> FusionResult:
 
     extra = {k: cat([p.extra[k] for p in parts]) for k in parts[0].extra}
     diag = next((p.diagnostics for p in reversed(parts) if p.diagnostics), {})
-    return FusionResult(cat([p.estimates for p in parts]), np.concatenate([p.flags for p in parts]), extra, diag)
+    masks = [p.mask for p in parts if p.mask is not None]
+    mask = np.concatenate(masks) if masks else None
+    return FusionResult(cat([p.estimates for p in parts]), np.concatenate([p.flags for p in parts]), extra, diag,
+                        mask, tuple(d for p in parts for d in p.decisions))
 
 
 def as_block(data, *, sample_rate: float | None = None, t_ns=None, channels=None, array: str = "",

@@ -241,7 +241,8 @@ class Averager:
     def ready(self) -> bool:
         return self.sigma2 is not None
 
-    def _prepare(self, values: np.ndarray, status: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def prepare(self, values: np.ndarray, status: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated values of the kept channels [rows, kept] and whether each sample is valid."""
         values = np.asarray(values, np.float64)
         if values.ndim != 2 or values.shape[1] != len(self.all_channels):
             raise BadInput(f"array {self.array!r}: expected values [rows, {len(self.all_channels)}], "
@@ -270,15 +271,15 @@ class Averager:
 
     def estimate(self, values: np.ndarray, status: np.ndarray | None = None) -> None:
         """Estimate the channel noise variances from the first ``var_window`` rows given, then freeze them."""
-        y, valid = self._prepare(values, status)
+        y, valid = self.prepare(values, status)
         self._estimate(y, valid)
 
     def process(self, values: np.ndarray, status: np.ndarray | None = None) -> AverageOutput:
         """Average a block of rows (the variances must be known: given, or :meth:`estimate` called)."""
         if self.sigma2 is None:
             raise RuntimeError("Averager.process before the noise variances are known (call estimate first)")
-        y, valid = self._prepare(values, status)
-        return self._average(y, valid)
+        y, valid = self.prepare(values, status)
+        return self.average(y, valid)
 
     def _empty(self) -> AverageOutput:
         a = len(self.axes)
@@ -291,7 +292,9 @@ class Averager:
             return np.ones(len(self.channels))
         return 1.0 / self.sigma2
 
-    def _average(self, y: np.ndarray, valid: np.ndarray) -> AverageOutput:
+    def average(self, y: np.ndarray, valid: np.ndarray) -> AverageOutput:
+        """Average prepared rows (:meth:`prepare`), leaving out the samples not ``valid``
+        (e.g. those a fault monitor masked)."""
         n, a = y.shape[0], len(self.axes)
         value = np.empty((n, a))
         var = np.empty((n, a))

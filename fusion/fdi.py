@@ -1,0 +1,444 @@
+"""Fault detection and isolation of the channels of a redundant gyro array (docs/fdi.md).
+
+Every channel of an axis measures the same rate, so the array's consensus — the
+median over the channels in use of the calibrated values — is a reference that
+one (or up to ⌊(N−1)/2⌋) bad channels cannot move far. Per channel i and row k
+the residual against it, normalised by the channel's calibrated residual level,
+
+    s_i[k] = (y_i[k] − med_j y_j[k] − o_i) / σ_i
+
+is white noise of unit variance while the channel is healthy (o_i and σ_i come
+from the calibration window: median and 1.4826·MAD of the residual). Five tests
+run on it and on the channel's own data, each with a documented false-alarm
+probability (docs/fdi.md §3):
+
+- DEAD:    the drivers flag the sample missing or faulty (status MISSING | FAULT,
+           NaN) for ``dead_time`` in a row;
+- STUCK:   the same value ``L`` times in a row (or status STALE), L from the
+           calibrated repeat probability; or a windowed residual variance
+           collapsed below the χ² lower quantile;
+- SPIKES:  |s| > ``spike_k`` (that sample alone is dropped from the average),
+           ``spike_count`` of them within ``spike_window`` exclude the channel;
+- STEP:    a two-sided CUSUM on s (Page 1954) tuned to a bias step of
+           ``step_min`` × the channel's 1 s Allan deviation, threshold h from the
+           in-control average run length 1/``p_step`` (Siegmund's approximation);
+           drifts cross it too, after the delay given in docs/fdi.md §4;
+- NOISE:   the residual variance over tumbling windows of ``noise_window``
+           against the calibrated one: an F test at ``p_noise``.
+
+An alarm excludes the channel at once; it is re-admitted after ``readmit``
+seconds with no alarm, no outlier, no invalid sample and both CUSUM sums below
+h/2 (hysteresis). The per-row, per-channel mask (0 = in use; otherwise the
+reason bits below) is the monitor's output: the averages leave masked samples
+out, so every fusion method follows it. The monitor is one numba kernel over a
+block with all its state carried in arrays between blocks: the same rows give
+the same mask whatever the block boundaries (online recording = replay).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from hil.errors import BadInput
+
+# Mask bits (uint8 per row and channel; 0: the sample is used).
+DEAD = 1
+STUCK = 2
+SPIKES = 4
+STEP = 8
+NOISE = 16
+OUTLIER = 32  # this one sample is an outlier (not a decision: the channel stays in)
+MASKED = 64  # left out by the user's static mask
+EXCLUDED = 128  # the channel is excluded (the lower bits say why)
+
+REASONS = {DEAD: "dead", STUCK: "stuck", SPIKES: "spikes", STEP: "step", NOISE: "noise"}
+#: Method name of the mask's topic: /fused/<array>/fdi_mask (docs/log-format.md).
+MASK_METHOD = "fdi_mask"
+#: Event kind of FDI decisions on /events.
+EVENT_KIND = "fdi"
+
+# Columns of the per-channel statistics counters (FDIMonitor.stats).
+ST_ADMITTED, ST_OUTLIERS, ST_WINDOWS = 0, 1, 2
+#: Column of the exclusion onsets caused by each test, in REASONS order.
+ST_ONSET = {DEAD: 3, STUCK: 4, SPIKES: 5, STEP: 6, NOISE: 7}
+_N_STATS = 8
+
+#: Residual scale from the median absolute deviation of a normal variable.
+_MAD_SCALE = 1.482602218505602
+#: Siegmund's correction of the CUSUM threshold for the overshoot of a normal
+#: random walk: b = h + 2·0.583 (Siegmund 1985, Sequential Analysis, §X.2).
+_OVERSHOOT = 1.166
+#: Block length (rows) of the long-run variance factor κ at calibration.
+_KAPPA_BLOCK = 32
+#: Trimming radius (MAD-sigmas) of the calibration's residual spread.
+_TRIM = 6.0
+
+
+@dataclass(frozen=True)
+class FDISettings:
+    """Thresholds of the monitors (docs/fdi.md §3 gives each false-alarm probability)."""
+
+    spike_k: float = 6.0  # |s| above this: an outlier sample (two-sided P = erfc(k/√2) per sample)
+    spike_count: int = 3  # outliers ...
+    spike_window: float = 0.01  # ... within this many seconds: SPIKES
+    step_min: float = 4.0  # bias step the CUSUM is tuned to, in units of the channel's 1 s Allan deviation
+    p_step: float = 1e-12  # CUSUM false alarms per sample and side (in-control ARL 1/p)
+    noise_window: float = 0.25  # s, tumbling windows of the variance test
+    p_noise: float = 1e-12  # false alarms per window and tail of the variance test
+    p_stuck: float = 1e-12  # probability of a healthy run of L repeats
+    dead_time: float = 0.005  # s of missing/faulty samples in a row: DEAD
+    readmit: float = 1.0  # s of healthy rows before a channel comes back
+
+    @classmethod
+    def from_dict(cls, d: dict | None, where: str = "fdi") -> "FDISettings":
+        d = dict(d or {})
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise BadInput(f"{where}: unknown key {unknown[0]!r} (keys: {', '.join(sorted(names))})")
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise BadInput(f"{where}.{k}: expected a positive number, got {v!r}")
+            out[k] = int(v) if k == "spike_count" else float(v)
+        s = cls(**out)
+        for k in ("p_step", "p_noise", "p_stuck"):
+            if not getattr(s, k) < 0.5:
+                raise BadInput(f"{where}.{k}: a false-alarm probability must be < 0.5, got {getattr(s, k)!r}")
+        if s.spike_count < 1:
+            raise BadInput(f"{where}.spike_count: expected at least 1, got {s.spike_count}")
+        return s
+
+    def replace(self, **changes) -> "FDISettings":
+        return replace(self, **changes)
+
+
+def settings_from(fdi) -> FDISettings | None:
+    """FDISettings from True/"on" (defaults), False/None/"off" (no FDI), a dict or FDISettings."""
+    if fdi is None or fdi is False or fdi == "off":
+        return None
+    if fdi is True or fdi == "on":
+        return FDISettings()
+    if isinstance(fdi, FDISettings):
+        return fdi
+    if isinstance(fdi, dict):
+        return FDISettings.from_dict(fdi)
+    raise BadInput(f"fdi: expected on, off or a table of settings, got {fdi!r}")
+
+
+# -- threshold formulas (docs/fdi.md §3–4) ----------------------------------------------
+
+
+def cusum_arl(drift: float, h: float) -> float:
+    """Siegmund's average run length of g = max(0, g + x − ν) to cross h, x ~ N(μ, 1), drift = μ − ν."""
+    b = h + _OVERSHOOT
+    if abs(drift) < 1e-12:
+        return b * b
+    u = 2.0 * drift * b
+    return (math.exp(-u) + u - 1.0) / (2.0 * drift * drift)
+
+
+def cusum_threshold(nu: float, arl0: float) -> float:
+    """The h whose in-control run length (x ~ N(0, 1), reference ν) is ``arl0`` samples."""
+    lo, hi = 0.0, 1.0
+    while cusum_arl(-nu, hi) < arl0:
+        lo, hi = hi, hi * 2.0
+    for _ in range(200):  # bisection: the run length grows monotonically with h
+        mid = 0.5 * (lo + hi)
+        if cusum_arl(-nu, mid) < arl0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-10 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def f_quantiles(p: float, d1, d2) -> tuple[np.ndarray, np.ndarray]:
+    """Upper and lower p-quantiles of the F(d1, d2) distribution, through the beta
+    distribution of d1·X/(d1·X + d2) (Abramowitz & Stegun 26.6.2)."""
+    from scipy.special import betaincinv, betainccinv
+
+    d1, d2 = np.asarray(d1, np.float64), np.asarray(d2, np.float64)
+    out = []
+    for u in (betainccinv(d1 / 2, d2 / 2, p), betaincinv(d1 / 2, d2 / 2, p)):
+        out.append(d2 * u / (d1 * (1.0 - u)))
+    return out[0], out[1]
+
+
+def ramp_delay(slope: float, nu: float, h: float) -> float:
+    """Samples from the start of a residual ramp μ[k] = slope·k (σ units) until the CUSUM reaches h:
+    g grows as Σ(slope·j − ν) once slope·k > ν, so slope·(k − k0)²/2 = h + overshoot, k0 = ν/slope."""
+    return nu / slope + math.sqrt(2.0 * (h + _OVERSHOOT) / slope)
+
+
+def repeat_run(p_repeat: float, p_fa: float) -> int:
+    """Repeats in a row that a healthy channel shows with probability ≤ p_fa (p_repeat per pair)."""
+    p = min(max(p_repeat, 1e-300), 0.5)
+    return max(2, int(math.ceil(math.log(p_fa) / math.log(p))))
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Calibrated per-channel levels and the thresholds in samples and σ units."""
+
+    offset: np.ndarray  # float64[c] residual median
+    inv_sigma: np.ndarray  # float64[c] 1/σ of the residual
+    kappa: np.ndarray  # float64[c] long-run variance factor (1 for white residuals)
+    stuck_run: np.ndarray  # int64[c] repeats in a row that mean STUCK
+    nu: float  # CUSUM reference (σ/√κ units)
+    h: float  # CUSUM threshold
+    noise_hi: np.ndarray  # float64[c] variance ratio above which NOISE
+    noise_lo: np.ndarray  # float64[c] variance ratio below which STUCK (collapsed)
+    noise_rows: int
+    spike_rows: int
+    dead_rows: int
+    readmit_rows: int
+
+    def as_dict(self, channels) -> dict:
+        return {"nu": self.nu, "h": self.h, "noise_rows": self.noise_rows, "spike_rows": self.spike_rows,
+                "dead_rows": self.dead_rows, "readmit_rows": self.readmit_rows,
+                "channels": {c: {"sigma": float(1.0 / s) if s > 0 else None, "offset": float(o),
+                                 "kappa": float(k), "stuck_run": int(r), "noise_hi": float(hi)}
+                             for c, s, o, k, r, hi in zip(channels, self.inv_sigma, self.offset, self.kappa,
+                                                          self.stuck_run, self.noise_hi)}}
+
+
+def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> np.ndarray:
+    """y minus the per-row median of the valid channels of its axis (NaN where invalid or < 3 valid)."""
+    r = np.full(y.shape, np.nan)
+    for g in groups:
+        yy = np.where(valid[:, g], y[:, g], np.nan)
+        ok = np.sum(valid[:, g], axis=1) >= 3
+        if ok.any():
+            med = np.nanmedian(yy[ok], axis=1)
+            r[np.ix_(ok, g)] = yy[ok] - med[:, None]
+    return r
+
+
+def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, settings: FDISettings) -> Thresholds:
+    """Thresholds from the calibration rows (robust statistics: a spike or a bad channel in the
+    window does not raise the others' levels)."""
+    c = y.shape[1]
+    r = consensus_residuals(y, valid, groups)
+    offset = np.zeros(c)
+    sigma = np.full(c, np.nan)
+    kappa_ch = np.full(c, np.nan)
+    excess_ch = np.full(c, np.nan)
+    for j in range(c):
+        col = r[:, j][np.isfinite(r[:, j])]
+        if col.size < 8:
+            continue
+        offset[j] = float(np.median(col))
+        dev = col - offset[j]
+        s0 = _MAD_SCALE * float(np.median(np.abs(dev)))
+        # The residual against a median is not normal near 0 (the middle channels
+        # set the median), so the MAD alone underestimates its spread; the RMS of
+        # the samples within 6 MAD-sigmas is consistent and still blind to spikes.
+        inner = dev[np.abs(dev) <= _TRIM * s0] if s0 > 0 else dev
+        sigma[j] = float(np.sqrt(np.mean(inner * inner))) if inner.size else 0.0
+        m = min(_KAPPA_BLOCK, col.size // 20)
+        if m >= 2 and sigma[j] > 0:
+            nb = col.size // m
+            means = np.clip(dev[: nb * m], -_TRIM * s0, _TRIM * s0).reshape(nb, m).mean(axis=1)
+            kappa_ch[j] = m * float(np.mean(means ** 2)) / sigma[j] ** 2
+            z = inner / sigma[j]
+            excess_ch[j] = float(np.mean(z ** 4)) - 3.0
+    good = np.isfinite(sigma) & (sigma > 0)
+    fallback = float(np.median(sigma[good])) if good.any() else 1.0
+    sigma = np.where(good, sigma, fallback)
+    kappa = np.ones(c)
+    excess = np.zeros(c)
+    for g in groups:
+        ex = excess_ch[g][np.isfinite(excess_ch[g])]
+        if ex.size:
+            excess[g] = max(0.0, float(np.median(ex)))
+        kc = kappa_ch[g][np.isfinite(kappa_ch[g])]
+        if kc.size:
+            # pooled over the axis; only a correlation seen beyond 3 standard errors counts
+            k_hat = float(np.median(kc))
+            nb = max(1, y.shape[0] // _KAPPA_BLOCK)
+            se = math.sqrt(2.0 / nb) / math.sqrt(kc.size)
+            kappa[g] = k_hat if k_hat > 1.0 + 3.0 * se else 1.0
+    # repeat probability per channel, with one pseudo-count each way
+    stuck_run = np.empty(c, np.int64)
+    for j in range(c):
+        col = y[:, j][valid[:, j]]
+        pairs = max(col.size - 1, 0)
+        reps = int(np.sum(col[1:] == col[:-1])) if pairs else 0
+        stuck_run[j] = repeat_run((reps + 1.0) / (pairs + 2.0), settings.p_stuck)
+    fs = float(sample_rate)
+    nu = 0.5 * settings.step_min / math.sqrt(fs)
+    h = cusum_threshold(nu, 1.0 / settings.p_step)
+    W = max(8, int(round(settings.noise_window * fs)))
+    # Satterthwaite: the sample variance of W correlated samples of excess kurtosis e
+    # has the spread of a χ² with 2/(2κ/(W−1) + e/W) degrees of freedom
+    # (the calibrated σ² is such a variance too: the ratio of the two is F-distributed)
+    dof = np.maximum(2.0 / (2.0 * kappa / (W - 1) + excess / W), 2.0)
+    ncal = max(int(np.median(np.sum(np.isfinite(r), axis=0))), 8)
+    dof_cal = np.maximum(2.0 / (2.0 * kappa / (ncal - 1) + excess / ncal), 2.0)
+    noise_hi, noise_lo = f_quantiles(settings.p_noise, dof, dof_cal)
+    return Thresholds(offset, 1.0 / sigma, kappa, stuck_run, nu, h, noise_hi, noise_lo, W,
+                      max(1, int(round(settings.spike_window * fs))),
+                      max(1, int(round(settings.dead_time * fs))),
+                      max(1, int(round(settings.readmit * fs))))
+
+
+# -- the kernel -------------------------------------------------------------------------
+
+
+def fdi_kernel():
+    """The compiled monitor kernel (loaded from the numba cache, or compiled, on first use)."""
+    from fusion.fdi_kernel import fdi_run
+
+    return fdi_run
+
+
+# -- the streaming monitor -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Decision:
+    """An exclusion or re-admission of one channel (logged on /events)."""
+
+    t_ns: int
+    channel: str
+    action: str  # "exclude" | "readmit"
+    reasons: tuple[str, ...]
+
+    def text(self) -> str:
+        why = f" ({', '.join(self.reasons)})" if self.reasons else ""
+        return f"{self.action} {self.channel}{why}"
+
+
+def reason_names(bits: int) -> tuple[str, ...]:
+    return tuple(name for bit, name in REASONS.items() if bits & bit)
+
+
+class FDIMonitor:
+    """Per-channel health monitors of one array, block by block (state carried between blocks).
+
+    ``channels``: the channels monitored (the averager's kept channels), ``groups``:
+    their column indices per axis. :meth:`calibrate` on the first rows, then
+    :meth:`process` each block: a uint8 mask [rows, channels] (0: in use)."""
+
+    def __init__(self, channels, groups, sample_rate: float, settings: FDISettings | None = None) -> None:
+        self.channels = tuple(channels)
+        self.settings = settings or FDISettings()
+        self.sample_rate = float(sample_rate)
+        self.groups = [np.asarray(g, np.int64) for g in groups]
+        self.gidx = np.concatenate(self.groups) if self.groups else np.empty(0, np.int64)
+        self.gstart = np.cumsum([0] + [len(g) for g in self.groups]).astype(np.int64)
+        c = len(self.channels)
+        self.thresholds: Thresholds | None = None
+        self.row = 0
+        self.excl = np.zeros(c, np.bool_)
+        self.reason = np.zeros(c, np.int64)
+        self.healthy = np.zeros(c, np.int64)
+        self.cp = np.zeros(c)
+        self.cn = np.zeros(c)
+        self.rep = np.zeros(c, np.int64)
+        self.last = np.full(c, np.nan)
+        self.dead = np.zeros(c, np.int64)
+        self.ring = np.full((c, self.settings.spike_count), -1, np.int64)
+        self.ringpos = np.zeros(c, np.int64)
+        self.ws = np.zeros(c)
+        self.ws2 = np.zeros(c)
+        self.wn = np.zeros(c, np.int64)
+        self.noise_flag = np.zeros(c, np.int64)
+        self.stats = np.zeros((c, _N_STATS), np.int64)
+
+    @property
+    def ready(self) -> bool:
+        return self.thresholds is not None
+
+    def calibrate(self, y: np.ndarray, valid: np.ndarray) -> None:
+        self.thresholds = calibrate(y, valid, self.groups, self.sample_rate, self.settings)
+
+    def process(self, y: np.ndarray, valid: np.ndarray, stale: np.ndarray, t_ns: np.ndarray
+                ) -> tuple[np.ndarray, list[Decision]]:
+        """The mask of a block's rows and the decisions taken in it."""
+        th = self.thresholds
+        if th is None:
+            raise RuntimeError("FDIMonitor.process before calibrate")
+        n, c = y.shape
+        mask = np.zeros((n, c), np.uint8)
+        if n == 0:
+            return mask, []
+        before = self.excl.copy()
+        fdi_kernel()(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_),
+                     np.ascontiguousarray(stale, np.bool_), self.gidx, self.gstart, th.offset, th.inv_sigma,
+                     1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,
+                     float(self.settings.spike_k), int(self.settings.spike_count), th.spike_rows, th.noise_rows,
+                     th.dead_rows, th.readmit_rows, self.row, self.excl, self.reason, self.healthy, self.cp,
+                     self.cn, self.rep, self.last, self.dead, self.ring, self.ringpos, self.ws, self.ws2,
+                     self.wn, self.noise_flag, self.stats, mask)
+        self.row += n
+        return mask, self._decisions(mask, before, t_ns)
+
+    def _decisions(self, mask: np.ndarray, before: np.ndarray, t_ns: np.ndarray) -> list[Decision]:
+        ex = (mask & EXCLUDED) != 0
+        prev = np.vstack([before[None, :], ex[:-1]])
+        rows, cols = np.nonzero(ex != prev)
+        out = []
+        for k, j in sorted(zip(rows.tolist(), cols.tolist())):
+            if ex[k, j]:
+                out.append(Decision(int(t_ns[k]), self.channels[j], "exclude", reason_names(int(mask[k, j]))))
+            else:
+                out.append(Decision(int(t_ns[k]), self.channels[j], "readmit", ()))
+        return out
+
+
+# -- reading the result back: intervals, delays ---------------------------------------------
+
+
+def excluded_intervals(t_ns: np.ndarray, mask: np.ndarray, channels) -> dict[str, list[dict]]:
+    """Per channel: the excluded intervals [start, end) in ns (end None: still excluded) and the reasons."""
+    ex = (np.asarray(mask) & EXCLUDED) != 0
+    out: dict[str, list[dict]] = {}
+    for j, ch in enumerate(channels):
+        col = ex[:, j]
+        if not col.any():
+            continue
+        d = np.diff(np.concatenate([[False], col, [False]]).astype(np.int8))
+        starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+        items = []
+        for a, b in zip(starts, ends):
+            bits = int(np.bitwise_or.reduce(mask[a:b, j]))
+            items.append({"start_ns": int(t_ns[a]), "end_ns": int(t_ns[b]) if b < len(t_ns) else None,
+                          "reasons": list(reason_names(bits))})
+        out[ch] = items
+    return out
+
+
+def detection_delays(intervals: dict[str, list[dict]], faults) -> list[dict]:
+    """For each injected fault (channel name, onset ns): the first exclusion at or after the onset.
+
+    ``faults``: (channel, onset_ns, kind) triples, e.g. from :func:`scenario_faults`."""
+    out = []
+    for ch, onset, kind in faults:
+        first = next((iv for iv in intervals.get(ch, []) if iv["end_ns"] is None or iv["end_ns"] > onset), None)
+        delay = None
+        if first is not None:
+            delay = max(0, first["start_ns"] - onset) / 1e9
+        out.append({"channel": ch, "kind": kind, "onset_s": onset / 1e9, "detected": first is not None,
+                    "delay_s": delay, "reasons": first["reasons"] if first else []})
+    return out
+
+
+def scenario_faults(scenario, channels) -> list[tuple[str, int, str]]:
+    """The fault truth of a scenario (hil.scenario.Scenario) as (channel name, onset ns, kind)."""
+    out = []
+    for f in scenario.faults:
+        name = channels[f.channel] if isinstance(f.channel, int) else f.channel
+        out.append((name, int(round(f.start * 1e9)), f.kind))
+    return out
+
+
+__all__ = ["FDISettings", "FDIMonitor", "Decision", "Thresholds", "calibrate", "settings_from", "cusum_arl",
+           "cusum_threshold", "ramp_delay", "repeat_run", "excluded_intervals", "detection_delays",
+           "scenario_faults", "consensus_residuals", "MASK_METHOD", "EVENT_KIND", "DEAD", "STUCK", "SPIKES",
+           "STEP", "NOISE", "OUTLIER", "MASKED", "EXCLUDED", "REASONS"]

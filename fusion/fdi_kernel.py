@@ -1,0 +1,171 @@
+"""The numba kernel of the channel monitors of fusion/fdi.py (docs/fdi.md §2–3).
+
+Imported on first use only (it loads numba). ``fdi_run`` walks a block row by
+row; every piece of state lives in the arrays passed in, so consecutive blocks
+give the bits of one long block. Mask bits and statistics columns are those of
+fusion/fdi.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _median(a, m):
+    # Wirth's selection of the k-th smallest in place, then the middle pair for even m
+    k = m // 2
+    lo, hi = 0, m - 1
+    while lo < hi:
+        x = a[k]
+        i, j = lo, hi
+        while True:
+            while a[i] < x:
+                i += 1
+            while x < a[j]:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+            if i > j:
+                break
+        if j < k:
+            lo = i
+        if k < i:
+            hi = j
+    med = a[k]
+    if m % 2 == 0:
+        lower = a[0]
+        for q in range(1, k):
+            if a[q] > lower:
+                lower = a[q]
+        med = 0.5 * (med + lower)
+    return med
+
+
+@njit(cache=True)
+def fdi_run(y, valid, stale, gidx, gstart, offset, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi,
+            noise_lo, nu, h, spike_k, spike_count, spike_rows, noise_rows, dead_rows, readmit_rows,
+            row0, excl, reason, healthy, cp, cn, rep, last, dead, ring, ringpos, ws, ws2, wn,
+            noise_flag, stats, mask):
+    n = y.shape[0]
+    ng = gstart.shape[0] - 1
+    scratch = np.empty(y.shape[1])
+    for k in range(n):
+        row = row0 + k
+        for g in range(ng):
+            # consensus: the valid channels in use; all valid ones if fewer than 3
+            m = 0
+            for q in range(gstart[g], gstart[g + 1]):
+                c = gidx[q]
+                if valid[k, c] and not excl[c]:
+                    scratch[m] = y[k, c]
+                    m += 1
+            if m < 3:
+                m = 0
+                for q in range(gstart[g], gstart[g + 1]):
+                    c = gidx[q]
+                    if valid[k, c]:
+                        scratch[m] = y[k, c]
+                        m += 1
+            have = m >= 3
+            med = _median(scratch, m) if have else 0.0
+            for q in range(gstart[g], gstart[g + 1]):
+                c = gidx[q]
+                alarm = 0
+                outlier = False
+                ok = valid[k, c]
+                # DEAD: flagged or non-finite samples in a row
+                if ok:
+                    dead[c] = 0
+                else:
+                    dead[c] += 1
+                    if dead[c] >= dead_rows:
+                        alarm |= 1
+                # STUCK: the same value again (or the driver says so)
+                if ok and (y[k, c] == last[c] or stale[k, c]):
+                    rep[c] += 1
+                elif ok:
+                    rep[c] = 0
+                if ok:
+                    last[c] = y[k, c]
+                if rep[c] + 1 >= stuck_run[c]:
+                    alarm |= 2
+                if ok and have:
+                    s = (y[k, c] - med - offset[c]) * inv_sigma[c]
+                    if abs(s) > spike_k:
+                        outlier = True
+                        stats[c, 1] += 1
+                        ring[c, ringpos[c]] = row
+                        ringpos[c] = (ringpos[c] + 1) % spike_count
+                        oldest = ring[c, ringpos[c]]
+                        if oldest >= 0 and row - oldest < spike_rows:
+                            alarm |= 4
+                    else:
+                        x = s * inv_sqrt_kappa[c]
+                        cp[c] = max(0.0, cp[c] + x - nu)
+                        cn[c] = max(0.0, cn[c] - x - nu)
+                        ws[c] += s
+                        ws2[c] += s * s
+                        wn[c] += 1
+                if cp[c] > h or cn[c] > h:
+                    alarm |= 8
+                if (row + 1) % noise_rows == 0:
+                    if wn[c] >= noise_rows // 2 and wn[c] >= 2:
+                        v = (ws2[c] - ws[c] * ws[c] / wn[c]) / (wn[c] - 1)
+                        noise_flag[c] = 0
+                        if v > noise_hi[c]:
+                            noise_flag[c] = 16
+                        elif v < noise_lo[c]:
+                            noise_flag[c] = 2
+                        if not excl[c]:
+                            stats[c, 2] += 1
+                    ws[c] = 0.0
+                    ws2[c] = 0.0
+                    wn[c] = 0
+                alarm |= noise_flag[c]
+                # decisions, with hysteresis on the way back
+                if not excl[c]:
+                    stats[c, 0] += 1
+                    if alarm != 0:
+                        excl[c] = True
+                        reason[c] = alarm
+                        healthy[c] = 0
+                        if alarm & 1:
+                            stats[c, 3] += 1
+                        if alarm & 2:
+                            stats[c, 4] += 1
+                        if alarm & 4:
+                            stats[c, 5] += 1
+                        if alarm & 8:
+                            stats[c, 6] += 1
+                        if alarm & 16:
+                            stats[c, 7] += 1
+                else:
+                    reason[c] |= alarm
+                    if cp[c] > h:
+                        cp[c] = h
+                    if cn[c] > h:
+                        cn[c] = h
+                    if alarm != 0 or outlier or not ok or cp[c] > 0.5 * h or cn[c] > 0.5 * h:
+                        healthy[c] = 0
+                    else:
+                        healthy[c] += 1
+                    if healthy[c] >= readmit_rows:
+                        excl[c] = False
+                        reason[c] = 0
+                        cp[c] = 0.0
+                        cn[c] = 0.0
+                        for r in range(spike_count):
+                            ring[c, r] = -1
+                out = 0
+                if excl[c]:
+                    out = 128 | reason[c]
+                if outlier:
+                    out |= 32
+                mask[k, c] = out
+    return 0
