@@ -84,12 +84,14 @@ class FDISettings:
     spike_k: float = 6.0  # |s| above this: an outlier sample (two-sided P = erfc(k/√2) per sample)
     spike_count: int = 3  # outliers ...
     spike_window: float = 0.01  # ... within this many seconds: SPIKES
-    step_min: float = 4.0  # bias step the CUSUM is tuned to, in units of the channel's 1 s Allan deviation
-    p_step: float = 1e-12  # CUSUM false alarms per sample and side (in-control ARL 1/p)
+    step_min: float = 5.0  # bias step the CUSUM is tuned to, in units of the channel's 1 s Allan deviation
+    p_step: float = 1e-11  # CUSUM false alarms per sample and side (in-control ARL 1/p)
     noise_window: float = 0.25  # s, tumbling windows of the variance test
     p_noise: float = 1e-12  # false alarms per window and tail of the variance test
     p_stuck: float = 1e-12  # probability of a healthy run of L repeats
     dead_time: float = 0.005  # s of missing/faulty samples in a row: DEAD
+    step_arm: float = 10.0  # s of offset learning before the CUSUM runs (offset error ≤ σ(10 s))
+    step_ref: float = 30.0  # s, memory of the offset's running mean
     readmit: float = 1.0  # s of healthy rows before a channel comes back
 
     @classmethod
@@ -185,7 +187,8 @@ def repeat_run(p_repeat: float, p_fa: float) -> int:
 class Thresholds:
     """Calibrated per-channel levels and the thresholds in samples and σ units."""
 
-    offset: np.ndarray  # float64[c] residual median
+    offset: np.ndarray  # float64[c] residual median (σ units)
+    offset_rows: np.ndarray  # int64[c] calibration rows behind it
     inv_sigma: np.ndarray  # float64[c] 1/σ of the residual
     kappa: np.ndarray  # float64[c] long-run variance factor (1 for white residuals)
     stuck_run: np.ndarray  # int64[c] repeats in a row that mean STUCK
@@ -197,11 +200,14 @@ class Thresholds:
     spike_rows: int
     dead_rows: int
     readmit_rows: int
+    ref_rows: int
+    arm_rows: int
 
     def as_dict(self, channels) -> dict:
         return {"nu": self.nu, "h": self.h, "noise_rows": self.noise_rows, "spike_rows": self.spike_rows,
-                "dead_rows": self.dead_rows, "readmit_rows": self.readmit_rows,
-                "channels": {c: {"sigma": float(1.0 / s) if s > 0 else None, "offset": float(o),
+                "dead_rows": self.dead_rows, "readmit_rows": self.readmit_rows, "arm_rows": self.arm_rows,
+                "ref_rows": self.ref_rows,
+                "channels": {c: {"sigma": float(1.0 / s) if s > 0 else None, "offset": float(o / s),
                                  "kappa": float(k), "stuck_run": int(r), "noise_hi": float(hi)}
                              for c, s, o, k, r, hi in zip(channels, self.inv_sigma, self.offset, self.kappa,
                                                           self.stuck_run, self.noise_hi)}}
@@ -225,6 +231,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     c = y.shape[1]
     r = consensus_residuals(y, valid, groups)
     offset = np.zeros(c)
+    rows = np.zeros(c, np.int64)
     sigma = np.full(c, np.nan)
     kappa_ch = np.full(c, np.nan)
     excess_ch = np.full(c, np.nan)
@@ -233,6 +240,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
         if col.size < 8:
             continue
         offset[j] = float(np.median(col))
+        rows[j] = col.size
         dev = col - offset[j]
         s0 = _MAD_SCALE * float(np.median(np.abs(dev)))
         # The residual against a median is not normal near 0 (the middle channels
@@ -281,10 +289,12 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     ncal = max(int(np.median(np.sum(np.isfinite(r), axis=0))), 8)
     dof_cal = np.maximum(2.0 / (2.0 * kappa / (ncal - 1) + excess / ncal), 2.0)
     noise_hi, noise_lo = f_quantiles(settings.p_noise, dof, dof_cal)
-    return Thresholds(offset, 1.0 / sigma, kappa, stuck_run, nu, h, noise_hi, noise_lo, W,
+    return Thresholds(offset / sigma, rows, 1.0 / sigma, kappa, stuck_run, nu, h, noise_hi, noise_lo, W,
                       max(1, int(round(settings.spike_window * fs))),
                       max(1, int(round(settings.dead_time * fs))),
-                      max(1, int(round(settings.readmit * fs))))
+                      max(1, int(round(settings.readmit * fs))),
+                      max(1, int(round(settings.step_ref * fs))),
+                      max(0, int(round(settings.step_arm * fs))))
 
 
 # -- the kernel -------------------------------------------------------------------------
@@ -340,6 +350,8 @@ class FDIMonitor:
         self.healthy = np.zeros(c, np.int64)
         self.cp = np.zeros(c)
         self.cn = np.zeros(c)
+        self.off = np.zeros(c)
+        self.offn = np.zeros(c, np.int64)
         self.rep = np.zeros(c, np.int64)
         self.last = np.full(c, np.nan)
         self.dead = np.zeros(c, np.int64)
@@ -356,7 +368,9 @@ class FDIMonitor:
         return self.thresholds is not None
 
     def calibrate(self, y: np.ndarray, valid: np.ndarray) -> None:
-        self.thresholds = calibrate(y, valid, self.groups, self.sample_rate, self.settings)
+        self.thresholds = th = calibrate(y, valid, self.groups, self.sample_rate, self.settings)
+        self.off = th.offset.copy()
+        self.offn = th.offset_rows.copy()
 
     def process(self, y: np.ndarray, valid: np.ndarray, stale: np.ndarray, t_ns: np.ndarray
                 ) -> tuple[np.ndarray, list[Decision]]:
@@ -370,12 +384,12 @@ class FDIMonitor:
             return mask, []
         before = self.excl.copy()
         fdi_kernel()(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_),
-                     np.ascontiguousarray(stale, np.bool_), self.gidx, self.gstart, th.offset, th.inv_sigma,
+                     np.ascontiguousarray(stale, np.bool_), self.gidx, self.gstart, th.inv_sigma,
                      1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,
                      float(self.settings.spike_k), int(self.settings.spike_count), th.spike_rows, th.noise_rows,
-                     th.dead_rows, th.readmit_rows, self.row, self.excl, self.reason, self.healthy, self.cp,
-                     self.cn, self.rep, self.last, self.dead, self.ring, self.ringpos, self.ws, self.ws2,
-                     self.wn, self.noise_flag, self.stats, mask)
+                     th.dead_rows, th.readmit_rows, th.ref_rows, th.arm_rows, self.row, self.excl, self.reason,
+                     self.healthy, self.cp, self.cn, self.off, self.offn, self.rep, self.last, self.dead,
+                     self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
         self.row += n
         return mask, self._decisions(mask, before, t_ns)
 

@@ -48,10 +48,10 @@ def _median(a, m):
 
 
 @njit(cache=True)
-def fdi_run(y, valid, stale, gidx, gstart, offset, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi,
+def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi,
             noise_lo, nu, h, spike_k, spike_count, spike_rows, noise_rows, dead_rows, readmit_rows,
-            row0, excl, reason, healthy, cp, cn, rep, last, dead, ring, ringpos, ws, ws2, wn,
-            noise_flag, stats, mask):
+            ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, off, offn, rep, last, dead, ring,
+            ringpos, ws, ws2, wn, noise_flag, stats, mask):
     n = y.shape[0]
     ng = gstart.shape[0] - 1
     scratch = np.empty(y.shape[1])
@@ -96,7 +96,7 @@ def fdi_run(y, valid, stale, gidx, gstart, offset, inv_sigma, inv_sqrt_kappa, st
                 if rep[c] + 1 >= stuck_run[c]:
                     alarm |= 2
                 if ok and have:
-                    s = (y[k, c] - med - offset[c]) * inv_sigma[c]
+                    s = (y[k, c] - med) * inv_sigma[c] - off[c]
                     if abs(s) > spike_k:
                         outlier = True
                         stats[c, 1] += 1
@@ -106,9 +106,16 @@ def fdi_run(y, valid, stale, gidx, gstart, offset, inv_sigma, inv_sqrt_kappa, st
                         if oldest >= 0 and row - oldest < spike_rows:
                             alarm |= 4
                     else:
-                        x = s * inv_sqrt_kappa[c]
-                        cp[c] = max(0.0, cp[c] + x - nu)
-                        cn[c] = max(0.0, cn[c] - x - nu)
+                        if offn[c] >= arm_rows:
+                            x = s * inv_sqrt_kappa[c]
+                            cp[c] = max(0.0, cp[c] + x - nu)
+                            cn[c] = max(0.0, cn[c] - x - nu)
+                        if not excl[c] and cp[c] < 0.25 * h and cn[c] < 0.25 * h:
+                            # the channel's offset against the consensus: a running mean,
+                            # then an exponential one over ref_rows (frozen while excluded
+                            # or while a CUSUM sum is up: a step is not learnt as offset)
+                            offn[c] += 1
+                            off[c] += s / min(offn[c], ref_rows)
                         ws[c] += s
                         ws2[c] += s * s
                         wn[c] += 1

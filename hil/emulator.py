@@ -108,22 +108,28 @@ class EmulatedArray:
         return self.channels.index(fault.channel)
 
     def _apply_faults(self, values: np.ndarray, t: np.ndarray) -> None:
-        """Stuck output (the last value before ``start`` repeats) and random spikes, in place.
+        """Stuck output (the last value before ``start`` repeats), random spikes, bias steps,
+        ramps and added noise, in place, while ``start <= t < stop``.
 
         Every block draws the same number of random values whether a fault is
         active or not, so the result does not depend on the block sizes."""
         for col, f in self._faults:
-            active = t >= f.start
+            active = (t >= f.start) & (t < f.stop)
             if f.kind == "stuck":
                 if col not in self._stuck and active.any():
                     first = int(np.argmax(active))
                     self._stuck[col] = values[first - 1, col] if first > 0 else self._last[col]
                 if col in self._stuck:
                     values[active, col] = self._stuck[col]
-            else:
+            elif f.kind == "spikes":
                 u = self._fault_rng.random((t.shape[0], 2))
                 hits = active & (u[:, 0] < f.rate / self.sample_rate)
                 values[hits, col] += f.amplitude * np.where(u[hits, 1] < 0.5, -1.0, 1.0)
+            elif f.kind == "noisy":
+                values[:, col] += np.where(active, f.amplitude * self._fault_rng.standard_normal(t.shape[0]), 0.0)
+            else:  # bias-step, drift (amplitude per second since the start)
+                step = f.amplitude if f.kind == "bias-step" else f.amplitude * (t - f.start)
+                values[:, col] += np.where(active, step, 0.0)
         self._last = values[-1].copy()
 
     @property

@@ -10,8 +10,11 @@ be copied and edited):
     [spread]     relative 1-σ manufacturing spread of coefficients, per channel
     [analysis]   settle: seconds excluded from MSE figures
     [[faults]]   channel faults of the emulated array: {channel = 3 (index) or
-                 "g03.z", kind = "stuck" | "spikes", start = s, rate = spikes/s,
-                 amplitude = output units}
+                 "g03.z", kind = "stuck" | "spikes" | "bias-step" | "drift" |
+                 "noisy", start = s, stop = s (default: never), rate = spikes/s,
+                 amplitude = output units (spike height, step, added noise σ;
+                 for "drift" output units per second)}
+    [fdi]        fault detection settings (fusion.fdi.FDISettings fields)
 """
 
 from __future__ import annotations
@@ -36,28 +39,35 @@ MAX_INTERNAL_RATE = 1.0e8
 _CHANNEL_BYTES = 400
 _SAMPLE_BYTES = 8 * 6
 
-_TOP = {"array", "stimulus", "errors", "model", "spread", "analysis", "faults"}
-_FAULT_KINDS = ("stuck", "spikes")
+_TOP = {"array", "stimulus", "errors", "model", "spread", "analysis", "faults", "fdi"}
+_FAULT_KINDS = ("stuck", "spikes", "bias-step", "drift", "noisy")
 
 
 @dataclass(frozen=True)
 class ChannelFault:
-    """A fault of one emulated channel: output frozen ("stuck") or random spikes."""
+    """A fault of one emulated channel from ``start`` to ``stop`` s: output frozen ("stuck"),
+    random spikes, a bias step, a bias ramp ("drift", amplitude per second) or added
+    white noise of σ = amplitude ("noisy")."""
 
     channel: int | str
     kind: str
     start: float = 0.0
     rate: float = 10.0  # spikes per second
     amplitude: float = 1.0
+    stop: float = float("inf")
 
     @classmethod
     def from_dict(cls, d: dict, where: str) -> "ChannelFault":
-        sec = Section(d, where, {"channel", "kind", "start", "rate", "amplitude"})
+        sec = Section(d, where, {"channel", "kind", "start", "rate", "amplitude", "stop"})
         ch = d.get("channel")
         if isinstance(ch, bool) or not isinstance(ch, (int, str)):
             raise BadInput(f"{where}.channel: expected a channel index or name, got {ch!r}")
-        return cls(ch, sec.string("kind", choices=_FAULT_KINDS), sec.number("start", 0.0, minimum=0.0),
-                   sec.number("rate", 10.0, positive=True), sec.number("amplitude", 1.0))
+        start = sec.number("start", 0.0, minimum=0.0)
+        stop = sec.number("stop", float("inf"), minimum=0.0)
+        if stop <= start:
+            raise BadInput(f"{where}.stop: must be after start ({start!r}), got {stop!r}")
+        return cls(ch, sec.string("kind", choices=_FAULT_KINDS), start,
+                   sec.number("rate", 10.0, positive=True), sec.number("amplitude", 1.0), stop)
 _ARRAY = {"name", "gyros", "axes", "sample_rate", "output", "internal_rate"}
 
 
@@ -75,6 +85,7 @@ class Scenario:
     spread: tuple[tuple[str, float], ...] = ()
     settle: float = 0.0
     faults: tuple[ChannelFault, ...] = ()
+    fdi: tuple[tuple[str, float], ...] = ()  # [fdi] settings (fusion.fdi.FDISettings fields, checked there)
     source: str = ""
     text: str = ""  # the TOML the scenario came from (logged as an attachment)
 
@@ -116,6 +127,7 @@ class Scenario:
             spread=spreads,
             settle=_settle(analysis),
             faults=tuple(ChannelFault.from_dict(f, f"{where}.faults[{i}]") for i, f in enumerate(faults)),
+            fdi=tuple(top.table("fdi").data.items()),
             source=where,
             text=text,
         )
