@@ -318,9 +318,12 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @click.option("--plot", "plot_dir", default=None, type=click.Path(file_okay=False),
               help="Draw estimates against the truth (and EKF states against true states) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (docs/fusion.md).")
+@click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
+              help="Fault detection and isolation of channels (docs/fdi.md).")
 @_topic_option
-def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array) -> None:
+def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array, fdi) -> None:
     """Fuse a log's arrays with one method; estimates and their variance go to OUT.mcap."""
+    from fusion.fdi import EVENT_KIND, MASK_METHOD, cli_settings
     from fusion.online import FusionSink
     from replay.rewrite import rewrite
 
@@ -337,14 +340,15 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
     with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
         present = r.arrays()
         sim = dict(r.metadata()).get("simulation", {})
+        settings["fdi"] = cli_settings(fdi, r.config_toml(), f"{run}: config attachment")
     missing = [a for a in arrays if a not in present]
     if missing:
         raise BadInput(f"{run}: no array {missing[0]!r} (arrays: {', '.join(present) or 'none'})")
     if "scale_factor" in sim:  # the emulated gyros' own S, for averages of z
         settings["scale_factor"] = float(sim["scale_factor"])
     sink = FusionSink(method, arrays=arrays or None, **settings)
-    counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6"},
-                     topics=topics, stamp=stamp, as_array=as_array)
+    counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6", MASK_METHOD},
+                     topics=topics, stamp=stamp, as_array=as_array, drop_events={EVENT_KIND})
     summary = _fuse_summary(out, method, counts, sink, plot_dir)
     if as_json:
         _print_json(summary)
@@ -688,8 +692,11 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
               help="Serve decimated rates, average, estimates and events to Foxglove (default 127.0.0.1:8765).")
 @click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+@click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
+              help="With --fuse: fault detection and isolation, [fdi] of the config (docs/fdi.md).")
 def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
-           fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False) -> None:
+           fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
+           fdi: str = "on") -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
     from pathlib import Path
 
@@ -721,7 +728,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
     if fuse_method:
         from fusion.online import FusionSink
 
-        sinks.append(FusionSink(fuse_method))  # the recorder logs its estimates beside the samples
+        from fusion.fdi import cli_settings
+
+        sinks.append(FusionSink(fuse_method, fdi=cli_settings(fdi, bench.text, config)))  # logged beside the samples
     view = _live_view(live, live_allow_remote)
     if view is not None:
         sinks = [view.sink(sinks[0] if sinks else None)]

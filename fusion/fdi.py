@@ -90,7 +90,7 @@ class FDISettings:
     p_noise: float = 1e-12  # false alarms per window and tail of the variance test
     p_stuck: float = 1e-12  # probability of a healthy run of L repeats
     dead_time: float = 0.005  # s of missing/faulty samples in a row: DEAD
-    step_arm: float = 10.0  # s of offset learning before the CUSUM runs (offset error ≤ σ(10 s))
+    step_arm: float = 10.0  # s of offset (and scale) learning before the CUSUM runs (offset error ≤ σ(10 s))
     step_ref: float = 30.0  # s, memory of the offset's running mean
     readmit: float = 1.0  # s of healthy rows before a channel comes back
 
@@ -129,6 +129,23 @@ def settings_from(fdi) -> FDISettings | None:
     if isinstance(fdi, dict):
         return FDISettings.from_dict(fdi)
     raise BadInput(f"fdi: expected on, off or a table of settings, got {fdi!r}")
+
+
+def cli_settings(choice: str, config_text: str | None, where: str) -> FDISettings | None:
+    """``--fdi on|off`` with the ``[fdi]`` table of a bench config or scenario (its TOML text) as settings."""
+    if choice == "off":
+        return None
+    if not config_text:
+        return FDISettings()
+    from hil.config import tomllib
+
+    try:
+        table = tomllib.loads(config_text).get("fdi", {})
+    except tomllib.TOMLDecodeError as e:
+        raise BadInput(f"{where}: {e}") from None
+    if not isinstance(table, dict):
+        raise BadInput(f"{where}: fdi: expected a table [fdi]")
+    return FDISettings.from_dict(table, f"{where}: [fdi]")
 
 
 # -- threshold formulas (docs/fdi.md §3–4) ----------------------------------------------
@@ -187,8 +204,8 @@ def repeat_run(p_repeat: float, p_fa: float) -> int:
 class Thresholds:
     """Calibrated per-channel levels and the thresholds in samples and σ units."""
 
-    offset: np.ndarray  # float64[c] residual median (σ units)
-    offset_rows: np.ndarray  # int64[c] calibration rows behind it
+    regression: np.ndarray  # float64[4, c] means of r, m, m², r·m (σ units) from the calibration
+    offset_rows: np.ndarray  # int64[c] calibration rows behind them
     inv_sigma: np.ndarray  # float64[c] 1/σ of the residual
     kappa: np.ndarray  # float64[c] long-run variance factor (1 for white residuals)
     stuck_run: np.ndarray  # int64[c] repeats in a row that mean STUCK
@@ -209,45 +226,68 @@ class Thresholds:
                 "ref_rows": self.ref_rows,
                 "channels": {c: {"sigma": float(1.0 / s) if s > 0 else None, "offset": float(o / s),
                                  "kappa": float(k), "stuck_run": int(r), "noise_hi": float(hi)}
-                             for c, s, o, k, r, hi in zip(channels, self.inv_sigma, self.offset, self.kappa,
-                                                          self.stuck_run, self.noise_hi)}}
+                             for c, s, o, k, r, hi in zip(channels, self.inv_sigma, self.regression[0],
+                                                          self.kappa, self.stuck_run, self.noise_hi)}}
 
 
-def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> np.ndarray:
-    """y minus the per-row median of the valid channels of its axis (NaN where invalid or < 3 valid)."""
+def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.ndarray, np.ndarray]:
+    """y minus the per-row median of the valid channels of its axis, and that median per
+    channel column (both NaN where the sample is invalid or the row has < 3 valid channels)."""
     r = np.full(y.shape, np.nan)
+    med_c = np.full(y.shape, np.nan)
     for g in groups:
         yy = np.where(valid[:, g], y[:, g], np.nan)
         ok = np.sum(valid[:, g], axis=1) >= 3
         if ok.any():
             med = np.nanmedian(yy[ok], axis=1)
             r[np.ix_(ok, g)] = yy[ok] - med[:, None]
-    return r
+            med_c[np.ix_(ok, g)] = np.where(np.isfinite(yy[ok]), med[:, None], np.nan)
+    return r, med_c
+
+
+def _line(r: np.ndarray, m: np.ndarray) -> tuple[float, float]:
+    """Least-squares r ≈ a + ε·(m − mean m): (a, ε); ε = 0 when m does not vary."""
+    mc = m - m.mean()
+    vm = float(np.mean(mc * mc))
+    eps = float(np.mean(mc * (r - r.mean()))) / vm if vm > 0 else 0.0
+    return float(r.mean()), eps
 
 
 def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, settings: FDISettings) -> Thresholds:
     """Thresholds from the calibration rows (robust statistics: a spike or a bad channel in the
     window does not raise the others' levels)."""
     c = y.shape[1]
-    r = consensus_residuals(y, valid, groups)
-    offset = np.zeros(c)
+    r, med = consensus_residuals(y, valid, groups)
+    # running means of the kernel's regression of the residual on the consensus (σ units below)
+    a_r, a_m, a_mm, a_rm = np.zeros(c), np.zeros(c), np.zeros(c), np.zeros(c)
     rows = np.zeros(c, np.int64)
     sigma = np.full(c, np.nan)
     kappa_ch = np.full(c, np.nan)
     excess_ch = np.full(c, np.nan)
     for j in range(c):
-        col = r[:, j][np.isfinite(r[:, j])]
+        fin = np.isfinite(r[:, j])
+        col, mcol = r[fin, j], med[fin, j]
         if col.size < 8:
             continue
-        offset[j] = float(np.median(col))
         rows[j] = col.size
-        dev = col - offset[j]
-        s0 = _MAD_SCALE * float(np.median(np.abs(dev)))
+        # offset and scale-factor difference against the consensus (a channel whose
+        # scale differs by ε shows ε·Ω in its residual), fitted twice: on all rows,
+        # then on those within 6 MAD-sigmas of the first line (blind to spikes)
+        a, eps = _line(col, mcol)
+        dev = col - a - eps * (mcol - mcol.mean())
+        s0 = _MAD_SCALE * float(np.median(np.abs(dev - np.median(dev))))
+        keep = np.abs(dev - np.median(dev)) <= _TRIM * s0 if s0 > 0 else np.ones(col.size, bool)
+        if keep.sum() >= 8:
+            a, eps = _line(col[keep], mcol[keep])
+        dev = col - a - eps * (mcol - mcol[keep].mean())
         # The residual against a median is not normal near 0 (the middle channels
         # set the median), so the MAD alone underestimates its spread; the RMS of
         # the samples within 6 MAD-sigmas is consistent and still blind to spikes.
-        inner = dev[np.abs(dev) <= _TRIM * s0] if s0 > 0 else dev
+        inner = dev[keep]
         sigma[j] = float(np.sqrt(np.mean(inner * inner))) if inner.size else 0.0
+        mm = float(mcol[keep].mean())
+        vm = float(np.var(mcol[keep]))
+        a_r[j], a_m[j], a_mm[j], a_rm[j] = a, mm, vm + mm * mm, a * mm + eps * vm
         m = min(_KAPPA_BLOCK, col.size // 20)
         if m >= 2 and sigma[j] > 0:
             nb = col.size // m
@@ -258,6 +298,8 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     good = np.isfinite(sigma) & (sigma > 0)
     fallback = float(np.median(sigma[good])) if good.any() else 1.0
     sigma = np.where(good, sigma, fallback)
+    inv = 1.0 / sigma
+    regression = np.stack([a_r * inv, a_m * inv, a_mm * inv * inv, a_rm * inv * inv])
     kappa = np.ones(c)
     excess = np.zeros(c)
     for g in groups:
@@ -289,7 +331,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     ncal = max(int(np.median(np.sum(np.isfinite(r), axis=0))), 8)
     dof_cal = np.maximum(2.0 / (2.0 * kappa / (ncal - 1) + excess / ncal), 2.0)
     noise_hi, noise_lo = f_quantiles(settings.p_noise, dof, dof_cal)
-    return Thresholds(offset / sigma, rows, 1.0 / sigma, kappa, stuck_run, nu, h, noise_hi, noise_lo, W,
+    return Thresholds(regression, rows, inv, kappa, stuck_run, nu, h, noise_hi, noise_lo, W,
                       max(1, int(round(settings.spike_window * fs))),
                       max(1, int(round(settings.dead_time * fs))),
                       max(1, int(round(settings.readmit * fs))),
@@ -350,7 +392,7 @@ class FDIMonitor:
         self.healthy = np.zeros(c, np.int64)
         self.cp = np.zeros(c)
         self.cn = np.zeros(c)
-        self.off = np.zeros(c)
+        self.reg = np.zeros((4, c))  # running means of r, m, m², r·m (σ units)
         self.offn = np.zeros(c, np.int64)
         self.rep = np.zeros(c, np.int64)
         self.last = np.full(c, np.nan)
@@ -369,7 +411,7 @@ class FDIMonitor:
 
     def calibrate(self, y: np.ndarray, valid: np.ndarray) -> None:
         self.thresholds = th = calibrate(y, valid, self.groups, self.sample_rate, self.settings)
-        self.off = th.offset.copy()
+        self.reg = th.regression.copy()
         self.offn = th.offset_rows.copy()
 
     def process(self, y: np.ndarray, valid: np.ndarray, stale: np.ndarray, t_ns: np.ndarray
@@ -388,7 +430,7 @@ class FDIMonitor:
                      1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,
                      float(self.settings.spike_k), int(self.settings.spike_count), th.spike_rows, th.noise_rows,
                      th.dead_rows, th.readmit_rows, th.ref_rows, th.arm_rows, self.row, self.excl, self.reason,
-                     self.healthy, self.cp, self.cn, self.off, self.offn, self.rep, self.last, self.dead,
+                     self.healthy, self.cp, self.cn, self.reg, self.offn, self.rep, self.last, self.dead,
                      self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
         self.row += n
         return mask, self._decisions(mask, before, t_ns)

@@ -50,7 +50,7 @@ def _median(a, m):
 @njit(cache=True)
 def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi,
             noise_lo, nu, h, spike_k, spike_count, spike_rows, noise_rows, dead_rows, readmit_rows,
-            ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, off, offn, rep, last, dead, ring,
+            ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, reg, offn, rep, last, dead, ring,
             ringpos, ws, ws2, wn, noise_flag, stats, mask):
     n = y.shape[0]
     ng = gstart.shape[0] - 1
@@ -96,7 +96,13 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                 if rep[c] + 1 >= stuck_run[c]:
                     alarm |= 2
                 if ok and have:
-                    s = (y[k, c] - med) * inv_sigma[c] - off[c]
+                    # residual against the consensus, less the channel's learnt offset and
+                    # scale difference: r ≈ a_r + ε·(m − a_m), ε = cov(r, m)/var(m)
+                    sr = (y[k, c] - med) * inv_sigma[c]
+                    ms = med * inv_sigma[c]
+                    vm = reg[2, c] - reg[1, c] * reg[1, c]
+                    eps = (reg[3, c] - reg[0, c] * reg[1, c]) / vm if vm > 1e-12 else 0.0
+                    s = sr - reg[0, c] - eps * (ms - reg[1, c])
                     if abs(s) > spike_k:
                         outlier = True
                         stats[c, 1] += 1
@@ -111,11 +117,15 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                             cp[c] = max(0.0, cp[c] + x - nu)
                             cn[c] = max(0.0, cn[c] - x - nu)
                         if not excl[c] and cp[c] < 0.25 * h and cn[c] < 0.25 * h:
-                            # the channel's offset against the consensus: a running mean,
-                            # then an exponential one over ref_rows (frozen while excluded
+                            # the channel's offset and scale against the consensus: running
+                            # means, then exponential ones over ref_rows (frozen while excluded
                             # or while a CUSUM sum is up: a step is not learnt as offset)
                             offn[c] += 1
-                            off[c] += s / min(offn[c], ref_rows)
+                            w = 1.0 / min(offn[c], ref_rows)
+                            reg[0, c] += w * (sr - reg[0, c])
+                            reg[1, c] += w * (ms - reg[1, c])
+                            reg[2, c] += w * (ms * ms - reg[2, c])
+                            reg[3, c] += w * (sr * ms - reg[3, c])
                         ws[c] += s
                         ws2[c] += s * s
                         wn[c] += 1

@@ -35,6 +35,8 @@ import numpy as np
 from hil.block import EstimateBlock, SampleBlock
 from hil.errors import BadInput
 
+from fusion.fdi import MASK_METHOD
+
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 #: Decimation bucket: 10 ms -> at most 200 points/s per channel.
@@ -434,13 +436,22 @@ class LiveSink:
         out = self.inner.process(block) if self.inner is not None else []
         self.view.publish_block(block)
         for est in out:
-            self.view.publish_estimate(est)
+            if est.method != MASK_METHOD:  # the FDI mask is logged, not an estimate to plot
+                self.view.publish_estimate(est)
+        return out
+
+    def take_events(self) -> list:
+        """The inner sink's events (FDI decisions), published here as well."""
+        out = list(getattr(self.inner, "take_events", lambda: [])()) if self.inner is not None else []
+        for ev in out:
+            self.view.publish_event(ev)
         return out
 
     def flush(self) -> list[EstimateBlock]:
         out = list(getattr(self.inner, "flush", lambda: [])()) if self.inner is not None else []
         for est in out:
-            self.view.publish_estimate(est)
+            if est.method != MASK_METHOD:
+                self.view.publish_estimate(est)
         self.view.flush()
         return out
 

@@ -5,6 +5,12 @@ the estimates of every block as it arrives, ``flush()`` the rows held back at
 the end. ``hil record --fuse M`` hands it the blocks the devices deliver;
 ``hil fuse RUN.mcap`` hands it the blocks read back from the log. A Fuser gives
 the same bits whatever the block boundaries, so both give the same estimates.
+
+With fault detection (``fdi=``, fusion/fdi.py) the sink also returns the
+per-row channel mask as an EstimateBlock of method ``fdi_mask`` (one column per
+channel, the mask bits as numbers; variance 0), logged on
+``/fused/<array>/fdi_mask`` after the estimates, and keeps the exclusions and
+re-admissions for :meth:`FusionSink.take_events` (logged on ``/events``).
 """
 
 from __future__ import annotations
@@ -13,6 +19,9 @@ import numpy as np
 
 from hil.block import STATES_SUFFIX, EstimateBlock, SampleBlock
 from hil.errors import BadInput
+from hil.log import Event
+
+from fusion.fdi import EVENT_KIND, MASK_METHOD
 
 
 def block_rate(block: SampleBlock) -> float | None:
@@ -42,6 +51,8 @@ class FusionSink:
         self._waiting: dict[str, list[SampleBlock]] = {}
         self.diagnostics: dict[str, dict] = {}
         self.estimates = 0
+        self._events: list = []
+        self.decisions: dict[str, list] = {}  # array -> every fusion.fdi.Decision so far
 
     def _fuser(self, block: SampleBlock):
         f = self._fusers.get(block.array)
@@ -78,9 +89,23 @@ class FusionSink:
             out += self._out(array, f.flush())
         return out
 
+    def take_events(self) -> list[Event]:
+        """The FDI decisions since the last call, as /events entries (source: the array)."""
+        out, self._events = self._events, []
+        return out
+
     def _out(self, array: str, res) -> list[EstimateBlock]:
         if res.diagnostics:
             self.diagnostics[array] = res.diagnostics
         blocks = [b for b in (res.estimates, *res.extra.values()) if b.n]
         self.estimates += sum(b.n for b in blocks)
+        if res.mask is not None and res.mask.shape[0]:
+            est = res.estimates
+            channels = self._fusers[array].avg.all_channels
+            blocks.append(EstimateBlock(array, MASK_METHOD, channels, est.t_ns, res.mask.astype(np.float64),
+                                        np.zeros(res.mask.shape)))
+        if res.decisions:
+            self.decisions.setdefault(array, []).extend(res.decisions)
+            self._events += [Event(d.t_ns, EVENT_KIND, d.text(), "warn" if d.action == "exclude" else "info",
+                                   array) for d in res.decisions]
         return blocks

@@ -34,7 +34,7 @@ from hil.scenario import Scenario, builtin_names, load_scenario
 __all__ = ["BusConf", "MuxConf", "GyroConf", "FaultConf", "EmulationConf", "BenchConfig",
            "parse_bench", "load_bench", "FAULT_KINDS", "NACK_ERRNOS"]
 
-_TOP = {"bench", "buses", "defaults", "muxes", "gyros", "emulation", "faults", "serial"}
+_TOP = {"bench", "buses", "defaults", "muxes", "gyros", "emulation", "faults", "serial", "fdi"}
 _BENCH = {"name"}
 _DEFAULTS = {"part", "bus", "range_dps", "odr_hz", "dlpf"}
 _MUX = {"name", "part", "bus", "address"}

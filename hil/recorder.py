@@ -174,6 +174,7 @@ def _write(log: LogWriter, result: RecordResult, blocks, events, sinks) -> None:
             for est in sink.process(block):
                 log.write_estimate_block(est)
                 result.estimates += est.n
+            _write_sink_events(log, result, sink)
 
 
 @contextlib.contextmanager
@@ -204,6 +205,14 @@ def _flush_sinks(log: LogWriter, result: RecordResult, sinks) -> None:
         for est in getattr(sink, "flush", lambda: [])():
             log.write_estimate_block(est)
             result.estimates += est.n
+        _write_sink_events(log, result, sink)
+
+
+def _write_sink_events(log: LogWriter, result: RecordResult, sink) -> None:
+    """Events a sink decided on (e.g. fault exclusions of online fusion) go to /events."""
+    for ev in getattr(sink, "take_events", lambda: [])():
+        log.write_event(ev.t_ns, ev.kind, ev.text, level=ev.level, source=ev.source)
+        result.events += 1
 
 
 def _log_losses(log: LogWriter, result: RecordResult, sources) -> None:

@@ -13,11 +13,12 @@ from hil.log import LogWriter
 
 
 def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header",
-            as_array: str | None = None) -> dict:
+            as_array: str | None = None, drop_events=()) -> dict:
     """Copy ``in_path`` to ``out_path`` through ``sinks``; returns counts.
 
     Estimates already in the log are kept, except those of ``drop_methods``
-    (the methods the sinks compute again). ``in_path`` may be a ROS 2 IMU bag
+    (the methods the sinks compute again), and events of the kinds in
+    ``drop_events`` (the decisions the sinks take again). ``in_path`` may be a ROS 2 IMU bag
     (``topics``/``stamp``/``as_array``: replay.ros2_import.open_log)."""
     from hil.paths import distinct_output
     from replay.ros2_import import open_log
@@ -32,6 +33,8 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
                 w.write_truth(tb.t_ns, tb.values, axes=tb.axes, recv_ns=tb.recv_ns)
                 counts["truth"] += tb.n
             for ev in r.events():
+                if ev.kind in drop_events:
+                    continue
                 w.write_event(ev.t_ns, ev.kind, ev.text, level=ev.level, source=ev.source)
                 counts["events"] += 1
             for eb in r.estimates():
@@ -46,9 +49,18 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
                     for est in sink.process(block):
                         w.write_estimate_block(est)
                         counts["estimates"] += est.n
+                    _sink_events(w, sink, counts)
             for sink in sinks:
                 for est in getattr(sink, "flush", lambda: [])():
                     w.write_estimate_block(est)
                     counts["estimates"] += est.n
+                _sink_events(w, sink, counts)
     counts["arrays"] = dict(info)
     return counts
+
+
+def _sink_events(w: LogWriter, sink, counts: dict) -> None:
+    """Events a sink decided on (fault exclusions of fusion) go to /events."""
+    for ev in getattr(sink, "take_events", lambda: [])():
+        w.write_event(ev.t_ns, ev.kind, ev.text, level=ev.level, source=ev.source)
+        counts["events"] += 1
