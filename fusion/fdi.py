@@ -157,6 +157,8 @@ def cusum_arl(drift: float, h: float) -> float:
     if abs(drift) < 1e-12:
         return b * b
     u = 2.0 * drift * b
+    if -u > 700.0:  # beyond any run length a float can count
+        return math.inf
     return (math.exp(-u) + u - 1.0) / (2.0 * drift * drift)
 
 
@@ -231,18 +233,15 @@ class Thresholds:
 
 
 def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.ndarray, np.ndarray]:
-    """y minus the per-row median of the valid channels of its axis, and that median per
-    channel column (both NaN where the sample is invalid or the row has < 3 valid channels)."""
-    r = np.full(y.shape, np.nan)
-    med_c = np.full(y.shape, np.nan)
-    for g in groups:
-        yy = np.where(valid[:, g], y[:, g], np.nan)
-        ok = np.sum(valid[:, g], axis=1) >= 3
-        if ok.any():
-            med = np.nanmedian(yy[ok], axis=1)
-            r[np.ix_(ok, g)] = yy[ok] - med[:, None]
-            med_c[np.ix_(ok, g)] = np.where(np.isfinite(yy[ok]), med[:, None], np.nan)
-    return r, med_c
+    """Each sample minus its consensus (the median of the other valid channels of its axis),
+    and that consensus (both NaN where the sample is invalid or fewer than 3 channels are valid)."""
+    from fusion.fdi_kernel import consensus
+
+    gidx = np.concatenate([np.asarray(g, np.int64) for g in groups])
+    gstart = np.cumsum([0] + [len(g) for g in groups]).astype(np.int64)
+    cons = consensus(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_), gidx, gstart)
+    cons[~valid] = np.nan
+    return y - cons, cons
 
 
 def _line(r: np.ndarray, m: np.ndarray) -> tuple[float, float]:

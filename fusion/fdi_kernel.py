@@ -13,8 +13,9 @@ from numba import njit
 
 
 @njit(cache=True)
-def _median(a, m):
-    # Wirth's selection of the k-th smallest in place, then the middle pair for even m
+def _middle(a, m):
+    """Order statistics k−1, k, k+1 of a[:m], k = m // 2 (Wirth's selection in place, then the
+    neighbours on either side; an end without a neighbour repeats a[k])."""
     k = m // 2
     lo, hi = 0, m - 1
     while lo < hi:
@@ -37,14 +38,75 @@ def _median(a, m):
             lo = i
         if k < i:
             hi = j
-    med = a[k]
-    if m % 2 == 0:
-        lower = a[0]
-        for q in range(1, k):
-            if a[q] > lower:
-                lower = a[q]
-        med = 0.5 * (med + lower)
-    return med
+    mid = a[k]
+    below = a[k - 1] if k >= 1 else mid
+    for q in range(0, k - 1):
+        if a[q] > below:
+            below = a[q]
+    above = a[k + 1] if k + 1 < m else mid
+    for q in range(k + 2, m):
+        if a[q] < above:
+            above = a[q]
+    return below, mid, above
+
+
+@njit(cache=True)
+def _leave_one_out(v, member, m, below, mid, above):
+    """The median of the consensus set without the value v (when v is a member of it)."""
+    if not member:
+        return mid if m % 2 == 1 else 0.5 * (below + mid)
+    if m % 2 == 1:
+        if v < mid:
+            return 0.5 * (mid + above)
+        if v > mid:
+            return 0.5 * (below + mid)
+        return 0.5 * (below + above)
+    return mid if v <= below else below
+
+
+@njit(cache=True)
+def row_consensus(y, k, valid, excl, gidx, g0, g1, scratch, cons):
+    """Each channel's consensus in row k of the group gidx[g0:g1]: the median of the other valid
+    channels in use (of all valid ones when fewer than 3 are in use); NaN without 3 of them."""
+    m = 0
+    for q in range(g0, g1):
+        c = gidx[q]
+        if valid[k, c] and not excl[c]:
+            scratch[m] = y[k, c]
+            m += 1
+    every = m < 3
+    if every:
+        m = 0
+        for q in range(g0, g1):
+            c = gidx[q]
+            if valid[k, c]:
+                scratch[m] = y[k, c]
+                m += 1
+    if m < 3:
+        for q in range(g0, g1):
+            cons[gidx[q]] = np.nan
+        return False
+    below, mid, above = _middle(scratch, m)
+    for q in range(g0, g1):
+        c = gidx[q]
+        member = valid[k, c] and (every or not excl[c])
+        cons[c] = _leave_one_out(y[k, c], member, m, below, mid, above)
+    return True
+
+
+@njit(cache=True)
+def consensus(y, valid, gidx, gstart):
+    """The leave-one-out consensus of every sample (no channel excluded), NaN where there is none."""
+    n, c = y.shape
+    out = np.empty((n, c))
+    scratch = np.empty(c)
+    cons = np.empty(c)
+    excl = np.zeros(c, np.bool_)
+    for k in range(n):
+        for g in range(gstart.shape[0] - 1):
+            row_consensus(y, k, valid, excl, gidx, gstart[g], gstart[g + 1], scratch, cons)
+        out[k] = cons
+    return out
 
 
 @njit(cache=True)
@@ -55,25 +117,11 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
     n = y.shape[0]
     ng = gstart.shape[0] - 1
     scratch = np.empty(y.shape[1])
+    cons = np.empty(y.shape[1])
     for k in range(n):
         row = row0 + k
         for g in range(ng):
-            # consensus: the valid channels in use; all valid ones if fewer than 3
-            m = 0
-            for q in range(gstart[g], gstart[g + 1]):
-                c = gidx[q]
-                if valid[k, c] and not excl[c]:
-                    scratch[m] = y[k, c]
-                    m += 1
-            if m < 3:
-                m = 0
-                for q in range(gstart[g], gstart[g + 1]):
-                    c = gidx[q]
-                    if valid[k, c]:
-                        scratch[m] = y[k, c]
-                        m += 1
-            have = m >= 3
-            med = _median(scratch, m) if have else 0.0
+            have = row_consensus(y, k, valid, excl, gidx, gstart[g], gstart[g + 1], scratch, cons)
             for q in range(gstart[g], gstart[g + 1]):
                 c = gidx[q]
                 alarm = 0
@@ -95,13 +143,18 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                     last[c] = y[k, c]
                 if rep[c] + 1 >= stuck_run[c]:
                     alarm |= 2
-                if ok and have:
+                if ok and have:  # (a valid sample of a row with a consensus has one)
                     # residual against the consensus, less the channel's learnt offset and
                     # scale difference: r ≈ a_r + ε·(m − a_m), ε = cov(r, m)/var(m)
-                    sr = (y[k, c] - med) * inv_sigma[c]
-                    ms = med * inv_sigma[c]
+                    sr = (y[k, c] - cons[c]) * inv_sigma[c]
+                    ms = cons[c] * inv_sigma[c]
                     vm = reg[2, c] - reg[1, c] * reg[1, c]
                     eps = (reg[3, c] - reg[0, c] * reg[1, c]) / vm if vm > 1e-12 else 0.0
+                    # a scale difference not seen beyond 3 standard errors (1/√(n·var m) for a
+                    # unit residual) is left out: its estimation noise times Ω would be a slow
+                    # wave on the residual that the CUSUM integrates
+                    if eps * eps * min(offn[c], ref_rows) * vm < 9.0:
+                        eps = 0.0
                     s = sr - reg[0, c] - eps * (ms - reg[1, c])
                     if abs(s) > spike_k:
                         outlier = True

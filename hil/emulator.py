@@ -90,8 +90,9 @@ class EmulatedArray:
         self.units = "z" if sc.output == "z" else "rad/s"
         self.sample_rate = sc.sample_rate
         self.seq = 0
-        self._faults = [(self._fault_column(f), f) for f in sc.faults]
-        self._fault_rng = np.random.default_rng(fault_ss)
+        # one random stream per fault: the draws of one never shift another's with the block size
+        self._faults = [(self._fault_column(f), f, np.random.default_rng(ss))
+                        for f, ss in zip(sc.faults, fault_ss.spawn(len(sc.faults)))]
         self._stuck = {}
         self._last = np.zeros(C)  # last output of the previous block (a stuck fault at a block edge)
 
@@ -113,7 +114,7 @@ class EmulatedArray:
 
         Every block draws the same number of random values whether a fault is
         active or not, so the result does not depend on the block sizes."""
-        for col, f in self._faults:
+        for col, f, rng in self._faults:
             active = (t >= f.start) & (t < f.stop)
             if f.kind == "stuck":
                 if col not in self._stuck and active.any():
@@ -122,11 +123,11 @@ class EmulatedArray:
                 if col in self._stuck:
                     values[active, col] = self._stuck[col]
             elif f.kind == "spikes":
-                u = self._fault_rng.random((t.shape[0], 2))
+                u = rng.random((t.shape[0], 2))
                 hits = active & (u[:, 0] < f.rate / self.sample_rate)
                 values[hits, col] += f.amplitude * np.where(u[hits, 1] < 0.5, -1.0, 1.0)
             elif f.kind == "noisy":
-                values[:, col] += np.where(active, f.amplitude * self._fault_rng.standard_normal(t.shape[0]), 0.0)
+                values[:, col] += np.where(active, f.amplitude * rng.standard_normal(t.shape[0]), 0.0)
             else:  # bias-step, drift (amplitude per second since the start)
                 step = f.amplitude if f.kind == "bias-step" else f.amplitude * (t - f.start)
                 values[:, col] += np.where(active, step, 0.0)
