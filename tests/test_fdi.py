@@ -301,8 +301,12 @@ def test_i2c_nack_burst_excluded_then_readmitted_online_equals_replay(tmp_path, 
                     [f"readmit {block.channels[j]}" for j in g03]
     excl = next(e.t_ns for e in events if e.text.startswith("exclude")) / 1e9
     back = next(e.t_ns for e in events if e.text.startswith("readmit")) / 1e9
-    print(f"g03 excluded at {excl:.3f} s, re-admitted at {back:.3f} s")
-    assert 5.0 <= excl <= 5.02 and 7.9 <= back <= 8.2
+    missing = np.flatnonzero(np.any(block.status[:, g03] & 2, axis=1))
+    first, last = block.t_ns[missing[0]] / 1e9, block.t_ns[missing[-1]] / 1e9
+    print(f"g03 missing {first:.3f}–{last:.3f} s; excluded at {excl:.3f} s, re-admitted at {back:.3f} s")
+    assert 4.9 <= first and last <= 9.0 and last - first >= 1.9  # the 2 s NACK burst (and the driver's recovery)
+    assert first <= excl <= first + 0.006  # dead_time: 5 samples at 1 kHz
+    assert last + 1.0 <= back <= last + 1.002  # the 1 s healthy window after the last missing sample
     assert mask_est.axes == block.channels
     # replay: the same mask and estimates, bit for bit, and the decisions once
     code, out, err = run_cli(["fuse", rec, "--method", "average", "-o", rep], capsys)
