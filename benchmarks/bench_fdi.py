@@ -1,0 +1,71 @@
+"""The cost of fault detection: fusion of 64 channels at 20 kHz with and without FDI, side by side.
+
+The seed scenario's 64 gyros (demodulator output z at 20 kHz, with one stuck
+channel so the monitors have something to do) are emulated once; the same
+blocks (0.05 s each, as the recorder hands them over) are then fused by a
+streaming ``fusion.api.Fuser`` with ``fdi=None`` and ``fdi=True``, for the
+seed EKF and for the plain average. Each run is repeated and the best wall
+time kept; the printed ratio (with / without − 1) is what FDI adds. The
+compiled kernels are loaded before the timing starts.
+
+    python benchmarks/bench_fdi.py [SECONDS] [REPEATS]
+
+On a busy machine the wall times move; the ratio of one process is what counts.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fusion.api import Fuser  # noqa: E402
+from hil.emulator import EmulatedArray  # noqa: E402
+from hil.scenario import load_scenario  # noqa: E402
+
+N = 64
+FS = 20_000.0
+BLOCK = 1000
+
+
+def blocks(seconds: float):
+    emu = EmulatedArray(load_scenario("failed-channel"), gyros=N, seed=1)
+    return emu, [emu.read(BLOCK)[0] for _ in range(int(round(seconds * FS / BLOCK)))]
+
+
+def run(emu, bl, method: str, fdi) -> tuple[float, int]:
+    f = Fuser(method, emu.channels, sample_rate=FS, units="z", fdi=fdi)
+    t0 = time.perf_counter()
+    rows = 0
+    for b in bl:
+        rows += f.process(b).estimates.n
+    rows += f.flush().estimates.n
+    wall = time.perf_counter() - t0
+    assert rows == sum(b.n for b in bl)
+    if fdi:
+        assert bool(f.fdi.excl[0]) and not f.fdi.excl[1:].any()  # the stuck channel, and only it
+    return wall, rows
+
+
+def main() -> None:
+    seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 2.0
+    repeats = int(sys.argv[2]) if len(sys.argv) > 2 else 3
+    emu, bl = blocks(seconds)
+    warm_emu, warm = blocks(0.5)
+    for method in ("ekf", "average"):
+        for fdi in (None, True):
+            run(warm_emu, warm, method, fdi)  # load the kernels
+    print(f"{N} channels × {seconds:g} s at {FS / 1e3:g} kHz, blocks of {BLOCK} rows, best of {repeats}")
+    for method in ("ekf", "average"):
+        best = {}
+        for fdi in (None, True):
+            best[fdi] = min(run(emu, bl, method, fdi)[0] for _ in range(repeats))
+        added = best[True] / best[None] - 1.0
+        print(f"  {method:8s} without FDI {best[None]:7.3f} s ({seconds / best[None]:5.2f}× real time), "
+              f"with {best[True]:7.3f} s: FDI adds {added * 100:5.1f} %")
+
+
+if __name__ == "__main__":
+    main()
