@@ -202,13 +202,15 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @click.option("--plot", "plot_dir", default=None, type=click.Path(file_okay=False),
               help="Draw estimates against the truth (and EKF states against true states) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (docs/fusion.md).")
+@click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
+              help="Fault detection and isolation of channels (docs/fdi.md).")
 @_topic_option
-def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array) -> None:
+def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array, fdi) -> None:
     """Fuse a log's arrays with one method; estimates and their variance go to OUT.mcap."""
     from fusion.fuse_run import fuse_log
 
     summary = fuse_log(run, out, method, arrays=arrays, mask=mask, ekf_output=ekf_output, plot_dir=plot_dir,
-                       topics=topics, stamp=stamp, as_array=as_array)
+                       topics=topics, stamp=stamp, as_array=as_array, fdi=fdi)
     counts = summary["counts"]
     if as_json:
         _print_json(summary)
@@ -449,9 +451,11 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
 @click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
 @_overload_option
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+@click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
+              help="With --fuse: fault detection and isolation, [fdi] of the config (docs/fdi.md).")
 def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
            fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
-           allow_overload: bool = False) -> None:
+           allow_overload: bool = False, fdi: str = "on") -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
     from pathlib import Path
 
@@ -484,7 +488,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
     if fuse_method:
         from fusion.online import FusionSink
 
-        sinks.append(FusionSink(fuse_method))  # the recorder logs its estimates beside the samples
+        from fusion.fdi import cli_settings
+
+        sinks.append(FusionSink(fuse_method, fdi=cli_settings(fdi, bench.text, config)))  # logged beside the samples
     view = _live_view(live, live_allow_remote)
     if view is not None:
         sinks = [view.sink(sinks[0] if sinks else None)]

@@ -47,8 +47,9 @@ __all__ = ["BusConf", "MuxConf", "GyroConf", "FaultConf", "SerialFault", "Emulat
            "load_bench", "loads", "parse_bench", "default_odr", "default_range",
            "FAULT_KINDS", "NACK_ERRNOS", "BUS_CLOCKS_KHZ", "SERIAL_FAULT_KINDS", "CHANNEL_FAULT_KINDS"]
 
-#: Top-level tables of a bench config
-TABLES = ("bench", "buses", "defaults", "muxes", "gyros", "faults", "serial", "iio", "emulation")
+#: Top-level tables of a bench config; ``[fdi]`` belongs to online fusion and is
+#: checked there (fusion.fdi), when ``record --fuse`` or ``hil fuse`` reads it
+TABLES = ("bench", "buses", "defaults", "muxes", "gyros", "faults", "serial", "iio", "emulation", "fdi")
 _BENCH = {"name"}
 _BUS = {"device", "clock_khz"}
 _DEFAULTS = {"part", "bus", "range_dps", "odr_hz", "dlpf"}

@@ -23,12 +23,16 @@ FUSE_JSON_VERSION = 1
 
 
 def fuse_log(run: str, out: str, method: str, *, arrays=(), mask=None, ekf_output: str | None = None,
-             plot_dir: str | None = None, topics=(), stamp: str = "header", as_array: str | None = None) -> dict:
+             plot_dir: str | None = None, topics=(), stamp: str = "header", as_array: str | None = None,
+             fdi: str = "on") -> dict:
     """Fuse ``run`` with ``method`` into ``out``; the summary dict of ``hil fuse --json``.
 
     ``arrays``: names to fuse (default all); ``mask``: channels to leave out
     (list or comma-separated); ``ekf_output``: "x6" | "x8" (ekf only);
-    ``plot_dir``: draw estimate vs truth (and the EKF states vs the true ones)."""
+    ``plot_dir``: draw estimate vs truth (and the EKF states vs the true ones);
+    ``fdi``: "on" | "off", fault detection and isolation (docs/fdi.md), with the
+    ``[fdi]`` settings of the log's config attachment."""
+    from fusion.fdi import EVENT_KIND, MASK_METHOD, cli_settings
     from fusion.online import FusionSink
     from replay.rewrite import rewrite
     from replay.ros2_import import open_log
@@ -45,6 +49,7 @@ def fuse_log(run: str, out: str, method: str, *, arrays=(), mask=None, ekf_outpu
     with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
         present = r.arrays()
         sim = dict(r.metadata()).get("simulation", {})
+        settings["fdi"] = cli_settings(fdi, r.config_toml(), f"{run}: config attachment")
     missing = [a for a in arrays if a not in present]
     if missing:
         raise BadInput(f"{run}: no array {missing[0]!r} (arrays: {', '.join(present) or 'none'})")
@@ -53,8 +58,8 @@ def fuse_log(run: str, out: str, method: str, *, arrays=(), mask=None, ekf_outpu
     if plot_dir and method == "ekf" and any(a.endswith(STATES_SUFFIX) for a in present):
         settings["store_states"] = True
     sink = FusionSink(method, arrays=arrays or None, **settings)
-    counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6"},
-                     topics=topics, stamp=stamp, as_array=as_array)
+    counts = rewrite(run, out, [sink], drop_methods={method, f"{method}_x8", f"{method}_x6", MASK_METHOD},
+                     topics=topics, stamp=stamp, as_array=as_array, drop_events={EVENT_KIND})
     return fuse_summary(out, method, counts, sink, plot_dir)
 
 

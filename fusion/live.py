@@ -37,6 +37,8 @@ from hil.errors import BadInput
 from hil.progress import WatchedSource
 from hil.protocols import Sink
 
+from fusion.fdi import MASK_METHOD
+
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 #: Decimation bucket: 10 ms -> at most 200 points/s per channel.
@@ -436,13 +438,22 @@ class LiveSink(Sink):
         out = self.inner.process(block) if self.inner is not None else []
         self.view.publish_block(block)
         for est in out:
-            self.view.publish_estimate(est)
+            if est.method != MASK_METHOD:  # the FDI mask is logged, not an estimate to plot
+                self.view.publish_estimate(est)
+        return out
+
+    def take_events(self) -> list:
+        """The inner sink's events (FDI decisions), published here as well."""
+        out = list(getattr(self.inner, "take_events", lambda: [])()) if self.inner is not None else []
+        for ev in out:
+            self.view.publish_event(ev)
         return out
 
     def flush(self) -> list[EstimateBlock]:
         out = list(self.inner.flush()) if self.inner is not None else []
         for est in out:
-            self.view.publish_estimate(est)
+            if est.method != MASK_METHOD:
+                self.view.publish_estimate(est)
         self.view.flush()
         return out
 

@@ -71,6 +71,10 @@ class Sink(Protocol):
         """At the end (also after a transport failure): what the sink still holds."""
         return []
 
+    def take_events(self) -> list[Event]:
+        """Events the sink decided on since the last call (e.g. fault exclusions), for ``/events``."""
+        return []
+
 
 @runtime_checkable
 class Clock(Protocol):

@@ -68,11 +68,13 @@ class Pipeline:
             self.channels[block.array] = len(block.channels)
             for sink in self.sinks:
                 self._estimates(sink.process(block))
+                self.write((), sink.take_events())
 
     def flush(self) -> None:
         """Log what the sinks still hold (also after a transport failure: nothing is lost)."""
         for sink in self.sinks:
             self._estimates(sink.flush())
+            self.write((), sink.take_events())
 
     def _estimates(self, ests) -> None:
         for est in ests:

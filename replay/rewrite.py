@@ -19,11 +19,12 @@ from replay.ros2_import import open_log
 
 
 def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: str = "header",
-            as_array: str | None = None) -> dict:
+            as_array: str | None = None, drop_events=()) -> dict:
     """Copy ``in_path`` to ``out_path`` through ``sinks``; returns counts.
 
     Estimates already in the log are kept, except those of ``drop_methods``
-    (the methods the sinks compute again). ``in_path`` may be a ROS 2 IMU bag
+    (the methods the sinks compute again), and events of the kinds in
+    ``drop_events`` (the decisions the sinks take again). ``in_path`` may be a ROS 2 IMU bag
     (``topics``/``stamp``/``as_array``: replay.ros2_import.open_log)."""
     distinct_output(in_path, out_path)
     truth = 0
@@ -47,7 +48,7 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
             # truth, events and kept estimates go in beside the blocks of the same time,
             # so the new log is written in log-time order (docs/log-format.md)
             others = heapq.merge(((int(tb.t_ns[0]), 0, tb) for tb in r.truth()),
-                                 ((ev.t_ns, 1, ev) for ev in r.events()),
+                                 ((ev.t_ns, 1, ev) for ev in r.events() if ev.kind not in drop_events),
                                  ((int(eb.t_ns[0]), 2, eb) for eb in r.estimates()
                                   if eb.method not in drop_methods), key=lambda x: (x[0], x[1]))
             nxt = next(others, None)

@@ -1,0 +1,241 @@
+"""The numba kernel of the channel monitors of fusion/fdi.py (docs/fdi.md §2–3).
+
+Imported on first use only (it loads numba). ``fdi_run`` walks a block row by
+row; every piece of state lives in the arrays passed in, so consecutive blocks
+give the bits of one long block. Mask bits and statistics columns are those of
+fusion/fdi.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _middle(a, m):
+    """Order statistics k−1, k, k+1 of a[:m], k = m // 2 (Wirth's selection in place, then the
+    neighbours on either side; an end without a neighbour repeats a[k])."""
+    k = m // 2
+    lo, hi = 0, m - 1
+    while lo < hi:
+        x = a[k]
+        i, j = lo, hi
+        while True:
+            while a[i] < x:
+                i += 1
+            while x < a[j]:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+            if i > j:
+                break
+        if j < k:
+            lo = i
+        if k < i:
+            hi = j
+    mid = a[k]
+    below = a[k - 1] if k >= 1 else mid
+    for q in range(0, k - 1):
+        if a[q] > below:
+            below = a[q]
+    above = a[k + 1] if k + 1 < m else mid
+    for q in range(k + 2, m):
+        if a[q] < above:
+            above = a[q]
+    return below, mid, above
+
+
+@njit(cache=True)
+def _leave_one_out(v, member, m, below, mid, above):
+    """The median of the consensus set without the value v (when v is a member of it)."""
+    if not member:
+        return mid if m % 2 == 1 else 0.5 * (below + mid)
+    if m % 2 == 1:
+        if v < mid:
+            return 0.5 * (mid + above)
+        if v > mid:
+            return 0.5 * (below + mid)
+        return 0.5 * (below + above)
+    return mid if v <= below else below
+
+
+@njit(cache=True)
+def row_consensus(y, k, valid, excl, gidx, g0, g1, scratch, cons):
+    """Each channel's consensus in row k of the group gidx[g0:g1]: the median of the other valid
+    channels in use (of all valid ones when fewer than 3 are in use); NaN without 3 of them."""
+    m = 0
+    for q in range(g0, g1):
+        c = gidx[q]
+        if valid[k, c] and not excl[c]:
+            scratch[m] = y[k, c]
+            m += 1
+    every = m < 3
+    if every:
+        m = 0
+        for q in range(g0, g1):
+            c = gidx[q]
+            if valid[k, c]:
+                scratch[m] = y[k, c]
+                m += 1
+    if m < 3:
+        for q in range(g0, g1):
+            cons[gidx[q]] = np.nan
+        return False
+    below, mid, above = _middle(scratch, m)
+    for q in range(g0, g1):
+        c = gidx[q]
+        member = valid[k, c] and (every or not excl[c])
+        cons[c] = _leave_one_out(y[k, c], member, m, below, mid, above)
+    return True
+
+
+@njit(cache=True)
+def consensus(y, valid, gidx, gstart):
+    """The leave-one-out consensus of every sample (no channel excluded), NaN where there is none."""
+    n, c = y.shape
+    out = np.empty((n, c))
+    scratch = np.empty(c)
+    cons = np.empty(c)
+    excl = np.zeros(c, np.bool_)
+    for k in range(n):
+        for g in range(gstart.shape[0] - 1):
+            row_consensus(y, k, valid, excl, gidx, gstart[g], gstart[g + 1], scratch, cons)
+        out[k] = cons
+    return out
+
+
+@njit(cache=True)
+def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi,
+            noise_lo, nu, h, spike_k, spike_count, spike_rows, noise_rows, dead_rows, readmit_rows,
+            ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, reg, offn, rep, last, dead, ring,
+            ringpos, ws, ws2, wn, noise_flag, stats, mask):
+    n = y.shape[0]
+    ng = gstart.shape[0] - 1
+    scratch = np.empty(y.shape[1])
+    cons = np.empty(y.shape[1])
+    for k in range(n):
+        row = row0 + k
+        for g in range(ng):
+            have = row_consensus(y, k, valid, excl, gidx, gstart[g], gstart[g + 1], scratch, cons)
+            for q in range(gstart[g], gstart[g + 1]):
+                c = gidx[q]
+                alarm = 0
+                outlier = False
+                ok = valid[k, c]
+                # DEAD: flagged or non-finite samples in a row
+                if ok:
+                    dead[c] = 0
+                else:
+                    dead[c] += 1
+                    if dead[c] >= dead_rows:
+                        alarm |= 1
+                # STUCK: the same value again (or the driver says so)
+                if ok and (y[k, c] == last[c] or stale[k, c]):
+                    rep[c] += 1
+                elif ok:
+                    rep[c] = 0
+                if ok:
+                    last[c] = y[k, c]
+                if rep[c] + 1 >= stuck_run[c]:
+                    alarm |= 2
+                if ok and have:  # (a valid sample of a row with a consensus has one)
+                    # residual against the consensus, less the channel's learnt offset and
+                    # scale difference: r ≈ a_r + ε·(m − a_m), ε = cov(r, m)/var(m)
+                    sr = (y[k, c] - cons[c]) * inv_sigma[c]
+                    ms = cons[c] * inv_sigma[c]
+                    vm = reg[2, c] - reg[1, c] * reg[1, c]
+                    eps = (reg[3, c] - reg[0, c] * reg[1, c]) / vm if vm > 1e-12 else 0.0
+                    # a scale difference not seen beyond 3 standard errors (1/√(n·var m) for a
+                    # unit residual) is left out: its estimation noise times Ω would be a slow
+                    # wave on the residual that the CUSUM integrates
+                    if eps * eps * min(offn[c], ref_rows) * vm < 9.0:
+                        eps = 0.0
+                    s = sr - reg[0, c] - eps * (ms - reg[1, c])
+                    if abs(s) > spike_k:
+                        outlier = True
+                        stats[c, 1] += 1
+                        ring[c, ringpos[c]] = row
+                        ringpos[c] = (ringpos[c] + 1) % spike_count
+                        oldest = ring[c, ringpos[c]]
+                        if oldest >= 0 and row - oldest < spike_rows:
+                            alarm |= 4
+                    else:
+                        if offn[c] >= arm_rows:
+                            x = s * inv_sqrt_kappa[c]
+                            cp[c] = max(0.0, cp[c] + x - nu)
+                            cn[c] = max(0.0, cn[c] - x - nu)
+                        if not excl[c] and cp[c] < 0.25 * h and cn[c] < 0.25 * h:
+                            # the channel's offset and scale against the consensus: running
+                            # means, then exponential ones over ref_rows (frozen while excluded
+                            # or while a CUSUM sum is up: a step is not learnt as offset)
+                            offn[c] += 1
+                            w = 1.0 / min(offn[c], ref_rows)
+                            reg[0, c] += w * (sr - reg[0, c])
+                            reg[1, c] += w * (ms - reg[1, c])
+                            reg[2, c] += w * (ms * ms - reg[2, c])
+                            reg[3, c] += w * (sr * ms - reg[3, c])
+                        ws[c] += s
+                        ws2[c] += s * s
+                        wn[c] += 1
+                if cp[c] > h or cn[c] > h:
+                    alarm |= 8
+                if (row + 1) % noise_rows == 0:
+                    if wn[c] >= noise_rows // 2 and wn[c] >= 2:
+                        v = (ws2[c] - ws[c] * ws[c] / wn[c]) / (wn[c] - 1)
+                        noise_flag[c] = 0
+                        if v > noise_hi[c]:
+                            noise_flag[c] = 16
+                        elif v < noise_lo[c]:
+                            noise_flag[c] = 2
+                        if not excl[c]:
+                            stats[c, 2] += 1
+                    ws[c] = 0.0
+                    ws2[c] = 0.0
+                    wn[c] = 0
+                alarm |= noise_flag[c]
+                # decisions, with hysteresis on the way back
+                if not excl[c]:
+                    stats[c, 0] += 1
+                    if alarm != 0:
+                        excl[c] = True
+                        reason[c] = alarm
+                        healthy[c] = 0
+                        if alarm & 1:
+                            stats[c, 3] += 1
+                        if alarm & 2:
+                            stats[c, 4] += 1
+                        if alarm & 4:
+                            stats[c, 5] += 1
+                        if alarm & 8:
+                            stats[c, 6] += 1
+                        if alarm & 16:
+                            stats[c, 7] += 1
+                else:
+                    reason[c] |= alarm
+                    if cp[c] > h:
+                        cp[c] = h
+                    if cn[c] > h:
+                        cn[c] = h
+                    if alarm != 0 or outlier or not ok or cp[c] > 0.5 * h or cn[c] > 0.5 * h:
+                        healthy[c] = 0
+                    else:
+                        healthy[c] += 1
+                    if healthy[c] >= readmit_rows:
+                        excl[c] = False
+                        reason[c] = 0
+                        cp[c] = 0.0
+                        cn[c] = 0.0
+                        for r in range(spike_count):
+                            ring[c, r] = -1
+                out = 0
+                if excl[c]:
+                    out = 128 | reason[c]
+                if outlier:
+                    out |= 32
+                mask[k, c] = out
+    return 0
