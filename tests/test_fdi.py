@@ -249,7 +249,7 @@ main = "emulated"
 [defaults]
 part = "MPU-6050"
 range_dps = 250
-odr_hz = 1000
+odr_hz = 500  # 8 chips at 1 kHz would need 123 % of the 400 kHz bus (drivers/budget.py)
 
 [[muxes]]
 name = "mux0"
@@ -292,7 +292,7 @@ def test_i2c_nack_burst_excluded_then_readmitted_online_equals_replay(tmp_path, 
         mask_est = concat_estimates(list(r.estimates("board", MASK_METHOD)))
         est = concat_estimates(list(r.estimates("board", "average")))
     # every sample of the other chips is there; g03's are flagged, not dropped
-    assert block.n == 10_000
+    assert block.n == 5_000
     others = [i for i, c in enumerate(block.channels) if not c.startswith("g03.")]
     assert not np.any(block.status[:, others] & 2)
     g03 = [i for i, c in enumerate(block.channels) if c.startswith("g03.")]
@@ -305,8 +305,8 @@ def test_i2c_nack_burst_excluded_then_readmitted_online_equals_replay(tmp_path, 
     first, last = block.t_ns[missing[0]] / 1e9, block.t_ns[missing[-1]] / 1e9
     print(f"g03 missing {first:.3f}–{last:.3f} s; excluded at {excl:.3f} s, re-admitted at {back:.3f} s")
     assert 4.9 <= first and last <= 9.0 and last - first >= 1.9  # the 2 s NACK burst (and the driver's recovery)
-    assert first <= excl <= first + 0.006  # dead_time: 5 samples at 1 kHz
-    assert last + 1.0 <= back <= last + 1.002  # the 1 s healthy window after the last missing sample
+    assert first <= excl <= first + 0.012  # dead_time: 5 samples at 500 Hz
+    assert last + 1.0 - 1e-9 <= back <= last + 1.004  # the 1 s healthy window after the last missing sample
     assert mask_est.axes == block.channels
     # replay: the same mask and estimates, bit for bit, and the decisions once
     code, out, err = run_cli(["fuse", rec, "--method", "average", "-o", rep], capsys)

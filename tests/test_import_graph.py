@@ -1,8 +1,10 @@
 """The import graph of the project's code (every .py outside tests/ and benchmarks/).
 
-DESIGN.md §1: imports flow one way, ``cli -> replay, fusion, drivers -> hil``;
-``fusion`` never imports ``drivers``, ``drivers`` never imports ``fusion``,
-``hil`` imports none of them. Besides the layers: no module imports another
+docs/DESIGN.md §1: imports flow one way, ``cli -> fusion -> replay -> hil`` and
+``cli -> drivers -> hil``: ``fusion`` reads logs through ``replay`` (the report
+and fuse pipelines), ``replay`` never imports ``fusion``, ``fusion`` never
+imports ``drivers``, ``drivers`` never imports ``fusion``, ``hil`` imports none
+of them. Besides the layers: no module imports another
 module's ``_private`` names (``from X import _name``, ``X._name``), and the
 modules form no import cycle — imports inside functions count too (only
 ``if TYPE_CHECKING:`` blocks, never executed, are left out).
@@ -22,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SKIP_DIRS = {"tests", "benchmarks", ".venv", "build", "dist", ".git", "seed", "docs"}
 PACKAGES = ("hil", "fusion", "drivers", "replay")
 #: what each layer may import of the project (top-level packages); the rest may import anything
-ALLOWED = {"hil": {"hil"}, "fusion": {"hil", "fusion"}, "drivers": {"hil", "drivers"}, "replay": {"hil", "replay"}}
+ALLOWED = {"hil": {"hil"}, "fusion": {"hil", "fusion", "replay"}, "drivers": {"hil", "drivers"},
+           "replay": {"hil", "replay"}}
 APPS = {"cli", "gyrobench_pytest"}
 
 
@@ -295,13 +298,15 @@ def test_checker_finds_each_kind_of_violation(tmp_path):
         "fusion/__init__.py": "", "fusion/x.py": "from drivers import y\n",
         "drivers/__init__.py": "", "drivers/y.py": "from hil import a\n",
         "replay/__init__.py": "", "replay/_m.py": "", "replay/r.py": "from replay._m import *\n",
+        "replay/s.py": "import fusion.x\n",
         "cli.py": "from replay._m import Z\nimport hil.a as A\nA._secret\n",
     })
     priv, layers, cyc = _check(root)
     assert priv == ["cli.py:1: import of private module replay._m", "cli.py:3: hil.a._secret",
                     "hil/b.py:2: hil.a._secret", "hil/c.py:1: from hil.a import _secret"]
-    assert layers == ["fusion/x.py:1: fusion.x imports drivers.y (fusion may import fusion, hil)",
-                      "hil/d.py:2: hil.d imports fusion.x (hil may import hil)"]
+    assert layers == ["fusion/x.py:1: fusion.x imports drivers.y (fusion may import fusion, hil, replay)",
+                      "hil/d.py:2: hil.d imports fusion.x (hil may import hil)",
+                      "replay/s.py:1: replay.s imports fusion.x (replay may import hil, replay)"]
     assert cyc == ["cycle hil.a <-> hil.b: hil/a.py:2: hil.a -> hil.b; hil/b.py:1: hil.b -> hil.a"]
 
 
@@ -331,14 +336,6 @@ def test_the_graph_covers_the_packages(project):
     assert any(e.src == "cli" and e.target.startswith("hil") for e in edges)
 
 
-#: Violations that remain in this tree while other parts of issue 14 are under way
-#: (the EKF engine's internals, the container's reader internals, an engine cycle,
-#: the bench config's cycle): the tests below report every one by file:line.
-OPEN = ("fusion/ekf_filterpy.py, replay/info.py, replay/reader.py, replay/recover.py (private names); "
-        "fusion.ekf <-> fusion.ekf_filterpy, drivers.config <-> drivers.emulated (cycles)")
-
-
-@pytest.mark.xfail(strict=False, reason=f"open: {OPEN}")
 def test_no_private_imports_across_files(project):
     files, edges, priv = project
     bad = private_violations(edges, priv, set(files))
@@ -350,18 +347,38 @@ def test_layers(project):
     assert not bad, "imports against the layers (DESIGN.md §1):\n" + "\n".join(bad)
 
 
-@pytest.mark.xfail(strict=False, reason=f"open: {OPEN}")
 def test_no_import_cycles(project):
     bad = cycle_violations(project[1])
     assert not bad, "import cycles:\n" + "\n".join(bad)
 
 
-def test_no_violation_outside_the_open_ones(project):
-    """Strict for every file not named in OPEN (so the xfails above hide nothing new)."""
-    files, edges, priv = project
-    open_files = {"fusion/ekf_filterpy.py", "replay/info.py", "replay/reader.py", "replay/recover.py"}
-    open_cycles = {("fusion.ekf", "fusion.ekf_filterpy"), ("drivers.config", "drivers.emulated")}
-    bad = [v for v in private_violations(edges, priv, set(files)) if v.split(":")[0] not in open_files]
-    bad += [f"cycle {' <-> '.join(c)}" for c in cycles(edges) if tuple(c) not in open_cycles]
-    bad += layer_violations(edges)
+def _design_map() -> dict[str, set[str]]:
+    """docs/DESIGN.md §1's module table: module path -> the packages it may import."""
+    import re
+
+    text = (ROOT / "docs" / "DESIGN.md").read_text()
+    out = {}
+    for m in re.finditer(r"^\| `([^`]+)` \| .* \| ([^|]+) \|$", text, re.M):
+        may = m[2].strip()
+        out[m[1]] = set() if may == "—" else {"*"} if may == "all packages" else {p.strip() for p in may.split(",")}
+    return out
+
+
+def test_the_design_map_is_the_tree(project):
+    files, edges, _ = project
+    table = _design_map()
+    modules = {str(p.relative_to(ROOT)) for name, p in files.items()
+               if p.name != "__init__.py" and not str(p.relative_to(ROOT)).startswith("examples/")}
+    listed = {m for m in table if m.endswith(".py")}
+    assert modules - listed == set(), "modules missing from docs/DESIGN.md §1"
+    assert listed - modules == set(), "docs/DESIGN.md §1 names modules that do not exist"
+    bad = []
+    for e in edges:
+        path = e.file
+        may = table.get(path)
+        top = e.target.split(".")[0]
+        if may is None or "*" in may or top not in PACKAGES:
+            continue
+        if top not in may:
+            bad.append(f"{path}:{e.line}: imports {e.target}; docs/DESIGN.md says it may import {', '.join(sorted(may)) or 'nothing of the project'}")
     assert not bad, "\n".join(bad)
