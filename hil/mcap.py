@@ -21,13 +21,17 @@ from __future__ import annotations
 import io
 import os
 import struct
-import zlib
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Mapping
 
 import numpy as np
 import zstandard
+
+try:  # ISA-L's CRC-32: the polynomial and reflection of zlib's (the one MCAP uses), PCLMUL-vectorised
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - a platform without the isal wheel
+    from zlib import crc32
 
 from hil.errors import BadInput
 from hil.paths import disk_error, input_file, writing
@@ -296,7 +300,7 @@ def parse_chunk_index(b: Fields) -> ChunkInfo:
 def attachment_record(name: str, data: bytes, media_type: str, log_time: int, create_time: int) -> bytes:
     body = struct.pack("<QQ", log_time, create_time) + pack_string(name) + pack_string(media_type) + \
         _U64.pack(len(data)) + data
-    return record(Op.ATTACHMENT, body + _U32.pack(zlib.crc32(body)))
+    return record(Op.ATTACHMENT, body + _U32.pack(crc32(body)))
 
 
 def parse_attachment(b: Fields) -> dict:
@@ -388,6 +392,25 @@ class Summary:
 #: Default chunk target (uncompressed bytes).
 DEFAULT_CHUNK_BYTES = 4 << 20
 
+#: Chunk compressions written (MCAP spec, Chunk: "zstd", "lz4" — the LZ4 frame
+#: format — or "" for none); all readers of the spec decode the three.
+CHUNK_COMPRESSIONS = ("zstd", "lz4", "")
+
+
+def compress_chunk(data, compression: str, level: int = 0, zstd=None) -> bytes:
+    """A chunk's records compressed as the Chunk ``compression`` field says.
+    ``level``: zstd level, or lz4's (0: the fast default, negative: faster);
+    ``zstd``: a reusable :class:`zstandard.ZstdCompressor`."""
+    if compression == "zstd":
+        zstd = zstd or zstandard.ZstdCompressor(level=level, write_content_size=True)
+        return zstd.compress(data)
+    if compression == "lz4":
+        import lz4.frame
+        return lz4.frame.compress(data, compression_level=level, store_size=True)
+    if compression == "":
+        return data
+    raise ValueError(f"unknown chunk compression {compression!r}")
+
 
 class McapFileWriter:
     """A minimal MCAP writer: zstd chunks with message indexes, full summary.
@@ -412,9 +435,10 @@ class McapFileWriter:
         self._pos = 0
         self._crc = 0
         self.chunk_bytes = int(chunk_bytes)
-        if compression not in ("zstd", ""):
-            raise ValueError("compression must be 'zstd' or ''")
+        if compression not in CHUNK_COMPRESSIONS:
+            raise ValueError(f"compression must be one of {CHUNK_COMPRESSIONS}")
         self.compression = compression
+        self.level = int(level)
         if compression == "zstd":
             self._zstd = zstandard.ZstdCompressor(level=level, write_content_size=True)
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
@@ -437,7 +461,7 @@ class McapFileWriter:
     # -- low level -------------------------------------------------------
     def _emit(self, b) -> None:
         self._io(self._f.write, b)
-        self._crc = zlib.crc32(b, self._crc)
+        self._crc = crc32(b, self._crc)
         self._pos += len(b)
 
     def _io(self, fn, *args):
@@ -550,14 +574,17 @@ class McapFileWriter:
         if log_times[0] < 0:
             raise ValueError(f"log_time {int(log_times[0])} outside the unsigned 64-bit range")
         base = self._csize
-        cids = np.asarray(channel_ids)
-        for cid in np.unique(cids).tolist():
-            sel = cids == cid
-            pairs = np.empty((int(np.count_nonzero(sel)), 2), np.uint64)
-            pairs[:, 0] = log_times[sel]
-            pairs[:, 1] = np.asarray(offsets)[sel] + base
-            self._cbulk.setdefault(cid, []).append(pairs)
-            self._counts[cid] += pairs.shape[0]
+        cids = np.asarray(channel_ids).astype(np.uint16)
+        order = np.argsort(cids, kind="stable")   # radix sort: each channel's entries, in record order
+        ids, counts = np.unique(cids, return_counts=True)
+        pairs = np.empty((k, 2), np.uint64)
+        pairs[:, 0] = log_times[order]
+        pairs[:, 1] = np.asarray(offsets, np.int64)[order] + base
+        start = 0
+        for cid, cnt in zip(ids.tolist(), counts.tolist()):
+            self._cbulk.setdefault(cid, []).append(pairs[start:start + cnt])
+            self._counts[cid] += cnt
+            start += cnt
         buf = np.ascontiguousarray(records, np.uint8).reshape(-1)
         self._parts.append(memoryview(buf))  # joined (one copy) when the chunk is written
         self._csize += buf.size
@@ -577,11 +604,8 @@ class McapFileWriter:
         if not self._parts:
             return
         data = self._parts[0] if len(self._parts) == 1 else b"".join(self._parts)
-        ucrc = zlib.crc32(data)
-        if self.compression == "zstd":
-            comp = self._zstd.compress(data)
-        else:
-            comp = data
+        ucrc = crc32(data)
+        comp = compress_chunk(data, self.compression, self.level, getattr(self, "_zstd", None))
         chunk_start = self._pos
         head = chunk_head(self._cstart, self._cend, len(data), ucrc, self.compression, len(comp))
         self._emit(head)
@@ -597,7 +621,8 @@ class McapFileWriter:
             arr = np.asarray(entries, dtype="<u8").reshape(-1, 2)
             if cid in self._cbulk:
                 arr = np.concatenate([arr] + self._cbulk[cid])
-                arr = arr[np.lexsort((arr[:, 1], arr[:, 0]))]
+                if not _sorted_pairs(arr):
+                    arr = arr[np.lexsort((arr[:, 1], arr[:, 0]))]
             arr = arr.astype("<u8").tobytes()
             rec = message_index_record(cid, arr)
             offsets[cid] = pos
@@ -656,7 +681,7 @@ class McapFileWriter:
         summary_offset_start = pos
         body = b"".join(summary) + b"".join(offsets)
         foot = footer_head(summary_start, summary_offset_start)
-        crc = zlib.crc32(foot, zlib.crc32(body))
+        crc = crc32(foot, crc32(body))
         self._io(self._f.write, body)
         self._io(self._f.write, foot + _U32.pack(crc) + MAGIC)
         self._io(self._f.flush)
@@ -672,6 +697,15 @@ class McapFileWriter:
                 pass
             self._drop_file()
 
+
+
+def _sorted_pairs(a: np.ndarray) -> bool:
+    """True when the ``(log_time, offset)`` rows of ``a`` are in lexicographic order."""
+    if a.shape[0] < 2:
+        return True
+    t, o = a[:, 0], a[:, 1]
+    dt = t[1:] > t[:-1]
+    return bool(np.all(dt | ((t[1:] == t[:-1]) & (o[1:] >= o[:-1]))))
 
 
 # ---------------------------------------------------------------------------
@@ -803,7 +837,7 @@ class McapFile:
             raise McapError(self.path, foff, f"footer points outside the file (summary at {s_start})")
         self.f.seek(s_start)
         body = self.f.read(foff - s_start)
-        if crc and zlib.crc32(raw[:25], zlib.crc32(body)) != crc:
+        if crc and crc32(raw[:25], crc32(body)) != crc:
             raise McapError(self.path, s_start, "summary CRC mismatch")
         s = Summary()
         o = 0
@@ -890,7 +924,7 @@ class McapFile:
             return self.decode_chunk(b, offset, trust_size)[0]
         crc = got = 0
         for piece in self._zstd_pieces(payload, usize, offset):
-            crc = zlib.crc32(piece, crc)
+            crc = crc32(piece, crc)
             got += len(piece)
         if got != usize:
             raise McapError(self.path, offset, f"chunk decompresses to {got} bytes, header says {usize}")
@@ -967,7 +1001,7 @@ class McapFile:
             raise McapError(self.path, offset, f"unknown chunk compression {comp!r}")
         if trust_size and len(data) != usize:
             raise McapError(self.path, offset, f"chunk decompresses to {len(data)} bytes, header says {usize}")
-        if self.verify_crc and ucrc and zlib.crc32(data) != ucrc:
+        if self.verify_crc and ucrc and crc32(data) != ucrc:
             raise McapError(self.path, offset, "chunk CRC mismatch (damaged chunk)")
         return data, t0, t1
 
@@ -1008,4 +1042,4 @@ __all__ = ["MAGIC", "Op", "McapFileWriter", "McapFile", "McapError", "Fields", "
            "ChunkInfo", "Summary", "record", "pack_string", "pack_map",
            "message_head", "parse_message", "parse_schema", "parse_channel", "parse_metadata",
            "parse_attachment", "parse_chunk_head", "parse_chunk_index", "parse_statistics",
-           "MAX_CHUNK_BYTES", "STREAM_CHUNK_BYTES", "CHUNK_OPS", "FOOTER_LEN", "MESSAGE_HEAD_LEN"]
+           "MAX_CHUNK_BYTES", "STREAM_CHUNK_BYTES", "CHUNK_COMPRESSIONS", "compress_chunk", "crc32", "CHUNK_OPS", "FOOTER_LEN", "MESSAGE_HEAD_LEN"]

@@ -136,6 +136,13 @@ float64 z
 
 AXES = ("x", "y", "z")
 
+#: ``--compression`` -> the MCAP Chunk compression written. lz4 (the default)
+#: compresses these fixed-layout messages ~10x at several times zstd's speed;
+#: zstd makes a smaller bag (~12x); none writes the records as they are.
+EXPORT_COMPRESSIONS = {"lz4": "lz4", "zstd": "zstd", "none": ""}
+#: Levels: lz4 0 (its fast mode; 3 and up is the slow HC mode), zstd 1.
+EXPORT_LEVELS = {"lz4": 0, "zstd": 1, "none": 0}
+
 #: Byte offsets inside an Imu CDR body after the frame id (relative to the
 #: 8-aligned end of the header): orientation (4 f8), its covariance (9 f8),
 #: angular_velocity (3 f8), covariance, linear_acceleration, covariance.
@@ -269,6 +276,51 @@ def _place_rows(buf, dest, rows):  # pragma: no cover - compiled
         buf[o:o + m] = rows[i]
 
 
+@numba.njit(cache=True, nogil=True)
+def _encode_interleaved(buf, size, t, values, status, cols, seq0, av, missing):  # pragma: no cover - compiled
+    """Records (``size`` bytes) of ``k = cols.shape[0]`` topics x ``n`` rows into ``buf`` (row
+    major: row i of topic j at ``(i * k + j) * size``), which hold the templates
+    already: the sequence, log/publish time, header stamp and angular velocity
+    of :meth:`ImuLayout.records`. False as soon as a message would have no axis."""
+    n = t.shape[0]
+    k = cols.shape[0]
+    f8 = np.empty(1, np.float64)
+    b8 = f8.view(np.uint8)
+    i8 = np.empty(1, np.int64)
+    bi8 = i8.view(np.uint8)
+    u4 = np.empty(1, np.uint32)
+    b4 = u4.view(np.uint8)
+    for i in range(n):
+        ti = t[i]
+        sec = ti // 1_000_000_000
+        nsec = ti - sec * 1_000_000_000
+        for j in range(k):
+            o = (i * k + j) * size
+            u4[0] = (seq0[j] + i) & 0xFFFFFFFF
+            buf[o + 11:o + 15] = b4
+            i8[0] = ti
+            buf[o + 15:o + 23] = bi8
+            buf[o + 23:o + 31] = bi8
+            u4[0] = sec & 0xFFFFFFFF
+            buf[o + 35:o + 39] = b4
+            u4[0] = nsec
+            buf[o + 39:o + 43] = b4
+            present = False
+            for a in range(3):
+                c = cols[j, a]
+                v = np.nan
+                if c >= 0 and not (status[i, c] & missing):
+                    v = values[i, c]
+                if not np.isnan(v):
+                    present = True
+                f8[0] = v
+                p = o + av + 8 * a
+                buf[p:p + 8] = b8
+            if not present:
+                return False
+    return True
+
+
 # ---------------------------------------------------------------------------
 # The rosbag2 directory
 # ---------------------------------------------------------------------------
@@ -286,7 +338,7 @@ class Ros2ImuBag:
     """A rosbag2 directory being written (``metadata.yaml`` + ``<name>_0.mcap``)."""
 
     path: Path
-    compression: str = "zstd"
+    compression: str = "lz4"
     topics: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -296,11 +348,16 @@ class Ros2ImuBag:
                            "(a rosbag2 export writes a new directory)")
         self.path.mkdir(parents=True, exist_ok=True)
         self.file = f"{self.path.name}_0.mcap"
+        if self.compression not in EXPORT_COMPRESSIONS:
+            raise BadInput(f"--compression {self.compression!r}: one of "
+                           f"{', '.join(EXPORT_COMPRESSIONS)}")
         self._w = McapFileWriter(self.path / self.file, profile=PROFILE, library=f"{LIBRARY} ros2-imu",
-                                 compression=self.compression, level=1)
+                                 compression=EXPORT_COMPRESSIONS[self.compression],
+                                 level=EXPORT_LEVELS[self.compression], chunk_bytes=BATCH_BYTES)
         self._sid = self._w.add_schema(IMU_TYPE, "ros2msg", IMU_MSG.encode())
         self.t_min: int | None = None
         self.t_max = 0
+        self._spare = None   # (key, records buffer) free for reuse by write_rows
 
     def add_topic(self, name: str, frame_id: str, *, accel: bool = False) -> ImuLayout:
         if name in self.topics:
@@ -311,22 +368,39 @@ class Ros2ImuBag:
         self.topics[name] = _Topic(name, lay)
         return lay
 
-    def write_rows(self, lays: list[ImuLayout], t: np.ndarray, rates: list[np.ndarray]) -> int:
+    def write_rows(self, lays: list[ImuLayout], t: np.ndarray, values: np.ndarray, status: np.ndarray,
+                   cols: list[list[int | None]]) -> bool:
         """Write one message per row for each topic in ``lays`` (all sampled at
-        ``t``, records of one size), encoded straight into interleaved order."""
+        ``t``, records of one size), encoded by one kernel straight into
+        interleaved (log-time) order: ``cols[j]`` are the x, y, z columns of
+        ``values`` for ``lays[j]`` (None: not measured), a sample flagged MISSING
+        in ``status`` is NaN (as :func:`device_rates`). Returns False, writing
+        nothing, when a row of some device has no axis (no message for it)."""
         n, k, size = int(t.shape[0]), len(lays), lays[0].size
-        buf = np.empty((n, k, size), np.uint8)
-        for j, (lay, rate) in enumerate(zip(lays, rates)):
-            lay.records(t, rate, out=buf[:, j, :])
+        key = (n, tuple(id(lay) for lay in lays))
+        if self._spare is not None and self._spare[0] == key:
+            buf = self._spare[1]     # the templates are in place; the kernel rewrites every field
+        else:
+            buf = np.empty((n, k * size), np.uint8)
+            buf[:] = np.stack([lay.template for lay in lays]).reshape(-1)
+            buf = buf.reshape(-1)
+        self._spare = None
+        seq0 = np.array([lay.seq for lay in lays], np.int64)
+        c = np.array([[-1 if x is None else x for x in cc] for cc in cols], np.int64)
+        if not _encode_interleaved(buf, size, np.asarray(t, np.int64), values, status, c, seq0,
+                                   lays[0].body + _AV, int(Status.MISSING)):
+            return False
         cids = np.tile(np.array([lay.channel_id for lay in lays], np.int64), n)
-        self._w.add_message_records(buf.reshape(-1), cids, np.repeat(t, k),
-                                    np.arange(n * k, dtype=np.int64) * size)
+        self._w.add_message_records(buf, cids, np.repeat(t, k), np.arange(n * k, dtype=np.int64) * size)
+        if self._w.chunk_pending == 0:   # written out as a chunk: the buffer is free for the next rows
+            self._spare = (key, buf)
         for lay in lays:
+            lay.seq += n
             self.topics[_name_of(self.topics, lay)].count += n
         lo, hi = int(t[0]), int(t[-1])
         self.t_min = lo if self.t_min is None else min(self.t_min, lo)
         self.t_max = max(self.t_max, hi)
-        return n * k
+        return True
 
     def write(self, parts: list[tuple[ImuLayout, np.ndarray, np.ndarray]]) -> int:
         """Write the records of one time slice (several topics), merged by time."""
@@ -433,12 +507,14 @@ def present_rows(rate: np.ndarray) -> np.ndarray:
 
 def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None,
                     average: bool = False, fused: str | None = None, reader=None,
-                    batch_messages: int = 0) -> dict:
+                    batch_messages: int = 0, compression: str = "lz4") -> dict:
     """Write one array of a log as a rosbag2 directory of ``sensor_msgs/msg/Imu``.
 
     ``devices``: a subset of device names (default: all); ``average``: add the
     array average topic; ``fused``: add the estimates of this fusion method;
-    ``batch_messages``: messages encoded per step (default BATCH_MESSAGES).
+    ``batch_messages``: messages encoded per step (default: about one MCAP
+    chunk, BATCH_BYTES); ``compression``: lz4 (default), zstd or none
+    (:data:`EXPORT_COMPRESSIONS`).
     Returns a summary: output, array, topics with their message counts.
     """
     own = reader is None
@@ -466,7 +542,7 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
                 raise BadInput(f"{log_path}: no fused estimates by {fused!r} for array {array!r} "
                                f"(methods: {', '.join(sorted(methods)) or 'none'})")
         scale = _scale(r)
-        bag = Ros2ImuBag(Path(out_dir))
+        bag = Ros2ImuBag(Path(out_dir), compression=compression)
         lays = {d: bag.add_topic(device_topic(array, d), d) for d in devs}
         avg = bag.add_topic(average_topic(array), f"{array}_average") if average else None
         fus = bag.add_topic(fused_imu_topic(array, fused), f"{array}_{fused}") if fused else None
@@ -478,18 +554,19 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
             fol = follow(((b.t_ns, np.hstack([b.value, b.var])) for b in r.estimates(array, fused)), 2 * a)
         rows = 0
         sizes = {lay.size for lay in lays.values()}
-        per_batch = max(256, (batch_messages or BATCH_MESSAGES) // max(1, len(bag.topics)))
+        per_msg = max(lay.size for t in bag.topics.values() for lay in (t.layout,))
+        per_batch = max(256, (batch_messages or BATCH_BYTES // per_msg) // max(1, len(bag.topics)))
         for block in batched(r.blocks(array), per_batch):
             values = block.values
             if block.units == "z":
                 if scale is None:
                     scale = scale_factor()
                 values = values / scale
-            rates = [device_rates(values, block.status, devs[d]) for d in lays]
-            if avg is None and fol is None and len(sizes) == 1 and all(present_rows(r).all() for r in rates):
-                bag.write_rows(list(lays.values()), block.t_ns, rates)  # every device has every row
-                rows += block.n
+            if avg is None and fol is None and len(sizes) == 1 and \
+                    bag.write_rows(list(lays.values()), block.t_ns, values, block.status, list(devs.values())):
+                rows += block.n              # every device had every row: written interleaved
                 continue
+            rates = [device_rates(values, block.status, devs[d]) for d in lays]
             parts = []
             for d, rate in zip(lays, rates):
                 lay = lays[d]
@@ -517,9 +594,11 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
             "topics": counts, "messages": int(sum(counts.values()))}
 
 
-#: Messages encoded together (sample blocks of a log are short; joining them
-#: keeps the numpy work per call large while memory stays bounded, ~20 MB).
-BATCH_MESSAGES = 1 << 16
+#: Bytes of messages encoded together: sample blocks of a log are short, and
+#: joining them keeps the numpy work per call large; one step is about one MCAP
+#: chunk (hil.mcap.DEFAULT_CHUNK_BYTES), so the records are handed to the writer
+#: as one piece (no join), compressed and checksummed while still in cache.
+BATCH_BYTES = 2 << 20
 
 
 def batched(blocks, rows: int):
