@@ -9,14 +9,19 @@ sample) two ways in this process:
   LogReader and, per sample, building the message objects, serialize_cdr and
   Writer.write (rosbags 0.11, MCAP storage); run on the first ``--peer-seconds``.
 
-Prints messages (= device samples) per second for both and their ratio.
+Prints messages (= device samples) per second for both, their ratio, and the
+load average beside them (the rates are of a shared machine; the ratio, of one
+process, is what compares). ``--compression`` lists the chunk compressions our
+export is run with (lz4 is its default; the rosbags writer's MCAP storage
+writes zstd chunks).
 
-    .venv/bin/python benchmarks/bench_export.py [--seconds 30] [--peer-seconds 2]
+    .venv/bin/python benchmarks/bench_export.py [--seconds 30] [--peer-seconds 2] [--compression lz4,zstd,none]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import tempfile
@@ -89,26 +94,34 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=int, default=30, help="log length for our export (s)")
     ap.add_argument("--peer-seconds", type=float, default=2.0, help="log time the rosbags way converts (s)")
+    ap.add_argument("--compression", default="lz4,zstd", help="our export's chunk compressions, comma-separated")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_export_"))
     try:
         log = tmp / "run.mcap"
         total = make_log(log, args.seconds)
         export_ros2_imu(log, tmp / "warm", devices=["g00"])  # numba compile / cache load outside the timing
-        t0 = time.perf_counter()
-        res = export_ros2_imu(log, tmp / "ours")
-        ours_s = time.perf_counter() - t0
-        assert res["messages"] == total
-        ours = total / ours_s
+        ours = {}
+        for comp in args.compression.split(","):
+            out = tmp / f"ours_{comp}"
+            t0 = time.perf_counter()
+            res = export_ros2_imu(log, out, compression=comp)
+            dt = time.perf_counter() - t0
+            assert res["messages"] == total
+            ours[comp] = (total / dt, dt, sum(p.stat().st_size for p in out.iterdir()))
+            shutil.rmtree(out)
         n_peer, peer_s = rosbags_way(log, tmp / "peer", args.peer_seconds)
         peer = n_peer / peer_s
-        size = sum(p.stat().st_size for p in (tmp / "ours").iterdir())
+        load = os.getloadavg()
         print(f"array: {DEVICES} gyros x 3 axes at {RATE} Hz, {args.seconds} s = {total} device samples")
-        print(f"ours    (export_ros2_imu):            {ours / 1e6:8.3f} M messages/s "
-              f"({total} in {ours_s:.2f} s, {size / 1e6:.1f} MB bag)")
+        print(f"load average (1/5/15 min): {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores")
+        for comp, (rate, dt, size) in ours.items():
+            print(f"ours    (export_ros2_imu, {comp:4s}):      {rate / 1e6:8.3f} M messages/s "
+                  f"({total} in {dt:.2f} s, {size / 1e6:.1f} MB bag)")
         print(f"rosbags (per-sample serialize+write): {peer / 1e6:8.3f} M messages/s "
               f"({n_peer} in {peer_s:.2f} s)")
-        print(f"ratio ours/rosbags: {ours / peer:.1f}x")
+        for comp, (rate, _, _) in ours.items():
+            print(f"ratio ours ({comp})/rosbags: {rate / peer:.1f}x")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

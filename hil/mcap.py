@@ -576,7 +576,9 @@ class McapFileWriter:
         base = self._csize
         cids = np.asarray(channel_ids).astype(np.uint16)
         order = np.argsort(cids, kind="stable")   # radix sort: each channel's entries, in record order
-        ids, counts = np.unique(cids, return_counts=True)
+        counts = np.bincount(cids)
+        ids = np.flatnonzero(counts)
+        counts = counts[ids]
         pairs = np.empty((k, 2), np.uint64)
         pairs[:, 0] = log_times[order]
         pairs[:, 1] = np.asarray(offsets, np.int64)[order] + base
@@ -619,7 +621,9 @@ class McapFileWriter:
             entries = self._cindex.get(cid, [])
             entries.sort()
             arr = np.asarray(entries, dtype="<u8").reshape(-1, 2)
-            if cid in self._cbulk:
+            if cid in self._cbulk and not entries and len(self._cbulk[cid]) == 1:
+                arr = self._cbulk[cid][0]   # one call's records, in log-time order: sorted already
+            elif cid in self._cbulk:
                 arr = np.concatenate([arr] + self._cbulk[cid])
                 if not _sorted_pairs(arr):
                     arr = arr[np.lexsort((arr[:, 1], arr[:, 0]))]
