@@ -191,9 +191,11 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
 @click.option("--devices", default=None, help="ros2-imu: comma-separated device subset (one topic each).")
 @click.option("--average", is_flag=True, help="ros2-imu: add the array average as its own topic.")
 @click.option("--fused", "fused_method", default=None, help="ros2-imu: add the estimates of this fusion method.")
+@click.option("--compression", type=click.Choice(["lz4", "zstd", "none"]), default=None,
+              help="ros2-imu: MCAP chunk compression, lz4 (default, fastest), zstd (smallest) or none.")
 @_topic_option
 def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average, fused_method, topics,
-               stamp, as_array) -> None:
+               stamp, as_array, compression) -> None:
     """Write one array of a log as CSV (t_ns + one column per channel) or a ROS 2 IMU bag."""
     from hil.errors import BadInput
     from replay.ros2_import import open_log
@@ -206,12 +208,12 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
         devs = [d.strip() for d in devices.split(",") if d.strip()] if devices else None
         with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
             res = export_ros2_imu(run, out, array=array, devices=devs, average=average,
-                                  fused=fused_method, reader=r)
+                                  fused=fused_method, reader=r, compression=compression or "lz4")
         click.echo(f"{res['output']}: {res['messages']} sensor_msgs/msg/Imu messages on "
                    f"{len(res['topics'])} topics from {res['rows']} rows of array {res['array']}")
         return
-    if devices or average or fused_method:
-        raise BadInput("--devices/--average/--fused: only with --format ros2-imu")
+    if devices or average or fused_method or compression:
+        raise BadInput("--devices/--average/--fused/--compression: only with --format ros2-imu")
     from replay.csvio import export_csv
 
     chans = [c.strip() for c in channels.split(",")] if channels else None

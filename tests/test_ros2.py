@@ -499,3 +499,88 @@ def test_export_memory_does_not_grow_with_the_log(tmp_path):
         lt, st, av, *_ = msgs[f"/imu/a/g{d:02d}"]
         assert np.array_equal(st, np.arange(20_000, dtype=np.int64) * 1_000_000) and np.array_equal(lt, st)
         assert np.array_equal(_bits(av), _bits(data_20[:, 3 * d:3 * d + 3]))
+
+
+@pytest.mark.parametrize("compression, field", [("lz4", "lz4"), ("zstd", "zstd"), ("none", "")])
+def test_export_compressions_read_by_rosbags_and_mcap(tmp_path, monkeypatch, compression, field):
+    """Every ``--compression`` gives the same messages to rosbags and to mcap-python
+    (chunk CRCs checked): blocks where every device has every row go through the
+    one-kernel interleaved encoding, a block with a device's row MISSING goes
+    through the merge; both give per-channel sequences 0, 1, 2, ... and the
+    values of the log bit for bit."""
+    from mcap.reader import make_reader
+
+    from replay import ros2_export
+
+    paths = []
+    for name in ("write_rows", "write"):
+        orig = getattr(ros2_export.Ros2ImuBag, name)
+
+        def spy(self, *a, _orig=orig, _name=name):
+            ok = _orig(self, *a)
+            paths.append((_name, bool(ok)))
+            return ok
+        monkeypatch.setattr(ros2_export.Ros2ImuBag, name, spy)
+    rng = np.random.default_rng(11)
+    chans = ["g00.x", "g00.y", "g00.z", "g01.z", "g02.x", "g02.y", "g02.z"]
+    n, blocks = 300, 3
+    t = 1_650_000_000_987_654_321 + np.arange(n * blocks, dtype=np.int64) * 2_500_000
+    v = rng.standard_normal((n * blocks, len(chans)))
+    status = np.zeros(v.shape, np.uint8)
+    status[n + 17, 4:7] = Status.MISSING     # g02 has no sample there: block 2 is merged
+    v[n + 17, 4:7] = np.nan
+    status[2 * n + 5, 1] = Status.MISSING    # g00.y alone missing in block 3: still interleaved
+    v[2 * n + 5, 1] = np.nan
+    path = tmp_path / "run.mcap"
+    with LogWriter(path, autoflush=False) as w:
+        for b in range(blocks):
+            s = slice(b * n, (b + 1) * n)
+            w.write_samples("arr", chans, t[s], v[s], status=status[s], seq=np.arange(b * n, (b + 1) * n))
+    before = path.read_bytes()
+    out = tmp_path / "bag"
+    res = ros2_export.export_ros2_imu(path, out, compression=compression, batch_messages=3 * 256)
+    assert res["messages"] == 3 * n * blocks - 1 and path.read_bytes() == before
+    # batch by batch: interleaved; refused once (g02 missing) and merged instead; interleaved again
+    i = paths.index(("write_rows", False))
+    assert paths[i + 1] == ("write", True) and paths.count(("write", True)) == 1, paths
+    assert ("write_rows", True) in paths[:i] and ("write_rows", True) in paths[i + 2:], paths
+    msgs = _read_all(out)
+    cols = {"g00": (0, 1, 2), "g01": (None, None, 3), "g02": (4, 5, 6)}
+    for dev, cc in cols.items():
+        lt, st, av, cov, ori0, lin0, frames = msgs[f"/imu/arr/{dev}"]
+        keep = np.ones(n * blocks, bool)
+        if dev == "g02":
+            keep[n + 17] = False
+        want = np.full((n * blocks, 3), np.nan)
+        for a, c in enumerate(cc):
+            if c is not None:
+                want[:, a] = v[:, c]
+        assert np.array_equal(lt, t[keep]) and np.array_equal(st, t[keep])
+        assert np.array_equal(_bits(av), _bits(want[keep]))
+        assert frames == {dev} and np.all(ori0 == -1.0) and np.all(lin0 == -1.0) and not cov.any()
+    seqs, datas, comps = {}, [], set()
+    with open(out / "bag_0.mcap", "rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        comps = {c.compression for c in r.get_summary().chunk_indexes}
+        for _, ch, m in r.iter_messages(log_time_order=False):
+            seqs.setdefault(ch.topic, []).append(m.sequence)
+            datas.append((ch.topic, m.log_time, bytes(m.data)))
+    assert comps == {field}
+    for topic, s in seqs.items():
+        assert s == list(range(len(s))), topic
+    assert [d[1] for d in datas] == sorted(d[1] for d in datas)     # file order is log-time order
+    assert len(datas) == 3 * n * blocks - 1
+
+
+def test_export_compression_option(tmp_path, source):
+    """``--compression`` reaches the chunks; it is refused for CSV (exit 2)."""
+    from mcap.reader import make_reader
+
+    out = tmp_path / "bag"
+    assert run_cli(["export", source["path"], "--format", "ros2-imu", "-o", out, "--devices", "g01",
+                    "--compression", "zstd"]) == 0
+    with open(out / "bag_0.mcap", "rb") as f:
+        assert {c.compression for c in make_reader(f).get_summary().chunk_indexes} == {"zstd"}
+    assert run_cli(["export", source["path"], "-o", tmp_path / "x.csv", "--compression", "lz4"]) == 2
+    assert run_cli(["export", source["path"], "--format", "ros2-imu", "-o", tmp_path / "b2",
+                    "--compression", "brotli"]) == 2
