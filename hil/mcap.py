@@ -3,7 +3,7 @@
 Each record kind has its writer (``*_record``, bytes of a whole record) beside
 its parser (``parse_*``, the fields from a record body), the way the ``mcap``
 library keeps them together, so the two layouts are read side by side.
-:class:`McapFileWriter` writes zstd chunks with message indexes and a summary
+:class:`McapFileWriter` writes zstd, lz4 or uncompressed chunks with message indexes and a summary
 without empty groups; :class:`McapFile` opens a file (finalized or not) and
 walks its records. Every length read from a file is checked against the bytes
 that remain before anything is allocated, so a corrupt length field cannot make
