@@ -11,11 +11,12 @@ sample) two ways in this process:
 
 Prints messages (= device samples) per second for both, their ratio, and the
 load average beside them (the rates are of a shared machine; the ratio, of one
-process, is what compares). ``--compression`` lists the chunk compressions our
+process, is what compares; each side is timed ``--repeat`` times and its best
+run kept, as timeit does). ``--compression`` lists the chunk compressions our
 export is run with (lz4 is its default; the rosbags writer's MCAP storage
 writes zstd chunks).
 
-    .venv/bin/python benchmarks/bench_export.py [--seconds 30] [--peer-seconds 2] [--compression lz4,zstd,none]
+    .venv/bin/python benchmarks/bench_export.py [--seconds 30] [--peer-seconds 2] [--compression lz4,zstd,none] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -95,6 +96,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=int, default=30, help="log length for our export (s)")
     ap.add_argument("--peer-seconds", type=float, default=2.0, help="log time the rosbags way converts (s)")
     ap.add_argument("--compression", default="lz4,zstd", help="our export's chunk compressions, comma-separated")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each side; the best is kept (as timeit does)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_export_"))
     try:
@@ -104,16 +106,25 @@ def main() -> None:
         ours = {}
         for comp in args.compression.split(","):
             out = tmp / f"ours_{comp}"
-            t0 = time.perf_counter()
-            res = export_ros2_imu(log, out, compression=comp)
-            dt = time.perf_counter() - t0
-            assert res["messages"] == total
-            ours[comp] = (total / dt, dt, sum(p.stat().st_size for p in out.iterdir()))
-            shutil.rmtree(out)
-        n_peer, peer_s = rosbags_way(log, tmp / "peer", args.peer_seconds)
+            best = None
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                res = export_ros2_imu(log, out, compression=comp)
+                dt = time.perf_counter() - t0
+                assert res["messages"] == total
+                size = sum(p.stat().st_size for p in out.iterdir())
+                shutil.rmtree(out)
+                best = dt if best is None else min(best, dt)
+            ours[comp] = (total / best, best, size)
+        peer_s = None
+        for _ in range(args.repeat):
+            n_peer, dt = rosbags_way(log, tmp / "peer", args.peer_seconds)
+            shutil.rmtree(tmp / "peer")
+            peer_s = dt if peer_s is None else min(peer_s, dt)
         peer = n_peer / peer_s
         load = os.getloadavg()
-        print(f"array: {DEVICES} gyros x 3 axes at {RATE} Hz, {args.seconds} s = {total} device samples")
+        print(f"array: {DEVICES} gyros x 3 axes at {RATE} Hz, {args.seconds} s = {total} device samples; "
+              f"best of {args.repeat} runs each")
         print(f"load average (1/5/15 min): {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores")
         for comp, (rate, dt, size) in ours.items():
             print(f"ours    (export_ros2_imu, {comp:4s}):      {rate / 1e6:8.3f} M messages/s "
