@@ -684,6 +684,8 @@ L3GD20H_FIFO_CTRL = 0x2E  # §7.16 (not used)
 L3GD20H_FIFO_SRC = 0x2F  # §7.17 (not used)
 L3GD20H_LOW_ODR = 0x39  # §7.26: SW_RES 2, LOW_ODR 0
 
+# Each chip is a ChipSpec declared as data from its datasheet: the declarations
+# share their shape (register map, ranges, ODR bits) by design, not by copy.
 L3GD20H = ChipSpec(
     part="L3GD20H",
     vendor="STMicroelectronics",

@@ -60,6 +60,14 @@ def _splitmix(x: np.ndarray) -> np.ndarray:
         return z ^ (z >> np.uint64(31))
 
 
+def _set_flag(regs: bytearray, where: tuple[int, int], on: bool) -> None:
+    """Set or clear the status bits ``mask`` of register ``reg`` (``where`` = (reg, mask))."""
+    reg, mask = where
+    if on:
+        regs[reg] |= mask
+    else:
+        regs[reg] &= ~mask & 0xFF
+
 class FunctionSource:
     """Rates from a function of time plus seeded white noise.
 
@@ -573,26 +581,14 @@ class EmulatedGyro(_Device):
             # count bits only (flags sharing these registers are set below)
             regs[f.count_reg:f.count_reg + f.count_len] = cnt.to_bytes(
                 f.count_len, "big" if f.count_order == ">" else "little")
-            oreg, omask = f.overflow
-            if self._ovf_flag:
-                regs[oreg] |= omask
-            else:
-                regs[oreg] &= ~omask & 0xFF
+            _set_flag(regs, f.overflow, self._ovf_flag)
             if f.lost_count_reg is not None:
                 lost = min(self._lost, 0xFFFF)
                 regs[f.lost_count_reg] = lost & 0xFF
                 regs[f.lost_count_reg + 1] = lost >> 8
-        sreg, smask = spec.drdy
-        if self._drdy:
-            regs[sreg] |= smask
-        else:
-            regs[sreg] &= ~smask & 0xFF
+        _set_flag(regs, spec.drdy, self._drdy)
         if spec.overrun is not None:
-            oreg, omask = spec.overrun
-            if self._overrun:
-                regs[oreg] |= omask
-            else:
-                regs[oreg] &= ~omask & 0xFF
+            _set_flag(regs, spec.overrun, self._overrun)
         if self._odr is not None and self._n_seen > 0:
             self._ensure(self._n_seen)
             c = self._counts[self._n_seen - 1 - self._g0]

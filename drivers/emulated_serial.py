@@ -56,6 +56,7 @@ from drivers.config import SERIAL_FAULT_KINDS, EmulationConf, SerialFault
 from drivers.serial import SerialConfig
 from drivers.serial_protocol import SampleFormat, encode_csv_line, encode_frame
 from hil.emulator import EmulatedArray
+from hil.paths import close_quietly
 
 __all__ = ["Ledger", "EmulatedSerialDevice", "FATE"]
 
@@ -230,11 +231,7 @@ class EmulatedSerialDevice:
 
     def _close_pty(self, fate: str) -> None:
         self._drop_tx(fate)
-        if self._master is not None:
-            try:
-                os.close(self._master)
-            except OSError:
-                pass
+        close_quietly(self._master)
         self._master = None
         self._connected = False
 

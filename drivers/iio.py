@@ -62,6 +62,7 @@ import numpy as np
 from hil.block import SampleBlock, Status
 from hil.errors import BadInput, DeviceError
 from hil.events import Event
+from hil.paths import close_quietly
 from hil.protocols import Source
 
 __all__ = ["SYSFS_ROOT", "DEV_ROOT", "ScanType", "ScanElement", "ScanLayout", "parse_type",
@@ -774,10 +775,6 @@ class IIOSource(Source):
                 "before_start": self.scans_before_start, "after_end": self.scans_after_end}
 
     def close(self) -> None:
-        if self._fd is not None:
-            try:
-                os.close(self._fd)
-            except OSError:
-                pass
-            self._fd = None
+        close_quietly(self._fd)
+        self._fd = None
         self._stop_buffer()

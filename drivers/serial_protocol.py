@@ -842,6 +842,9 @@ def _csv_line(buf, start, stop, channels, state, counters, hdr, o_seq, o_t, o_lo
     return nr + 1
 
 
+# The carry/discard/resync scan below has the shape of the frame parser's. They stay
+# two kernels, each one flat loop over the bytes with its own delimiter, counters and
+# record decoder; one shared scan would put a protocol branch in the per-byte loop.
 @numba.njit(cache=True)
 def _csv_stream(data, carry, channels, max_line, state, counters, hdr, o_seq, o_t, o_lost,
                 o_samples):

@@ -27,6 +27,15 @@ def save(fig, path, dpi: int = 100) -> str:
     return str(path)
 
 
+def label_log_axes(ax, xlabel: str, ylabel: str, title: str) -> None:
+    """Labels, title, a grid on every decade and the legend of one log-scaled plot."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+
+
 def plot_estimate(est, ref_t, ref, ref_axes, path: str | Path, *, settle_ns: int = 0) -> str:
     """Estimate ± 1σ against the reference rate, and the squared error over time (seed Fig. 5)."""
     plt = pyplot()

@@ -387,7 +387,7 @@ def plot_allan(report: dict, path) -> str:
     """Allan deviation of every series, CI band for the average and fused, fitted terms drawn."""
     from fusion.noise import NoiseCoefficients, model_deviation
 
-    from fusion.plots import pyplot, save
+    from fusion.plots import label_log_axes, pyplot, save
 
     plt = pyplot()
     axes = report["axes"]
@@ -406,11 +406,8 @@ def plot_allan(report: dict, path) -> str:
                       label=f"{s['name']} five-term fit")
             _draw_regions(ax, s["coefficients"]["slope"], line.get_color(), s["name"])
         ax.plot([], [], color="0.65", lw=0.7, label="channels")
-        ax.set_xlabel("τ, s")
-        ax.set_ylabel("Allan deviation, rad/s")
-        ax.set_title(f"{report['array']} axis {axis}: overlapping Allan deviation ({report['analysed']})")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        label_log_axes(ax, "τ, s", "Allan deviation, rad/s",
+                       f"{report['array']} axis {axis}: overlapping Allan deviation ({report['analysed']})")
     return save(fig, path, 100)
 
 

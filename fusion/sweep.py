@@ -324,7 +324,7 @@ _LABELS = {"raw": "single gyro", "average": "average", "ivw": "inverse-variance 
 
 
 def _plot(data: dict, path: Path) -> Path:
-    from fusion.plots import pyplot, save
+    from fusion.plots import label_log_axes, pyplot, save
 
     fig, ax = pyplot().subplots(figsize=(7.5, 5))
     ns = np.array(data["n"], float)
@@ -351,11 +351,8 @@ def _plot(data: dict, path: Path) -> Path:
     ax.set_xticks(ns)
     ax.set_xticklabels([str(int(n)) for n in ns])
     ax.set_yscale("log")
-    ax.set_xlabel("number of gyros N")
-    ax.set_ylabel("MSE of Ω̂ against Ω, (rad/s)²")
-    ax.set_title(f"Scenario {data['scenario']}: MSE vs N ({data['runs']} runs, 95 % CI)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    label_log_axes(ax, "number of gyros N", "MSE of Ω̂ against Ω, (rad/s)²",
+                   f"Scenario {data['scenario']}: MSE vs N ({data['runs']} runs, 95 % CI)")
     return save(fig, path, 110)
 
 

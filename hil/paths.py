@@ -88,6 +88,16 @@ def free_link_path(link) -> str:
     return link
 
 
+def close_quietly(fd: int | None) -> None:
+    """Close a file descriptor that may already be gone (a device that vanished, a pty hung up)."""
+    if fd is None:
+        return
+    try:
+        os.close(fd)
+    except OSError:
+        pass
+
+
 def disk_error(path, e: OSError) -> DeviceError:
     """A write that failed at the OS (disk full, quota, I/O error) as a one-line exit-3 error."""
     return DeviceError(f"{path}: cannot write: {e.strerror or e} (errno {e.errno})")

@@ -33,11 +33,14 @@ BLOCK_MIN_SAMPLES = 2000
 
 @dataclass(frozen=True)
 class SimulationResult:
+    """What ``hil simulate`` wrote: the log's path, samples per channel, the channel
+    names, the simulated seconds and the array's nominal scale factor S."""
+
     path: str
-    samples: int
+    samples: int  # per channel
     channels: tuple[str, ...]
-    duration: float
-    scale_factor: float
+    duration: float  # s
+    scale_factor: float  # S, z per rad/s (DESIGN.md §3)
 
     def text(self) -> str:
         """The line ``hil simulate`` prints."""
