@@ -17,6 +17,9 @@ import click
 
 from hil.console import duration as _duration, json_option as _json_option, out_option as _out_option  # noqa: I001
 from hil.console import print_json as _print_json, run, speed as _speed, topic_option as _topic_option
+from hil.console import check_junit_option as _check_junit_option, echo_lines as _echo_lines
+from hil.console import int_list as _int_list, overload_option as _overload_option, scan_options as _scan_options
+from hil.console import spec_failed as _spec_failed
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -80,10 +83,7 @@ def info(run: str, as_json: bool, topics, stamp, as_array) -> None:
     from replay.info import format_info, log_info
 
     data = log_info(run, topics, stamp=stamp, as_array=as_array)
-    if as_json:
-        _print_json(data)
-    else:
-        click.echo(format_info(data))
+    _print_json(data) if as_json else click.echo(format_info(data))
 
 
 @cli.command()
@@ -95,10 +95,7 @@ def recover(src: str, out: str, as_json: bool) -> None:
     from replay.recover import recover as recover_log
 
     st = recover_log(src, out)
-    if as_json:
-        _print_json({"version": 1, **st.as_dict()})
-    else:
-        click.echo(st.line())
+    _print_json({"version": 1, **st.as_dict()}) if as_json else click.echo(st.line())
 
 
 @cli.command("import")
@@ -135,29 +132,11 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
 def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average, fused_method, topics,
                stamp, as_array, compression) -> None:
     """Write one array of a log as CSV (t_ns + one column per channel) or a ROS 2 IMU bag."""
-    from hil.errors import BadInput
-    from replay.ros2_import import open_log
+    from replay.convert import export_log
 
-    if fmt == "ros2-imu":
-        from replay.ros2_export import export_ros2_imu
-
-        if units or channels:
-            raise BadInput("--units/--channels: not for --format ros2-imu (rad/s, whole devices; use --devices)")
-        devs = [d.strip() for d in devices.split(",") if d.strip()] if devices else None
-        with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
-            res = export_ros2_imu(run, out, array=array, devices=devs, average=average,
-                                  fused=fused_method, reader=r, compression=compression or "lz4")
-        click.echo(f"{res['output']}: {res['messages']} sensor_msgs/msg/Imu messages on "
-                   f"{len(res['topics'])} topics from {res['rows']} rows of array {res['array']}")
-        return
-    if devices or average or fused_method or compression:
-        raise BadInput("--devices/--average/--fused/--compression: only with --format ros2-imu")
-    from replay.csvio import export_csv
-
-    chans = [c.strip() for c in channels.split(",")] if channels else None
-    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
-        res = export_csv(run, out, array=array, units=units, channels=chans, reader=r)
-    click.echo(f"{res['output']}: {res['rows']} rows of array {res['array']} ({res['units']})")
+    click.echo(export_log(run, out, fmt, array=array, units=units, channels=channels, devices=devices,
+                          average=average, fused=fused_method, compression=compression, topics=topics,
+                          stamp=stamp, as_array=as_array))
 
 
 @cli.command()
@@ -209,22 +188,11 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @_topic_option
 def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array, fdi) -> None:
     """Fuse a log's arrays with one method; estimates and their variance go to OUT.mcap."""
-    from fusion.fuse_run import fuse_log
+    from fusion.fuse_run import fuse_lines, fuse_log
 
     summary = fuse_log(run, out, method, arrays=arrays, mask=mask, ekf_output=ekf_output, plot_dir=plot_dir,
                        topics=topics, stamp=stamp, as_array=as_array, fdi=fdi)
-    counts = summary["counts"]
-    if as_json:
-        _print_json(summary)
-        return
-    click.echo(f"{out}: {method} estimates of {len(summary['arrays'])} array(s), {counts['estimates']} rows "
-               f"(with the method's secondary outputs)")
-    for name, a in summary["arrays"].items():
-        for axis, m in (a.get("mse") or {}).items():
-            click.echo(f"  {name}.{axis}: MSE against truth {m['mse']:.4e} (rad/s)², RMS {m['rms']:.4e} rad/s "
-                       f"over {m['samples']} samples")
-    for f in summary.get("plots", []):
-        click.echo(f"wrote {f}")
+    _print_json(summary) if as_json else _echo_lines(fuse_lines(summary, out, method))
 
 
 @cli.command()
@@ -249,64 +217,21 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
     RUN may be a folder of logs: one report per log in OUT/<log>/ and the fleet table OUT/fleet.*."""
     from pathlib import Path
 
-    from fusion.report import summary_lines
-    from fusion.report_run import run_fleet, run_report
-    from hil.errors import SpecFailed
+    from fusion.report_run import fleet_lines, report_lines, run_fleet, run_report
     from replay.ros2_import import is_ros2_bag
 
     _check_junit_option(junit_path, spec_path, run)
     if Path(run).is_dir() and not is_ros2_bag(run):
-        fleet, files, failures = run_fleet(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
-                                           junit_path=junit_path, progress=False if as_json else None)
-        if as_json:
-            click.echo(Path(files["json"]).read_text().rstrip())
-        else:
-            for r in fleet["rows"]:
-                click.echo(f"{r['log']} {r['array']}.{r['axis']}: best channel ARW {_g(r['best_arw_deg_per_sqrt_h'])}, "
-                           f"average {_g(r['average_arw_deg_per_sqrt_h'])} °/√h -> {r['report']}")
-            click.echo(f"fleet: {files['html']}")
+        rep, files, failures = run_fleet(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
+                                         junit_path=junit_path, progress=False if as_json else None)
+        lines = fleet_lines(rep, files)
     else:
         rep, files, failures = run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
                                           topics=topics, stamp=stamp, as_array=as_array, junit_path=junit_path,
                                           progress=False if as_json else None)
-        if as_json:
-            click.echo(Path(files["json"]).read_text().rstrip())
-        else:
-            for axis in rep["axes"]:
-                for line in summary_lines(rep, axis):
-                    click.echo(line)
-            click.echo(f"report: {files['html']}")
-    if failures:
-        for f in failures:
-            click.echo(f"FAIL {f.get('log', '') and f['log'] + ' '}{f['series']}: {f['key']} = {f['value']} "
-                       f"(min {f['min']}, max {f['max']})", err=True)
-        raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
-
-
-def _g(v) -> str:
-    return "—" if v is None else f"{v:.4g}"
-
-
-def _check_junit_option(junit_path, spec_path, *inputs) -> None:
-    from hil.errors import BadInput
-    from hil.paths import distinct_output
-
-    if junit_path is None:
-        return
-    if spec_path is None:
-        raise BadInput("--junit: needs --spec SPEC.toml (each limit of the spec is one test case)")
-    for src in (spec_path, *inputs):
-        distinct_output(src, junit_path)
-
-
-def _int_list(ctx, param, value):
-    from hil.errors import BadInput
-
-    try:
-        return tuple(int(v) for v in value.split(",") if v.strip())
-    except ValueError:
-        raise BadInput(f"--{param.opts[0].lstrip('-')} {value!r}: expected integers separated by commas, "
-                       "e.g. 1,2,4,8") from None
+        lines = report_lines(rep, files)
+    click.echo(Path(files["json"]).read_text().rstrip()) if as_json else _echo_lines(lines)
+    _spec_failed(failures, spec_path)
 
 
 @cli.command()
@@ -330,70 +255,14 @@ def _int_list(ctx, param, value):
 def sweep(scenario, ns, runs, duration, methods, rho, seed, workers, dask_addr, out_dir, as_json, spec_path,
           junit_path) -> None:
     """MSE against N for every fusion method, with 95 % confidence intervals."""
-    from fusion.sweep import SWEEP_METHODS, SweepSpec, run_sweep, write_outputs
-    from hil.errors import BadInput
+    from fusion.sweep_run import run_sweep_cli, sweep_lines, sweep_spec
 
-    if workers is not None and workers < 1:
-        raise BadInput(f"--workers: must be >= 1, got {workers}")
     _check_junit_option(junit_path, spec_path)
-    spec = SweepSpec(scenario, ns, runs, duration, seed,
-                     tuple(m.strip() for m in methods.split(",")) if methods else SWEEP_METHODS, rho)
-    spec.validate()
-    sc = spec.load()
-    if (duration - sc.settle) * sc.sample_rate < 2:
-        raise BadInput(f"--duration {duration:g}s: the scenario {sc.name!r} leaves out its first {sc.settle:g} s "
-                       f"([analysis].settle); give a duration with samples after that")
-    # each task holds its whole run in memory (N gyros × duration × rate)
-    sc.check_fits(max(ns), int(duration * sc.sample_rate) + 1,
-                  f"--n {max(ns)} --duration {duration:g}s ({sc.name} at {sc.sample_rate:g} Hz)")
-    if spec_path:
-        from fusion.sweep import load_sweep_spec
-        from hil.config import load_toml
-
-        sweep_limits = load_sweep_spec(load_toml(spec_path), spec_path, spec)
-    result = run_sweep(spec, out_dir, workers=workers, dask=dask_addr)
-    files = write_outputs(result, out_dir)
-    data = result.to_json()
-    checks = []
-    if spec_path:
-        from fusion.sweep import check_sweep_spec
-
-        checks = check_sweep_spec(data, sweep_limits, spec_path)
-        if junit_path:
-            from fusion.junit import sweep_suite, write_junit
-
-            write_junit(junit_path, [sweep_suite(data, checks, spec_path)], inputs=(spec_path,))
-    _sweep_print(data, files, as_json)
-    failures = [c for c in checks if not c["passed"]]
-    if failures:
-        from hil.errors import SpecFailed
-
-        for f in failures:
-            click.echo(f"FAIL {f['series']}: {f['key']} = {f['value']} (min {f['min']}, max {f['max']})", err=True)
-        raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
-
-
-def _sweep_print(data: dict, files: dict, as_json: bool) -> None:
-    if as_json:
-        _print_json(data)
-        return
-    click.echo(f"floor (noise-free model output vs Ω): {data['floor']:.4e} (rad/s)²")
-    click.echo(f"{'N':>4} {'method':<8} {'MSE':>11} {'95% CI':>25} {'improvement':>11}")
-    for r in data["rows"]:
-        click.echo(f"{r['n']:>4} {r['method']:<8} {r['mse']:11.4e} [{r['mse_lo']:11.4e}, {r['mse_hi']:11.4e}] "
-                   f"{r.get('improvement', float('nan')):11.2f}")
-    click.echo("slope of MSE − floor vs N: " + ", ".join(f"{m} {s:.3f}" for m, s in data["slopes"].items()))
-    click.echo(f"wrote {files['html']}")
-
-
-def _overload_option(f):
-    return click.option("--allow-overload", is_flag=True,
-                        help="Accept an I2C bus over 100 % load (its FIFOs overflow, counted as events).")(f)
-
-
-def _print_budget(loads) -> None:
-    for b in loads:
-        click.echo(b.describe())
+    spec = sweep_spec(scenario, ns, runs, duration, seed, methods, rho)
+    data, files, failures = run_sweep_cli(spec, out_dir, workers=workers, dask=dask_addr, spec_path=spec_path,
+                                          junit_path=junit_path)
+    _print_json(data) if as_json else _echo_lines(sweep_lines(data, files))
+    _spec_failed(failures, spec_path)
 
 
 @cli.group()
@@ -408,30 +277,9 @@ def emulate() -> None:
 @click.option("--json", "as_json", is_flag=True, help="On exit, print what was sent and damaged as JSON.")
 def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
     """Serve the config's serial arrays on ptys, print each path, until interrupted."""
-    import signal
-    import threading
+    from drivers.record_run import serve_serial
 
-    from drivers.bench import build_emulators
-    from hil.paths import free_link_path
-
-    if link is not None:
-        free_link_path(link)
-    _, devices = build_emulators(config, link=link)
-    stop = threading.Event()
-    handlers = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        for dev in devices:
-            click.echo(dev.start())
-        sys.stdout.flush()
-        while not stop.wait(0.2):
-            failed = next((d for d in devices if d.error is not None), None)
-            if failed is not None:
-                raise failed.error
-    finally:
-        for dev in devices:
-            dev.stop()
-        for sig, h in handlers.items():
-            signal.signal(sig, h)
+    devices = serve_serial(config, link, on_start=lambda path: (click.echo(path), sys.stdout.flush()))
     if as_json:
         _print_json({"version": 1, "arrays": [d.summary() for d in devices]})
 
@@ -459,154 +307,22 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
            fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
            allow_overload: bool = False, fdi: str = "on") -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
-    from pathlib import Path
+    from drivers.record_run import record_bench
 
-    from drivers.bench import build_sources, check_budget
-    from drivers.config import load_bench
-    from hil.progress import BenchMeter
-    from hil.errors import BadInput
-    from hil.recorder import RealClock, VirtualClock
-    from hil.recorder import record as run
-
-    if Path(out).suffix.lower() != ".mcap":
-        raise BadInput(f"{out}: output must end in .mcap")
-    from hil.paths import check_output
-
-    check_output(out, [config])
-    port = list(ports) or None
-    recon = True if reconnect else None
+    fusion = None
     if fuse_method:
-        from fusion.api import METHODS
+        from fusion.record_fusion import RecordFusion
 
-        if fuse_method not in METHODS:
-            raise BadInput(f"--fuse: unknown fusion method {fuse_method!r} (methods: {', '.join(METHODS)})")
-    bench = load_bench(config, port=port, reconnect=recon)
-    budget = check_budget(bench, allow_overload=allow_overload)
-    kind = _record_clock(clock_kind, bench)
-    _warm_for_record(bench, fuse_method)  # before any port or bus is opened
-    bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
-                                   duration_s=duration)
-    sinks: list = []
-    if fuse_method:
-        from fusion.online import FusionSink
-
-        from fusion.fdi import cli_settings
-
-        sinks.append(FusionSink(fuse_method, fdi=cli_settings(fdi, bench.text, config)))  # logged beside the samples
-    view = _live_view(live, live_allow_remote)
-    if view is not None:
-        sinks = [view.sink(sinks[0] if sinks else None)]
-    meter = BenchMeter(duration, f"record -> {out}")
-    from hil.errors import DeviceError
-
-    watched = meter.wrap(sources) if view is None else view.watch(meter.wrap(sources))
-    try:
-        res = run(watched, out, duration, clock=VirtualClock() if kind == "virtual" else RealClock(),
-                  sinks=sinks, config_text=bench.text, config_name=Path(config).name, progress=False,
-                  metadata=_record_metadata(sources, kind))
-    except DeviceError as e:
-        if as_json:  # the documented summary, with the failure in "error" (docs/cli-json.md)
-            partial = getattr(e, "result", None)
-            base = partial.summary() if partial is not None else {"path": out}
-            _print_json({"version": 1, **base, "error": str(e), "clock": kind})
-        raise
-    finally:
-        meter.close()
-        if view is not None:
-            view.close()
-    serial = {s.name: s.counters for s in sources if hasattr(s, "counters")}
-    i2c = {s.name: s.stats() for s in sources if hasattr(s, "stats")}
-    iio = {s.name: s.iio_counters() for s in sources if hasattr(s, "iio_counters")}
+        fusion = RecordFusion(fuse_method, fdi, config)
+    rec = record_bench(config, duration, out, ports=ports, reconnect=reconnect, clock_kind=clock_kind,
+                       allow_overload=allow_overload, fusion=fusion, live=lambda: _live_view(live, live_allow_remote),
+                       on_failure=_print_json if as_json else None)
     if as_json:
-        _print_json({"version": 1, **res.summary(), "clock": kind, "serial": serial, "i2c": i2c, "iio": iio})
+        _print_json(rec.summary())
         return
-    for name, n in res.samples.items():
-        c = serial.get(name, {})
-        extra = (f", {c['frames_lost']} frames lost, {c['crc_errors']} CRC errors, "
-                 f"{c['resyncs']} resyncs" if c else "")
-        base = name.split("@")[0]
-        if base in i2c:
-            st = i2c[base]
-            extra = f", {st['missing']} chip-samples missing, {st['gaps']} gaps, {st['faulty']} chips faulty"
-        if name in iio:
-            extra = f", {iio[name]['lost']} scans lost in {iio[name]['gaps']} gaps"
-        lost = res.losses.get(base, {})
-        if "rows_lost" in lost:
-            extra += (f", {lost['rows_lost']} rows lost"
-                      + (f" (+{lost['rows_lost_at_end']} at the end)" if lost["rows_lost_at_end"] else ""))
-        click.echo(f"{res.path}: {name}: {n} samples × {res.channels[name]} channels{extra}")
-    _print_budget(budget)
-    if res.interrupted:
-        click.echo(f"{res.path}: interrupted after {res.duration_s:.3f} s; the log is finalized", err=True)
-
-
-def _warm_for_record(bench, fuse_method: str | None) -> None:
-    """Compile the recording's kernels now, saying so when they are not cached yet."""
-    from drivers.warm import bench_kernel_files, warm_bench
-    from hil.numbacache import announce
-
-    files = bench_kernel_files(bench)
-    if fuse_method:
-        from fusion.warm import kernel_files
-
-        files += kernel_files((fuse_method,))
-    announce(files)
-    warm_bench(bench)
-    if fuse_method:
-        from fusion.warm import warm as warm_fusion
-
-        warm_fusion((fuse_method,), allan=False)
-
-
-def _live_view(address: str | None, allow_remote: bool):
-    """The live view of ``--live`` (None without it); a remote address needs ``--live-allow-remote``."""
-    if address is None:
-        return None
-    from fusion.live import LiveView, bind_address
-
-    host, port, warning = bind_address(address, allow_remote)
-    if warning:
-        click.echo(warning, err=True)
-    view = LiveView(host, port)
-    click.echo(f"live view: {view.url} (Foxglove: open connection, Foxglove WebSocket)", err=True)
-    return view
-
-
-def _record_clock(option: str | None, bench) -> str:
-    """The recording clock: serial arrays and hardware I2C buses run in real time."""
-    from hil.errors import BadInput
-
-    if bench.serial:
-        if option == "virtual":
-            raise BadInput("--clock virtual: serial arrays run in real time")
-        return "real"
-    if bench.iio:
-        if option == "virtual":
-            raise BadInput("--clock virtual: IIO arrays run in real time")
-        return "real"
-    if not bench.gyros:
-        return option or "real"
-    if bench.hardware_buses:
-        if option == "virtual":
-            b = bench.hardware_buses[0]
-            raise BadInput(f"--clock virtual: bus {b!r} ({bench.buses[b].describe()}) is hardware; "
-                           f"it runs in real time")
-        return "real"
-    return option or bench.emulation.clock
-
-
-def _record_metadata(sources, kind: str):
-    from hil.metadata import Bench, RunMetadata
-
-    emulation = [e for e in (s.emulation() for s in sources) if e is not None]
-    return RunMetadata(bench=Bench(kind, tuple(s.name for s in sources)), emulation=(emulation or [None])[-1])
-
-
-def _scan_options(f):
-    f = click.option("--emulate", "emulate", default=None, type=click.Path(dir_okay=False),
-                     help="Scan the emulated buses of this bench config instead.")(f)
-    f = click.option("--bus", "bus", type=int, default=None, help="Linux I2C bus number N (/dev/i2c-N).")(f)
-    return f
+    _echo_lines(rec.lines())
+    if rec.interrupted_line():
+        click.echo(rec.interrupted_line(), err=True)
 
 
 @cli.command()
@@ -619,51 +335,14 @@ def _scan_options(f):
 def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, as_json: bool,
          allow_overload: bool = False) -> None:
     """Find and identify I2C gyros (read-only probes, like i2cdetect), behind muxes too."""
-    from drivers.bench import check_budget, scan_buses
-    from drivers.config import load_bench
+    from drivers import record_run as rr
 
     if iio or iio_root:
-        _scan_iio(iio_root, as_json, bus is not None or emulate is not None)
+        root, devs = rr.scan_iio_devices(iio_root, bus is not None or emulate is not None)
+        _print_json(rr.iio_json(root, devs)) if as_json else _echo_lines(rr.iio_lines(root, devs))
         return
-    bench = load_bench(emulate) if emulate is not None else None
-    budget = check_budget(bench, allow_overload=allow_overload) if bench is not None else []
-    results = scan_buses(bus=bus, bench=bench)
-    if as_json:
-        _print_json({"version": 1, "buses": [r.as_dict() for r in results],
-                     "load": {b.bus: round(b.load, 4) for b in budget}})
-        return
-    _print_budget(budget)
-    for r in results:
-        gyros = sum(1 for d in r.devices if d.part)
-        click.echo(f"bus {r.bus}: {len(r.muxes)} mux(es), {gyros} gyro(s), "
-                   f"{len(r.devices) - gyros} unknown device(s)")
-        for a, spec in r.muxes:
-            click.echo(f"  0x{a:02x}          {spec.part} ({spec.channels} channels)")
-        for d in r.devices:
-            at = "bus " if d.mux is None else f"0x{d.mux:02x}/{d.channel}"
-            what = d.part or "unknown"
-            who = f"  who-am-i 0x{d.who_am_i:02x}" if d.who_am_i is not None else ""
-            click.echo(f"  0x{d.address:02x} {at:>8}  {what}{who}")
-
-
-def _scan_iio(root: str | None, as_json: bool, with_bus: bool) -> None:
-    from drivers.iio import SYSFS_ROOT, scan_iio
-    from hil.errors import BadInput
-
-    if with_bus:
-        raise BadInput("--iio: give it alone, not with --bus or --emulate")
-    devs = scan_iio(root or SYSFS_ROOT)
-    if as_json:
-        _print_json({"version": 1, "root": root or SYSFS_ROOT, "iio": [d.as_dict() for d in devs]})
-        return
-    click.echo(f"{root or SYSFS_ROOT}: {len(devs)} IIO device(s), {sum(d.is_gyro for d in devs)} gyro(s)")
-    for d in devs:
-        what = (f"gyro {''.join(d.axes)}, scale {d.scale!r} rad/s" if d.is_gyro else "no gyro channels")
-        rate = "" if d.sampling_frequency is None else f", {d.sampling_frequency:g} Hz"
-        buf = ", buffered " + " ".join(f"{k}={v}" for k, v in d.scan_types.items()
-                                       if k.startswith("in_anglvel") or k == "in_timestamp") \
-            if d.buffered else ", no buffer"
-        click.echo(f"  {d.id}  {d.name}: {what}{rate}{buf}")
+    results, budget = rr.scan_bench(bus, emulate, allow_overload)
+    _print_json(rr.scan_json(results, budget)) if as_json else _echo_lines(rr.scan_lines(results, budget))
 
 
 @cli.command()
@@ -673,15 +352,9 @@ def _scan_iio(root: str | None, as_json: bool, with_bus: bool) -> None:
 @_overload_option
 def init(bus: int | None, emulate: str | None, out: str, force: bool, allow_overload: bool = False) -> None:
     """Write a bench config from what a scan finds (loadable by `hil record`)."""
-    from drivers.bench import init_config
-    from hil.paths import check_output
+    from drivers.record_run import init_bench
 
-    check_output(out, [emulate])
-    _, results, budget = init_config(out, bus=bus, emulate=emulate, force=force, allow_overload=allow_overload)
-    _print_budget(budget)
-    gyros = sum(1 for r in results for d in r.devices if d.part)
-    muxes = sum(len(r.muxes) for r in results)
-    click.echo(f"{out}: {gyros} gyro(s), {muxes} mux(es)")
+    _echo_lines(init_bench(out, bus=bus, emulate=emulate, force=force, allow_overload=allow_overload))
 
 
 @cli.command()
@@ -691,50 +364,33 @@ def init(bus: int | None, emulate: str | None, out: str, force: bool, allow_over
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/cli-json.md).")
 def doctor(root: str | None, no_scan: bool, as_json: bool) -> None:
     """Check this machine for a bench: I2C, serial ports, ptys, numba cache, packages, IIO."""
-    from drivers.doctor import Roots, run_checks
-    from hil.errors import SpecFailed
+    from drivers.doctor import Roots, doctor_json, doctor_lines, problems_found, run_checks
 
     findings = run_checks(Roots.under(root) if root else Roots(), scan=not no_scan)
-    problems = [f for f in findings if f.status == "problem"]
-    if as_json:
-        _print_json({"version": 1, "ok": not problems, "checks": [f.as_dict() for f in findings]})
-    else:
-        for f in findings:
-            click.echo(f"{f.status:<8} {f.check}: {f.detail}")
-            if f.advice:
-                click.echo(f"         -> {f.advice}")
-    if problems:
-        raise SpecFailed(f"{len(problems)} problem(s) found: {', '.join(sorted({f.check for f in problems}))}")
+    _print_json(doctor_json(findings)) if as_json else _echo_lines(doctor_lines(findings))
+    problems_found(findings)
 
 
 @cli.command()
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def warm(as_json: bool) -> None:
     """Compile every numba kernel now (do it once after install, or in a CI image)."""
-    import time
+    from drivers.warm import warm_all
+    from fusion.warm import kernel_files, warm as warm_fusion
 
-    import drivers.serial_protocol
-    import hil.errormodel
-    import hil.model
-    from drivers.warm import warm_decoders, warm_models
-    from fusion.warm import kernel_files
-    from fusion.warm import warm as warm_fusion
-    from hil.numbacache import announce, cache_dir_of
+    res = warm_all(kernel_files(), warm_fusion)
+    _print_json(res) if as_json else click.echo(
+        f"kernels {'compiled' if res['compiled'] else 'loaded from the cache'} in {res['seconds']:.1f} s "
+        f"({', '.join(res['cache_dirs'])})")
 
-    files = [drivers.serial_protocol.__file__, hil.model.__file__, hil.errormodel.__file__,
-             *kernel_files()]
-    compiled = announce(files)
-    t0 = time.monotonic()
-    warm_decoders()
-    warm_models()
-    warm_fusion()
-    took = time.monotonic() - t0
-    dirs = sorted({str(cache_dir_of(f)) for f in files})
-    if as_json:
-        _print_json({"version": 1, "compiled": compiled, "seconds": round(took, 3), "cache_dirs": dirs})
-        return
-    click.echo(f"kernels {'compiled' if compiled else 'loaded from the cache'} in {took:.1f} s "
-               f"({', '.join(dirs)})")
+
+def _live_view(address: str | None, allow_remote: bool):
+    """The live view of ``--live`` (None without it); a remote address needs ``--live-allow-remote``."""
+    if address is None:
+        return None
+    from fusion.live import open_view
+
+    return open_view(address, allow_remote, lambda text: click.echo(text, err=True))
 
 
 def main(argv: list[str] | None = None) -> None:

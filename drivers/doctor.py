@@ -19,6 +19,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from hil.errors import SpecFailed
+
 __all__ = ["Finding", "ADVICE", "permitted", "check_i2c_dev", "check_i2c_access", "check_i2c_scan",
            "check_serial_ports", "check_pty", "check_numba_cache", "check_packages", "check_iio",
            "run_checks", "Roots"]
@@ -392,3 +394,24 @@ def run_checks(roots: Roots | None = None, *, scan: bool = True) -> list[Finding
     out += pk
     out += check_iio(str(Path(roots.sys) / "bus" / "iio" / "devices"), roots.dev, uid=uid, groups=groups)
     return out
+
+
+def doctor_json(findings: list[Finding]) -> dict:
+    """The ``hil doctor --json`` object (docs/cli-json.md)."""
+    return {"version": 1, "ok": not any(f.status == "problem" for f in findings),
+            "checks": [f.as_dict() for f in findings]}
+
+
+def doctor_lines(findings: list[Finding]):
+    """One line per check (status, check, detail), the advice indented below it."""
+    for f in findings:
+        yield f"{f.status:<8} {f.check}: {f.detail}"
+        if f.advice:
+            yield f"         -> {f.advice}"
+
+
+def problems_found(findings: list[Finding]) -> None:
+    """Exit 1 (SpecFailed) naming the checks with a problem; nothing if there is none."""
+    problems = [f for f in findings if f.status == "problem"]
+    if problems:
+        raise SpecFailed(f"{len(problems)} problem(s) found: {', '.join(sorted({f.check for f in problems}))}")

@@ -9,13 +9,16 @@ and buses. ``hil warm`` compiles every kernel of the package.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
+from typing import Callable
 
 import drivers.serial_protocol as _protocol_module
 import hil.errormodel as _errormodel_module
 import hil.model as _model_module
+from hil.numbacache import announce, cache_dir_of
 
-__all__ = ["bench_kernel_files", "warm_bench", "warm_decoders", "warm_models"]
+__all__ = ["bench_kernel_files", "warm_all", "warm_bench", "warm_decoders", "warm_models"]
 
 
 def _file(module) -> str:
@@ -67,3 +70,19 @@ def warm_bench(bench) -> None:
         warm_decoders(bench.serial)
     if _emulated(bench):
         warm_models()
+
+
+
+def warm_all(also_files=(), also: Callable[[], None] | None = None) -> dict:
+    """``hil warm``: compile every recording kernel, then ``also`` (the fusion kernels,
+    in ``also_files``: handed in, as drivers does not import fusion) → the JSON summary."""
+    files = [_file(_protocol_module), _file(_model_module), _file(_errormodel_module), *also_files]
+    compiled = announce(files)
+    t0 = time.monotonic()
+    warm_decoders()
+    warm_models()
+    if also is not None:
+        also()
+    took = time.monotonic() - t0
+    return {"version": 1, "compiled": compiled, "seconds": round(took, 3),
+            "cache_dirs": sorted({str(cache_dir_of(f)) for f in files})}

@@ -115,3 +115,15 @@ def plot_ekf_states(reader, array: str, fuser, plot_dir) -> str:
     return plot_states(t, states, true.t_ns, true.values[:, cols], Path(plot_dir) / f"{array}-ekf-states.png",
                        title=f"{array}: seed EKF states (average of {len(channels)} gyros) "
                              f"against the truth model ({first})")
+
+
+def fuse_lines(summary: dict, out: str, method: str):
+    """What ``hil fuse`` prints: the rows written, each axis's error against the truth, the plots."""
+    yield (f"{out}: {method} estimates of {len(summary['arrays'])} array(s), {summary['counts']['estimates']} rows "
+           f"(with the method's secondary outputs)")
+    for name, a in summary["arrays"].items():
+        for axis, m in (a.get("mse") or {}).items():
+            yield (f"  {name}.{axis}: MSE against truth {m['mse']:.4e} (rad/s)², RMS {m['rms']:.4e} rad/s "
+                   f"over {m['samples']} samples")
+    for f in summary.get("plots", []):
+        yield f"wrote {f}"

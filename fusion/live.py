@@ -470,5 +470,16 @@ class _WatchedSource(WatchedSource):
             self.view.publish_event(ev)
 
 
+def open_view(address: str, allow_remote: bool = False, say=print) -> LiveView:
+    """The live view of ``--live ADDRESS``, serving; ``say`` gets the warning of a
+    remote address (allowed by ``allow_remote``) and the URL to open in Foxglove."""
+    host, port, warning = bind_address(address, allow_remote)
+    if warning:
+        say(warning)
+    view = LiveView(host, port)
+    say(f"live view: {view.url} (Foxglove: open connection, Foxglove WebSocket)")
+    return view
+
+
 __all__ = ["BUCKET_NS", "DEFAULT_HOST", "DEFAULT_PORT", "Decimator", "LiveSink", "LiveView", "TOPICS",
-           "bind_address", "is_loopback", "minmax_decimate", "parse_address"]
+           "bind_address", "is_loopback", "minmax_decimate", "open_view", "parse_address"]

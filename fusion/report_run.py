@@ -207,3 +207,23 @@ def _csv_text(v) -> str:
         return ""
     s = str(v)
     return '"' + s.replace('"', '""') + '"' if any(c in s for c in ',"\n') else s
+
+
+def report_lines(report: dict, files: dict):
+    """What ``hil report`` prints for one log: each axis's summary, then the HTML file."""
+    from fusion.report import summary_lines
+
+    for axis in report["axes"]:
+        yield from summary_lines(report, axis)
+    yield f"report: {files['html']}"
+
+
+def fleet_lines(fleet: dict, files: dict):
+    """What ``hil report`` prints for a folder of logs: one row per log and axis, then the fleet page."""
+    def g(v) -> str:
+        return "—" if v is None else f"{v:.4g}"
+
+    for r in fleet["rows"]:
+        yield (f"{r['log']} {r['array']}.{r['axis']}: best channel ARW {g(r['best_arw_deg_per_sqrt_h'])}, "
+               f"average {g(r['average_arw_deg_per_sqrt_h'])} °/√h -> {r['report']}")
+    yield f"fleet: {files['html']}"

@@ -14,7 +14,9 @@ import warnings
 
 import click
 
-from hil.errors import HilError
+from hil.errors import BadInput, HilError, SpecFailed
+from hil.paths import DISK_ERRNOS, distinct_output, strict_json
+from hil.units import parse_duration
 
 #: Range of ``replay --speed``: slower than 1/1000 or faster than 1e6 × real time is
 #: a typo (a pause of hours per block, or no pacing at all: use --max).
@@ -22,8 +24,6 @@ SPEED_RANGE = (1e-3, 1e6)
 
 
 def print_json(obj) -> None:
-    from hil.paths import strict_json
-
     click.echo(json.dumps(strict_json(obj), indent=2, sort_keys=False, allow_nan=False))
 
 
@@ -52,8 +52,6 @@ def duration(ctx, param, value):
     """Option callback: ``10s``, ``5m``, ``2h`` → seconds (hil.units.parse_duration)."""
     if value is None:
         return None
-    from hil.units import parse_duration
-
     return parse_duration(value, f"--{param.name}")
 
 
@@ -63,6 +61,54 @@ def speed(ctx, param, value):
         raise click.BadParameter(f"{value!r}: must be a number within {SPEED_RANGE[0]:g} .. {SPEED_RANGE[1]:g} "
                                  "(--max for no pacing)")
     return value
+
+
+def int_list(ctx, param, value):
+    """Option callback: ``1,2,4,8`` → a tuple of ints."""
+    try:
+        return tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise BadInput(f"--{param.opts[0].lstrip('-')} {value!r}: expected integers separated by commas, "
+                       "e.g. 1,2,4,8") from None
+
+
+def overload_option(f):
+    """``--allow-overload``: accept an I2C bus over 100 % load."""
+    return click.option("--allow-overload", is_flag=True,
+                        help="Accept an I2C bus over 100 % load (its FIFOs overflow, counted as events).")(f)
+
+
+def scan_options(f):
+    """``--bus N`` / ``--emulate CONFIG``: the buses ``hil scan`` and ``hil init`` probe."""
+    f = click.option("--emulate", "emulate", default=None, type=click.Path(dir_okay=False),
+                     help="Scan the emulated buses of this bench config instead.")(f)
+    return click.option("--bus", "bus", type=int, default=None, help="Linux I2C bus number N (/dev/i2c-N).")(f)
+
+
+def check_junit_option(junit_path, spec_path, *inputs) -> None:
+    """``--junit FILE.xml`` needs ``--spec`` and must be none of the command's inputs."""
+    if junit_path is None:
+        return
+    if spec_path is None:
+        raise BadInput("--junit: needs --spec SPEC.toml (each limit of the spec is one test case)")
+    for src in (spec_path, *inputs):
+        distinct_output(src, junit_path)
+
+
+def spec_failed(failures: list[dict], spec_path) -> None:
+    """One ``FAIL`` line on stderr per failed spec limit, then exit 1 (:class:`SpecFailed`); nothing if none."""
+    if not failures:
+        return
+    for f in failures:
+        click.echo(f"FAIL {f.get('log', '') and f['log'] + ' '}{f['series']}: {f['key']} = {f['value']} "
+                   f"(min {f['min']}, max {f['max']})", err=True)
+    raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
+
+
+def echo_lines(lines) -> None:
+    """Print each line of an iterable."""
+    for line in lines:
+        click.echo(line)
 
 
 def output_arg(argv) -> str | None:
@@ -107,8 +153,6 @@ def run(group: click.Group, argv: list[str] | None = None) -> int:
             click.echo(f"hil: error: {one_line(e)}", err=True)
             code = e.exit_code
         except OSError as e:
-            from hil.paths import DISK_ERRNOS
-
             name = e.filename if e.filename is not None else output_arg(argv)
             where = f"{name}: " if name is not None else ""
             click.echo(f"hil: error: {where}{one_line(e.strerror or e)}", err=True)
@@ -127,5 +171,6 @@ def run(group: click.Group, argv: list[str] | None = None) -> int:
     return code
 
 
-__all__ = ["SPEED_RANGE", "duration", "json_option", "one_line", "out_option", "output_arg", "print_json", "run",
-           "speed", "topic_option"]
+__all__ = ["SPEED_RANGE", "check_junit_option", "duration", "echo_lines", "int_list", "json_option", "one_line",
+           "out_option", "output_arg", "overload_option", "print_json", "run", "scan_options", "spec_failed", "speed",
+           "topic_option"]

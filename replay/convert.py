@@ -1,0 +1,45 @@
+"""``hil export`` as one function: one array of a log (or a ROS 2 IMU bag) as CSV,
+or as a rosbag2 directory of ``sensor_msgs/msg/Imu``; the options that belong
+to the other format are refused (DESIGN.md §8).
+"""
+
+from __future__ import annotations
+
+from hil.errors import BadInput
+
+from replay.csvio import export_csv
+from replay.ros2_export import export_ros2_imu
+from replay.ros2_import import open_log
+
+
+def _names(text: str | None, skip_empty: bool) -> list[str] | None:
+    if not text:
+        return None
+    names = [c.strip() for c in text.split(",")]
+    return [c for c in names if c] if skip_empty else names
+
+
+def export_log(run: str, out: str, fmt: str = "csv", *, array: str | None = None, units: str | None = None,
+               channels: str | None = None, devices: str | None = None, average: bool = False,
+               fused: str | None = None, compression: str | None = None, topics=(), stamp: str = "header",
+               as_array: str | None = None) -> str:
+    """Export ``run`` to ``out`` as ``fmt`` (``csv`` or ``ros2-imu``) → the line saying what was written.
+
+    ``channels`` and ``devices`` are comma-separated subsets.
+    """
+    if fmt == "ros2-imu":
+        if units or channels:
+            raise BadInput("--units/--channels: not for --format ros2-imu (rad/s, whole devices; use --devices)")
+        with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
+            res = export_ros2_imu(run, out, array=array, devices=_names(devices, True), average=average,
+                                  fused=fused, reader=r, compression=compression or "lz4")
+        return (f"{res['output']}: {res['messages']} sensor_msgs/msg/Imu messages on "
+                f"{len(res['topics'])} topics from {res['rows']} rows of array {res['array']}")
+    if devices or average or fused or compression:
+        raise BadInput("--devices/--average/--fused/--compression: only with --format ros2-imu")
+    with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
+        res = export_csv(run, out, array=array, units=units, channels=_names(channels, False), reader=r)
+    return f"{res['output']}: {res['rows']} rows of array {res['array']} ({res['units']})"
+
+
+__all__ = ["export_log"]
