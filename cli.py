@@ -107,11 +107,9 @@ def recover(src: str, out: str, as_json: bool) -> None:
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap")
 def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
     """Turn a CSV (docs/csv-format.md) into a gyrobench log."""
-    from replay.csvio import import_csv
+    from replay.convert import import_log
 
-    res = import_csv(csv_path, out, rate=rate, units=units, array=array)
-    click.echo(f"{res['output']}: array {res['array']}, {len(res['channels'])} channels × "
-               f"{res['rows']} samples ({res['units']}) from {csv_path}")
+    click.echo(import_log(csv_path, out, rate=rate, units=units, array=array))
 
 
 @cli.command("export")
@@ -317,11 +315,8 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
     rec = record_bench(config, duration, out, ports=ports, reconnect=reconnect, clock_kind=clock_kind,
                        allow_overload=allow_overload, fusion=fusion, live=lambda: _live_view(live, live_allow_remote),
                        on_failure=_print_json if as_json else None)
-    if as_json:
-        _print_json(rec.summary())
-        return
-    _echo_lines(rec.lines())
-    if rec.interrupted_line():
+    _print_json(rec.summary()) if as_json else _echo_lines(rec.lines())
+    if rec.interrupted_line() and not as_json:
         click.echo(rec.interrupted_line(), err=True)
 
 

@@ -1,4 +1,4 @@
-"""``hil export`` as one function: one array of a log (or a ROS 2 IMU bag) as CSV,
+"""``hil import`` and ``hil export`` as functions: a CSV into a log; one array of a log (or a ROS 2 IMU bag) as CSV,
 or as a rosbag2 directory of ``sensor_msgs/msg/Imu``; the options that belong
 to the other format are refused (DESIGN.md §8).
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from hil.errors import BadInput
 
-from replay.csvio import export_csv
+from replay.csvio import export_csv, import_csv
 from replay.ros2_export import export_ros2_imu
 from replay.ros2_import import open_log
 
@@ -42,4 +42,12 @@ def export_log(run: str, out: str, fmt: str = "csv", *, array: str | None = None
     return f"{res['output']}: {res['rows']} rows of array {res['array']} ({res['units']})"
 
 
-__all__ = ["export_log"]
+def import_log(csv_path: str, out: str, *, rate: float | None = None, units: str | None = None,
+               array: str | None = None) -> str:
+    """Import the CSV ``csv_path`` into the log ``out`` (docs/csv-format.md) → the line saying what was written."""
+    res = import_csv(csv_path, out, rate=rate, units=units, array=array)
+    return (f"{res['output']}: array {res['array']}, {len(res['channels'])} channels × "
+            f"{res['rows']} samples ({res['units']}) from {csv_path}")
+
+
+__all__ = ["export_log", "import_log"]
