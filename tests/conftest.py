@@ -1,4 +1,11 @@
-"""Fixtures shared by several test files."""
+"""Fixtures shared by several test files, and how `make test` spreads the files over two workers.
+
+`make test` runs pytest-xdist with ``--dist loadgroup``: every test carries the
+group of its file, so a file runs on one worker (its module fixtures are built
+once) and files whose tests share a session fixture are one group (the fixture
+is built once). The groups that take longest go out first, so no long file is
+left alone at the end.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +13,38 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
+
+#: Files whose tests share one session fixture: one group each, so one worker builds it once.
+SHARED_GROUPS = {
+    "test_report.py": "demo", "test_junit.py": "demo",  # demo_run
+}
+#: The longest groups (minutes on two busy cores, `--durations`), sent to the workers first.
+LONG_FIRST = ("demo", "test_ekf.py", "test_ci_recipe.py", "test_plugin.py", "test_emulated_serial.py",
+              "test_serial_protocol.py", "test_load.py", "test_hostile.py", "test_report_stream.py",
+              "test_record_i2c.py", "test_cli_foundation.py")
+
+
+def xdist_group_of(path: str) -> str:
+    """The xdist group of a test file (its name, or the group it shares a session fixture with)."""
+    name = Path(path).name
+    return SHARED_GROUPS.get(name, name)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup``: each test in its file's group, the long groups first.
+
+    Runs before xdist's own hook, which appends the group to each test's id."""
+    if not getattr(config.option, "loadgroup", False):  # set on the workers of --dist loadgroup
+        return
+    rank = {g: i for i, g in enumerate(LONG_FIRST)}
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(xdist_group_of(str(item.path))))
+    # a stable sort: the order within a file stays
+    items.sort(key=lambda item: rank.get(xdist_group_of(str(item.path)), len(rank)))
 
 
 @pytest.fixture(scope="session")
