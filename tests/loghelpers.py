@@ -1,4 +1,5 @@
-"""Helpers shared by the log tests: the pymcap-cli doctor and synthetic blocks."""
+"""Helpers shared by the tests: the pymcap-cli doctor, synthetic blocks, `hil` in this
+process, and emulated benches of MPU-6050s behind TCA9548A multiplexers."""
 
 from __future__ import annotations
 
@@ -9,8 +10,34 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from hil.block import SampleBlock
+
+
+def run_cli(args, capsys):
+    """`hil ARGS` in this process (the kernels stay loaded): (exit code, stdout, stderr)."""
+    import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main([str(a) for a in args])
+    out = capsys.readouterr()
+    return e.value.code, out.out, out.err
+
+
+def mux_bench(name: str, chips: int, *, odr_hz: float, range_dps: int, emulation: str, extra: str = "") -> str:
+    """A bench config: ``chips`` emulated MPU-6050s named g00, g01, .. on one emulated bus,
+    two per TCA9548A channel (addresses 0x68 and 0x69), eight channels per mux (0x70, 0x71, ..).
+
+    ``emulation`` is the body of the ``[emulation]`` table; ``extra`` is appended (faults ...)."""
+    muxes = -(-chips // 16)
+    lines = [f'[bench]\nname = "{name}"\n', '[buses]\nmain = "emulated"\n',
+             f'[defaults]\npart = "MPU-6050"\nrange_dps = {range_dps}\nodr_hz = {odr_hz:g}\n']
+    lines += [f'[[muxes]]\nname = "mux{m}"\naddress = 0x{0x70 + m:02x}\n' for m in range(muxes)]
+    lines += [f'[[gyros]]\nname = "g{i:02d}"\nmux = "mux{i // 16}"\nchannel = {(i % 16) // 2}\n'
+              f'address = 0x{0x68 + i % 2:02x}\n' for i in range(chips)]
+    lines.append("[emulation]\n" + emulation.strip() + "\n")
+    return "\n".join(lines) + extra
 
 
 def doctor_cmd() -> str:

@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cli
 from drivers import chips
 from drivers.budget import bus_loads
 from drivers.config import load_bench, loads
 from hil.block import Status
 from replay.reader import LogReader
+from loghelpers import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 #: examples/emulated-16.toml as it was before bus budgets: 16 MPU-6050 at 1 kHz, one bus
@@ -28,13 +28,6 @@ def reg_read(n):
 
 
 MUX_WRITE = 1 + 9 + 9 + 1
-
-
-def run_cli(args, capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
 
 
 def test_sixteen_mpu6050_at_1khz_hand_count():

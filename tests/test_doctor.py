@@ -11,11 +11,11 @@ from types import SimpleNamespace
 
 import pytest
 
-import cli
 from drivers import doctor
 from drivers.doctor import ADVICE, Roots
 from drivers.emulated import EmulatedBus
 from drivers.emulated_iio import EmulatedIIODevice
+from loghelpers import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 USER = 1000  # an ordinary user, in no group owning the fake files (they are root's)
@@ -177,13 +177,6 @@ def test_iio_device_listed(tmp_path):
     os.chmod(dev.node, 0o600)
     f = only(doctor.check_iio(str(dev.sysfs), str(dev.dev_root), uid=USER, groups=[USER]), "problem")
     assert f.kind == "iio_permission"
-
-
-def run_cli(args, capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main([str(a) for a in args])
-    out = capsys.readouterr()
-    return e.value.code, out.out, out.err
 
 
 def test_cli_exit_codes_and_json(tmp_path, capsys):

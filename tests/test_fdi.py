@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from scipy import stats
 
-import cli
 from fusion.api import Fuser, fuse
 from fusion.fdi import (EVENT_KIND, EXCLUDED, MASK_METHOD, FDISettings, cusum_arl, detection_delays,
                         excluded_intervals, ramp_delay, scenario_faults)
@@ -18,6 +17,7 @@ from hil.emulator import EmulatedArray
 from hil.errormodel import ErrorProcess
 from hil.errors import BadInput
 from hil.scenario import load_scenario
+from loghelpers import mux_bench, run_cli
 from replay.reader import LogReader
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -239,30 +239,16 @@ def test_bad_settings_are_one_clear_line():
         FDISettings.from_dict({"readmit": "1s"})
 
 
-BENCH = """
-[bench]
-name = "board"
-
-[buses]
-main = "emulated"
-
-[defaults]
-part = "MPU-6050"
-range_dps = 250
-odr_hz = 500  # 8 chips at 1 kHz would need 123 % of the 400 kHz bus (drivers/budget.py)
-
-[[muxes]]
-name = "mux0"
-address = 0x70
-{gyros}
-[emulation]
+# 500 Hz: 8 chips at 1 kHz would need 123 % of the 400 kHz bus (drivers/budget.py)
+EMULATION = """
 seed = 3
 clock = "virtual"
-stimulus.z = {{ type = "sine", amplitude = 0.5, frequency = 1.0 }}
+stimulus.z = { type = "sine", amplitude = 0.5, frequency = 1.0 }
 errors.arw = 8.7266e-05
 errors.bias_spread = 8.7266e-04
 errors.scale_spread = 0.005
-
+"""
+NACK = """
 [[faults]]
 device = "g03"
 kind = "nack"
@@ -271,18 +257,9 @@ duration = 2.0
 """
 
 
-def run_cli(args, capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main([str(a) for a in args])
-    out = capsys.readouterr()
-    return e.value.code, out.out, out.err
-
-
 def test_i2c_nack_burst_excluded_then_readmitted_online_equals_replay(tmp_path, capsys):
-    gyros = "".join(f'\n[[gyros]]\nname = "g{i:02d}"\nmux = "mux0"\nchannel = {i // 2}\naddress = 0x{0x68 + i % 2:02x}\n'
-                    for i in range(8))
     cfg = tmp_path / "bench.toml"
-    cfg.write_text(BENCH.format(gyros=gyros))
+    cfg.write_text(mux_bench("board", 8, odr_hz=500, range_dps=250, emulation=EMULATION, extra=NACK))
     rec, rep = tmp_path / "rec.mcap", tmp_path / "rep.mcap"
     code, out, err = run_cli(["record", cfg, "--duration", "10s", "-o", rec, "--fuse", "average"], capsys)
     assert code in (0, None), err

@@ -18,7 +18,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import cli
 from drivers.bench import build_sources
 from drivers.emulated_iio import PARTS, EmulatedIIODevice
 from drivers.iio import (ScanElement, ScanType, decode_scans, discover, format_type, parse_type,
@@ -27,13 +26,7 @@ from hil.block import Status, concat
 from hil.errors import BadInput
 from hil.recorder import RealClock, VirtualClock, record
 from replay.reader import LogReader
-
-
-def run_cli(args, capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main([str(a) for a in args])
-    out = capsys.readouterr()
-    return e.value.code, out.out, out.err
+from loghelpers import run_cli
 
 
 # --------------------------------------------------------------------------- layouts

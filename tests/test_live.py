@@ -18,6 +18,7 @@ from fusion.live import BUCKET_NS, TOPICS, Decimator, LiveView, bind_address, pa
 from hil.block import SampleBlock, Status
 from hil.errors import BadInput
 from hil.events import Event
+from loghelpers import mux_bench
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -291,39 +292,56 @@ def test_missing_samples_are_left_out_of_the_average():
 def bench64_text(seconds_clock="virtual") -> str:
     """At least 64 channels: 22 MPU-6050 (x, y, z: 66 channels) behind two TCA9548A, at
     250 Hz: 88 % of the 400 kHz bus (at 1 kHz they would need 3.4 buses' worth)."""
-    lines = ['[bench]\nname = "live64"\n', '[buses]\nmain = "emulated"\n',
-             '[defaults]\npart = "MPU-6050"\nrange_dps = 500\nodr_hz = 250\n',
-             '[[muxes]]\nname = "mux0"\naddress = 0x70\n', '[[muxes]]\nname = "mux1"\naddress = 0x71\n']
-    for i in range(22):
-        m, ch, a = i // 16, (i % 16) // 2, (0x68, 0x69)[i % 2]
-        lines.append(f'[[gyros]]\nname = "g{i:02d}"\nmux = "mux{m}"\nchannel = {ch}\naddress = 0x{a:02x}\n')
-    lines.append(f'[emulation]\nseed = 5\nclock = "{seconds_clock}"\n'
-                 'stimulus.z = { type = "sine", amplitude = 0.5, frequency = 2.0 }\n'
-                 'errors.arw = 8.7266e-05\n')
-    return "\n".join(lines)
+    return mux_bench("live64", 22, odr_hz=250, range_dps=500, emulation=f"""
+seed = 5
+clock = "{seconds_clock}"
+stimulus.z = {{ type = "sine", amplitude = 0.5, frequency = 2.0 }}
+errors.arw = 8.7266e-05
+""")
 
 
-def test_64_channel_recording_with_live_view_loses_no_samples(tmp_path):
-    """66 channels at 250 Hz with online fusion, a client subscribed to every topic:
+def i2c_recording(seconds):
+    """The 66-channel I2C bench above (its bus load checked by drivers/budget.py): (array, rate, channels,
+    config text, a factory of fresh sources)."""
+    from drivers import config as bench_config
+    from drivers.bench import check_budget, i2c_sources
+
+    text = bench64_text("virtual")
+    cfg = bench_config.loads(text, "live64.toml")
+    check_budget(cfg)  # refuses a bus over 100 %
+    return "live64", 250, 66, text, lambda: i2c_sources(cfg, clock="virtual", duration_s=seconds)
+
+
+def emulator_recording(seconds):
+    """Exactly 64 channels: the seed scenario's vibratory gyros (one z axis each, 20 kHz: 1.28 M
+    samples/s, 20 × the I2C bench's), emulated without a bus: (array, rate, channels, text, sources)."""
+    from hil.emulator import ArraySource, EmulatedArray
+    from hil.scenario import load_scenario
+
+    sc = load_scenario("seed")
+    return "seed", 20_000, 64, sc.text, lambda: [ArraySource(EmulatedArray(sc, gyros=64, seed=5))]
+
+
+@pytest.mark.parametrize("recording", [i2c_recording, emulator_recording], ids=["i2c-66ch", "emulated-64ch"])
+def test_64_channel_recording_with_live_view_loses_no_samples(tmp_path, recording):
+    """64 channels and more with online fusion, a client subscribed to every topic:
     every sample is in the log, and the log's samples and estimates are the bits
     of the same recording without the live view."""
-    from drivers import config as bench_config
-    from drivers.bench import i2c_sources
     from fusion.online import FusionSink
     from hil.recorder import VirtualClock, record
     from replay.reader import LogReader
 
-    text = bench64_text("virtual")
-    cfg = bench_config.loads(text, "live64.toml")
-    seconds = 1.5
+    seconds = 1.5 if recording is i2c_recording else 0.5
+    array, rate, channels, text, sources_of = recording(seconds)
 
     def run(out, view=None):
-        sources = i2c_sources(cfg, clock="virtual", duration_s=seconds)
+        sources = sources_of()
         fusion = FusionSink("average")
         sinks = [fusion] if view is None else [view.sink(fusion)]
         srcs = sources if view is None else view.watch(sources)
         res = record(srcs, out, seconds, clock=VirtualClock(), sinks=sinks, config_text=text, progress=False)
-        return res, sources[0].stats()
+        stats = sources[0].stats() if hasattr(sources[0], "stats") else None
+        return res, stats
 
     with LiveView(port=0) as view:
         client = Client(view.port)
@@ -344,32 +362,33 @@ def test_64_channel_recording_with_live_view_loses_no_samples(tmp_path):
             th.start()
             try:
                 # on the virtual clock the recording outruns a client: advertise first
-                announced = view.announce(["live64"], ["average"])
+                announced = view.announce([array], ["average"])
                 assert client.wait_for(lambda: subscribed >= set(announced), 3.0)
                 time.sleep(0.2)  # the subscriptions reach the server
                 res, stats = run(tmp_path / "live.mcap", view)
             finally:
                 stop.set()
                 th.join(2)
-            topics = {TOPICS["samples"].format(array="live64"), TOPICS["average"].format(array="live64"),
-                      TOPICS["fused"].format(array="live64", method="average")}
+            topics = {TOPICS["samples"].format(array=array), TOPICS["average"].format(array=array),
+                      TOPICS["fused"].format(array=array, method="average")}
             assert client.wait_for(lambda: all(client.of(t) for t in topics), 3.0), \
                 {t: len(client.of(t)) for t in topics}
-            rows = client.of(TOPICS["samples"].format(array="live64"))
-            assert len(rows[-1][3]["values"]) == 66
+            rows = client.of(TOPICS["samples"].format(array=array))
+            assert len(rows[-1][3]["values"]) == channels
             # <= 200 rows per second of data
             span = (rows[-1][2] - rows[0][2]) / 1e9
             assert len(rows) <= 200 * span + 2
         finally:
             client.close()
     ref, ref_stats = run(tmp_path / "plain.mcap")
-    n = int(seconds * 250)
-    assert res.channels["live64"] == 66
-    assert res.samples["live64"] == ref.samples["live64"] == n
-    assert stats == ref_stats and stats["missing"] == 0 and stats["gaps"] == 0
+    n = int(round(seconds * rate))
+    assert res.channels[array] == channels
+    assert res.samples[array] == ref.samples[array] == n
+    if stats is not None:  # the I2C drivers' own loss counters
+        assert stats == ref_stats and stats["missing"] == 0 and stats["gaps"] == 0
     assert res.estimates == ref.estimates > 0
     with LogReader(tmp_path / "live.mcap") as a, LogReader(tmp_path / "plain.mcap") as b:
-        la, lb = list(a.blocks("live64")), list(b.blocks("live64"))
+        la, lb = list(a.blocks(array)), list(b.blocks(array))
         ea, eb = list(a.estimates()), list(b.estimates())
     seq = np.concatenate([x.seq for x in la])
     np.testing.assert_array_equal(seq, np.arange(n))

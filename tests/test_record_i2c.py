@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cli
 from drivers import chips
 from drivers import config as bench_config
 from drivers.emulated import model_hub
@@ -19,18 +18,12 @@ from drivers.emulated import EmulatedBus
 from drivers.i2c import GyroDriver, MuxSelector
 from hil.block import Status, concat
 from replay.reader import LogReader
+from loghelpers import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 EX16 = ROOT / "examples" / "emulated-16.toml"
 MIXED = ROOT / "examples" / "emulated-mixed.toml"
 S = 1_000_000_000
-
-
-def run_cli(args, capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main([str(a) for a in args])
-    out = capsys.readouterr()
-    return e.value.code, out.out, out.err
 
 
 def read_log(path):

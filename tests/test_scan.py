@@ -7,21 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cli
 from drivers.emulated import EmulatedBus, EmulatedGyro, EmulatedMux
 from drivers.i2c import scan
 from hil.config import tomllib
 from replay.reader import LogReader
+from loghelpers import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = [ROOT / "examples" / "emulated-16.toml", ROOT / "examples" / "emulated-mixed.toml"]
-
-
-def run_cli(args, capsys):
-    with pytest.raises(SystemExit) as e:
-        cli.main([str(a) for a in args])
-    out = capsys.readouterr()
-    return e.value.code, out.out, out.err
 
 
 def wired(path):
