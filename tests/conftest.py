@@ -20,9 +20,10 @@ import pytest
 #: Files whose tests share one session fixture: one group each, so one worker builds it once.
 SHARED_GROUPS = {
     "test_report.py": "demo", "test_junit.py": "demo",  # demo_run
+    "test_ci_recipe.py": "venv", "test_plugin.py": "venv",  # ci_recipe_run
 }
 #: The longest groups (minutes on two busy cores, `--durations`), sent to the workers first.
-LONG_FIRST = ("demo", "test_ekf.py", "test_ci_recipe.py", "test_plugin.py", "test_emulated_serial.py",
+LONG_FIRST = ("demo", "test_ekf.py", "venv", "test_emulated_serial.py",
               "test_serial_protocol.py", "test_load.py", "test_hostile.py", "test_report_stream.py",
               "test_record_i2c.py", "test_cli_foundation.py")
 
@@ -63,3 +64,15 @@ def demo_run(tmp_path_factory):
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     print(f"hil demo: {cpu:.1f} s CPU, {time.monotonic() - t0:.1f} s wall")
     return out, r, cpu
+
+
+@pytest.fixture(scope="session")
+def ci_recipe_run(tmp_path_factory):
+    """The CI recipe of docs/ci.md run once (tests/venvhelpers.py): (checkout, venv dir, step results).
+
+    test_ci_recipe.py checks the steps; test_plugin.py runs the example project with the
+    venv the recipe's Install step filled from a copy of the sources, whose kernels the
+    recipe's Warm step compiled (one cold compile in a new venv instead of two)."""
+    from venvhelpers import run_ci_recipe
+
+    return run_ci_recipe(tmp_path_factory.mktemp("ci"))

@@ -18,25 +18,10 @@ import junitparser
 import pytest
 import yaml
 
-from venvhelpers import OFFLINE_PIP, child_env, copy_sources, make_venv
+from venvhelpers import child_env, github_steps
 
 ROOT = Path(__file__).resolve().parents[1]
-GITHUB = ROOT / "examples" / "ci" / "github-actions.yml"
 GITLAB = ROOT / "examples" / "ci" / "gitlab-ci.yml"
-INSTALL = "python -m pip install"
-
-
-def github_steps() -> list[dict]:
-    wf = yaml.safe_load(GITHUB.read_text())
-    (job,) = wf["jobs"].values()
-    return job["steps"]
-
-
-def offline(cmd: str) -> str:
-    """The one adaptation: pip installs from the checkout with the packages already here."""
-    if cmd.startswith(INSTALL + " "):
-        return f"{INSTALL} {' '.join(OFFLINE_PIP)} {cmd[len(INSTALL) + 1:]}"
-    return cmd
 
 
 def test_gitlab_job_runs_the_same_commands():
@@ -49,24 +34,10 @@ def test_gitlab_job_runs_the_same_commands():
     assert uses == ["actions/checkout", "actions/setup-python", "actions/upload-artifact"]
 
 
-@pytest.fixture(scope="module")
-def ci_run(tmp_path_factory):
-    where = tmp_path_factory.mktemp("ci")
-    checkout = copy_sources(where / "checkout")
-    env_dir = where / "venv"
-    make_venv(env_dir)  # what setup-python gives: a python on PATH, the package not installed
-    env = child_env(env_dir)
-    results = []
-    for step in github_steps():
-        if "run" not in step:
-            continue
-        cmd = offline(step["run"])
-        r = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", cmd], cwd=checkout, env=env,
-                           capture_output=True, text=True, timeout=600)
-        results.append((step.get("name", cmd), cmd, r))
-        if r.returncode != 0:
-            break
-    return checkout, env_dir, results
+@pytest.fixture
+def ci_run(ci_recipe_run):
+    """The recipe run once per session (tests/conftest.py); test_plugin.py reuses its venv."""
+    return ci_recipe_run
 
 
 def test_workflow_steps_run_in_a_fresh_directory(ci_run):

@@ -3,7 +3,8 @@
 The example project (examples/pytest-plugin) is copied to a temporary folder
 and run with pytest from a new virtualenv into which the package is installed
 from a copy of this source tree (``pip install --no-deps --no-build-isolation``,
-so nothing is downloaded). The venv has no access to this checkout; its third-
+so nothing is downloaded): the venv of the CI recipe's run (tests/conftest.py),
+built once for both. The venv has no access to this checkout; its third-
 party dependencies (numpy, numba, ...) are those of the running environment,
 reached through a ``.pth`` file. One example test fails on purpose; it must fail
 naming the limit it breaks.
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 import gyrobench_pytest as plugin
-from venvhelpers import JUNK, child_env, copy_sources, install, make_venv
+from venvhelpers import JUNK, child_env
 
 pytest_plugins = ["pytester"]
 
@@ -26,17 +27,15 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "pytest-plugin"
 
 
-def clean_venv(where: Path) -> Path:
-    """A new venv with the package installed from a copy of the sources; returns its python."""
-    py = make_venv(where / "venv")
-    install(py, copy_sources(where / "src"))
-    return py
-
-
 @pytest.fixture(scope="module")
-def example_run(tmp_path_factory):
+def example_run(ci_recipe_run, tmp_path_factory):
+    """The example project run from the venv of the CI recipe (tests/conftest.py): a new venv into
+    which only the package was installed, from a copy of the sources (the recipe's Install step)."""
+    checkout, env_dir, results = ci_recipe_run
+    assert results and results[0][0] == "Install" and results[0][2].returncode == 0, \
+        results[0][2].stderr if results else "the CI recipe ran no step"
     where = tmp_path_factory.mktemp("plugin")
-    py = clean_venv(where)
+    py = env_dir / "bin" / "python"
     env = child_env()
     # the package comes from the venv, not from this checkout
     r = subprocess.run([py, "-c", "import cli, gyrobench_pytest, hil, importlib.metadata as m; "
@@ -44,7 +43,7 @@ def example_run(tmp_path_factory):
                         "print([e.value for e in m.entry_points(group='pytest11') if e.name == 'gyrobench'])"],
                        capture_output=True, text=True, cwd=where, env=env, check=True)
     files = r.stdout.splitlines()
-    assert all(Path(f).resolve().is_relative_to((where / "venv").resolve()) for f in files[:2]), files
+    assert all(Path(f).resolve().is_relative_to(env_dir.resolve()) for f in files[:2]), files
     assert files[2] == "['gyrobench_pytest']"
     project = where / "project"
     shutil.copytree(EXAMPLE, project, ignore=JUNK)

@@ -1,4 +1,5 @@
-"""Helpers shared by the plugin and CI recipe tests: a clean virtualenv and a copy of the sources.
+"""Helpers shared by the plugin and CI recipe tests: a clean virtualenv, a copy of the sources,
+and the CI recipe of docs/ci.md run in them (once per session: tests/conftest.py).
 
 The venv is new and empty but for a ``.pth`` file naming the running
 environment's site-packages, so the third-party dependencies (numpy, numba,
@@ -16,6 +17,8 @@ import sysconfig
 import venv
 from pathlib import Path
 
+import yaml
+
 ROOT = Path(__file__).resolve().parents[1]
 #: What a checkout of the repository needs to be installed and to run its examples.
 SOURCES = ("pyproject.toml", "README.md", "cli.py", "gyrobench_pytest.py", "hil", "drivers", "fusion", "replay",
@@ -23,6 +26,8 @@ SOURCES = ("pyproject.toml", "README.md", "cli.py", "gyrobench_pytest.py", "hil"
 JUNK = shutil.ignore_patterns("__pycache__", "*.pyc", "*.nbi", "*.nbc", "*.egg-info", "build", ".pytest_cache")
 #: The options that keep ``pip install`` offline with the running environment's packages.
 OFFLINE_PIP = ("--no-deps", "--no-build-isolation", "--no-index")
+GITHUB = ROOT / "examples" / "ci" / "github-actions.yml"
+INSTALL = "python -m pip install"
 
 
 def copy_sources(dest: Path) -> Path:
@@ -47,12 +52,6 @@ def make_venv(env_dir: Path) -> Path:
     return py
 
 
-def install(py: Path, src: Path) -> None:
-    r = subprocess.run([py, "-m", "pip", "install", "--quiet", *OFFLINE_PIP, str(src)],
-                       capture_output=True, text=True, cwd=src.parent, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-
-
 def child_env(env_dir: Path | None = None) -> dict:
     """The environment of a child process: no PYTHONPATH, the venv's bin first on PATH."""
     env = {k: v for k, v in os.environ.items()
@@ -62,3 +61,38 @@ def child_env(env_dir: Path | None = None) -> dict:
         env["PATH"] = f"{env_dir / 'bin'}{os.pathsep}{env.get('PATH', '')}"
         env["VIRTUAL_ENV"] = str(env_dir)
     return env
+
+
+def github_steps() -> list[dict]:
+    """The steps of the GitHub Actions recipe's one job."""
+    wf = yaml.safe_load(GITHUB.read_text())
+    (job,) = wf["jobs"].values()
+    return job["steps"]
+
+
+def offline(cmd: str) -> str:
+    """The one adaptation: pip installs from the checkout with the packages already here."""
+    if cmd.startswith(INSTALL + " "):
+        return f"{INSTALL} {' '.join(OFFLINE_PIP)} {cmd[len(INSTALL) + 1:]}"
+    return cmd
+
+
+def run_ci_recipe(where: Path):
+    """The recipe's ``run:`` steps, in order, in a copy of the sources with a new venv first on
+    PATH (what setup-python gives: a python, the package not installed); stops at the first
+    failing step. Returns (checkout, venv dir, [(step name, command, completed process)])."""
+    checkout = copy_sources(where / "checkout")
+    env_dir = where / "venv"
+    make_venv(env_dir)
+    env = child_env(env_dir)
+    results = []
+    for step in github_steps():
+        if "run" not in step:
+            continue
+        cmd = offline(step["run"])
+        r = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", cmd], cwd=checkout, env=env,
+                           capture_output=True, text=True, timeout=600)
+        results.append((step.get("name", cmd), cmd, r))
+        if r.returncode != 0:
+            break
+    return checkout, env_dir, results
