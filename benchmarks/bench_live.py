@@ -1,6 +1,8 @@
 """The cost of the live view: one emulated recording with and without `--live`, side by side.
 
-22 emulated MPU-6050s (66 channels) at 1 kHz behind two TCA9548As, recorded on
+``--source i2c`` (the default): 22 emulated MPU-6050s (66 channels) at 250 Hz behind
+two TCA9548As (88 % of the 400 kHz bus); ``--source emulated``: exactly 64
+channels, the seed scenario's 64 vibratory gyros at 20 kHz (no bus). Recorded on
 the virtual clock (as fast as the CPU allows) through ``hil.recorder.record``
 with online fusion (``average``), first without the live view, then with a
 ``fusion.live.LiveView`` and a WebSocket client subscribed to every topic (the
@@ -8,7 +10,7 @@ rows are decimated, encoded as JSON and sent). Both runs are repeated and the
 best wall time of each is kept; the ratio is the overhead. Every sample must
 be in the log in both runs.
 
-    python benchmarks/bench_live.py [SECONDS] [REPEATS]
+    python benchmarks/bench_live.py [SECONDS] [REPEATS] [--source i2c|emulated]
 
 On a busy machine the wall times move; the ratio of one process is what counts.
 """
@@ -16,6 +18,7 @@ On a busy machine the wall times move; the ratio of one process is what counts.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 import threading
@@ -30,7 +33,9 @@ from drivers import config as bench_config  # noqa: E402
 from drivers.bench import i2c_sources  # noqa: E402
 from fusion.live import LiveView  # noqa: E402
 from fusion.online import FusionSink  # noqa: E402
+from hil.emulator import ArraySource, EmulatedArray  # noqa: E402
 from hil.recorder import VirtualClock, record  # noqa: E402
+from hil.scenario import load_scenario  # noqa: E402
 
 
 def bench_text(n_chips: int = 22) -> str:
@@ -83,40 +88,54 @@ class Subscriber:
         self.ws.close()
 
 
-def run(text: str, seconds: float, out: Path, view: LiveView | None) -> tuple[float, dict]:
-    cfg = bench_config.loads(text, "live66.toml")
-    sources = i2c_sources(cfg, clock="virtual", duration_s=seconds)
+def recording(source: str, seconds: float):
+    """(array, rate, channels, config text, a factory of fresh recorder sources) of ``source``."""
+    if source == "i2c":
+        text = bench_text()
+        cfg = bench_config.loads(text, "live66.toml")
+        return "live66", 250, 66, text, lambda: i2c_sources(cfg, clock="virtual", duration_s=seconds)
+    sc = load_scenario("seed")
+    return "seed", 20_000, 64, sc.text, lambda: [ArraySource(EmulatedArray(sc, gyros=64, seed=5))]
+
+
+def run(source: str, seconds: float, out: Path, view: LiveView | None) -> tuple[float, dict]:
+    array, rate, _, text, sources_of = recording(source, seconds)
+    sources = sources_of()
     fusion = FusionSink("average")
     sinks = [fusion] if view is None else [view.sink(fusion)]
     srcs = sources if view is None else view.watch(sources)
     t0 = time.perf_counter()
     res = record(srcs, out, seconds, clock=VirtualClock(), sinks=sinks, config_text=text, progress=False)
     wall = time.perf_counter() - t0
-    if res.samples["live66"] != int(seconds * 250) or sources[0].stats()["missing"]:
-        raise SystemExit(f"samples lost: {res.samples} {sources[0].stats()}")
+    missing = sources[0].stats()["missing"] if hasattr(sources[0], "stats") else 0
+    if res.samples[array] != int(round(seconds * rate)) or missing:
+        raise SystemExit(f"samples lost: {res.samples} (missing {missing})")
     return wall, res.samples
 
 
-def main(seconds: float = 10.0, repeats: int = 3) -> float:
-    text = bench_text()
+def main(seconds: float | None = None, repeats: int = 3, source: str = "i2c") -> float:
+    seconds = seconds if seconds is not None else (10.0 if source == "i2c" else 2.0)
+    array, rate, channels, _, _ = recording(source, seconds)
     with tempfile.TemporaryDirectory() as tmp:
-        run(text, 0.2, Path(tmp) / "warm.mcap", None)  # compile / load the kernels first
+        run(source, 0.2, Path(tmp) / "warm.mcap", None)  # compile / load the kernels first
         plain, live = [], []
         with LiveView(port=0) as view:
             client = Subscriber(view.port)
-            announced = view.announce(["live66"], ["average"])
+            announced = view.announce([array], ["average"])
             end = time.monotonic() + 5
             while len(client.subscribed) < len(announced) and time.monotonic() < end:
                 time.sleep(0.01)
             time.sleep(0.2)
             for _ in range(repeats):  # interleaved, so that machine load hits both alike
-                plain.append(run(text, seconds, Path(tmp) / "plain.mcap", None)[0])
-                live.append(run(text, seconds, Path(tmp) / "live.mcap", view)[0])
+                plain.append(run(source, seconds, Path(tmp) / "plain.mcap", None)[0])
+                live.append(run(source, seconds, Path(tmp) / "live.mcap", view)[0])
             time.sleep(0.3)
             frames = client.frames
             client.close()
     a, b = min(plain), min(live)
-    print(f"66 channels x 250 Hz, {seconds:g} s on the virtual clock, fusion 'average', best of {repeats}: "
+    load = os.getloadavg()[0]
+    print(f"{channels} channels x {rate:g} Hz ({source}), {seconds:g} s on the virtual clock, fusion 'average', "
+          f"best of {repeats}, load average {load:.1f}: "
           f"without live view {a:.2f} s wall ({seconds / a:.1f}x real time), with live view and one "
           f"subscribed client {b:.2f} s ({seconds / b:.1f}x real time, {frames} messages received); "
           f"overhead ratio {b / a:.3f} (no sample lost in either)")
@@ -127,7 +146,10 @@ if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("seconds", nargs="?", type=float, default=10.0, help="recorded seconds per run")
+    ap.add_argument("seconds", nargs="?", type=float, default=None,
+                    help="recorded seconds per run (default 10 for i2c, 2 for emulated)")
     ap.add_argument("repeats", nargs="?", type=int, default=3, help="runs of each kind; the best is reported")
+    ap.add_argument("--source", choices=("i2c", "emulated"), default="i2c",
+                    help="i2c: 66 channels on an emulated I2C bus; emulated: exactly 64 emulated gyros")
     a = ap.parse_args()
-    main(a.seconds, a.repeats)
+    main(a.seconds, a.repeats, a.source)
