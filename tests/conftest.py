@@ -1,4 +1,11 @@
-"""Fixtures shared by several test files."""
+"""Fixtures shared by several test files, and how `make test` spreads the files over two workers.
+
+`make test` runs pytest-xdist with ``--dist loadgroup``: every test carries the
+group of its file, so a file runs on one worker (its module fixtures are built
+once) and files whose tests share a session fixture are one group (the fixture
+is built once). The groups that take longest go out first, so no long file is
+left alone at the end.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +13,39 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
+
+#: Files whose tests share one session fixture: one group each, so one worker builds it once.
+SHARED_GROUPS = {
+    "test_report.py": "demo", "test_junit.py": "demo",  # demo_run
+    "test_ci_recipe.py": "venv", "test_plugin.py": "venv",  # ci_recipe_run
+}
+#: The longest groups (minutes on two busy cores, `--durations`), sent to the workers first.
+LONG_FIRST = ("demo", "test_ekf.py", "venv", "test_emulated_serial.py",
+              "test_serial_protocol.py", "test_load.py", "test_hostile.py", "test_report_stream.py",
+              "test_record_i2c.py", "test_cli_foundation.py")
+
+
+def xdist_group_of(path: str) -> str:
+    """The xdist group of a test file (its name, or the group it shares a session fixture with)."""
+    name = Path(path).name
+    return SHARED_GROUPS.get(name, name)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup``: each test in its file's group, the long groups first.
+
+    Runs before xdist's own hook, which appends the group to each test's id."""
+    if not getattr(config.option, "loadgroup", False):  # set on the workers of --dist loadgroup
+        return
+    rank = {g: i for i, g in enumerate(LONG_FIRST)}
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(xdist_group_of(str(item.path))))
+    # a stable sort: the order within a file stays
+    items.sort(key=lambda item: rank.get(xdist_group_of(str(item.path)), len(rank)))
 
 
 @pytest.fixture(scope="session")
@@ -26,3 +64,15 @@ def demo_run(tmp_path_factory):
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     print(f"hil demo: {cpu:.1f} s CPU, {time.monotonic() - t0:.1f} s wall")
     return out, r, cpu
+
+
+@pytest.fixture(scope="session")
+def ci_recipe_run(tmp_path_factory):
+    """The CI recipe of docs/ci.md run once (tests/venvhelpers.py): (checkout, venv dir, step results).
+
+    test_ci_recipe.py checks the steps; test_plugin.py runs the example project with the
+    venv the recipe's Install step filled from a copy of the sources, whose kernels the
+    recipe's Warm step compiled (one cold compile in a new venv instead of two)."""
+    from venvhelpers import run_ci_recipe
+
+    return run_ci_recipe(tmp_path_factory.mktemp("ci"))
