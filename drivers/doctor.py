@@ -17,9 +17,10 @@ import re
 import stat
 import sys
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
-from hil.errors import SpecFailed
+from hil.errors import DeviceError, HilError, SpecFailed
 
 __all__ = ["Finding", "ADVICE", "permitted", "check_i2c_dev", "check_i2c_access", "check_i2c_scan",
            "check_serial_ports", "check_pty", "check_numba_cache", "check_packages", "check_iio",
@@ -204,7 +205,6 @@ def _open_buses(roots: Roots, uid: int, groups) -> dict:
     if roots.dev != "/dev":
         return {}
     from drivers.bench import open_bus
-    from hil.errors import DeviceError
 
     out = {}
     for p in _i2c_devices(roots.dev):
@@ -326,7 +326,6 @@ def check_packages(requirements, version_of) -> list[Finding]:
 def check_iio(sysfs_iio: str, dev: str, *, uid: int | None = None, groups=None) -> list[Finding]:
     """Gyros bound to kernel IIO drivers, and whether their character devices are readable."""
     from drivers.iio import discover
-    from hil.errors import HilError
 
     uid = os.getuid() if uid is None else uid
     groups = os.getgroups() if groups is None else groups
@@ -353,8 +352,6 @@ def _package_dirs() -> list[str]:
 
 
 def _installed_version(name: str) -> str | None:
-    from importlib import metadata
-
     try:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
@@ -363,8 +360,6 @@ def _installed_version(name: str) -> str | None:
 
 def run_checks(roots: Roots | None = None, *, scan: bool = True) -> list[Finding]:
     """Every check on this machine (or under ``roots``)."""
-    from importlib import metadata
-
     roots = roots or Roots()
     uid, groups = os.getuid(), os.getgroups()
     out = check_i2c_dev(roots) + check_i2c_access(roots, uid=uid, groups=groups)

@@ -24,6 +24,8 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
+from hil.paths import distinct_output
+
 
 @dataclass(frozen=True)
 class Check:
@@ -149,8 +151,6 @@ def to_xml(suites: list[Suite]) -> str:
 
 def write_junit(path, suites: list[Suite], *, inputs=()) -> str:
     """Write ``to_xml(suites)`` to ``path`` atomically (never over one of ``inputs``)."""
-    from hil.paths import distinct_output
-
     for src in inputs:
         distinct_output(src, path)
     p = Path(path)

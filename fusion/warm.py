@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from hil.errors import HilError
+
 __all__ = ["kernel_files", "warm"]
 
 
@@ -25,7 +27,6 @@ def warm(methods=None, *, allan: bool = True) -> None:
 
     from fusion.api import METHODS, fuse
     from hil.emulator import EmulatedArray
-    from hil.errors import HilError
     from hil.scenario import load_scenario
 
     z, _ = EmulatedArray(load_scenario("seed"), gyros=2, seed=1).read(400)

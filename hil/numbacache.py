@@ -23,8 +23,10 @@ Light on purpose: the standard library only (``hil --help`` imports it).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 #: Packages whose modules hold cached kernels.
@@ -80,8 +82,6 @@ def configure(env=os.environ) -> str | None:
         try:
             os.makedirs(d, exist_ok=True)
         except OSError:
-            import tempfile
-
             d = os.path.join(tempfile.gettempdir(), f"gyrobench-numba-{os.getuid()}")
             os.makedirs(d, exist_ok=True)
         env["NUMBA_CACHE_DIR"] = d
@@ -95,8 +95,6 @@ def cache_dir_of(module_file: str | os.PathLike, env=os.environ) -> Path:
     src = os.path.dirname(os.path.abspath(module_file))
     user = env.get("NUMBA_CACHE_DIR")
     if user:
-        import hashlib
-
         return Path(user) / f"{os.path.basename(src)}_{hashlib.sha1(src.encode()).hexdigest()}"
     return Path(src) / "__pycache__"
 

@@ -19,15 +19,16 @@ be copied and edited):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
-from hil.config import Section, load_toml
+from hil.config import Section, check_memory, load_toml, tomllib
 from hil.errormodel import ErrorModel
 from hil.errors import BadInput
 from hil.model import DEFAULT_INTERNAL_RATE, GyroParams
 from hil.stimulus import AXES, Stimulus
+from hil.units import MAX_DURATION
 
 #: Bounds of [array] rates, Hz: the RK4 truth model needs the internal step far
 #: below the 3 kHz carrier and a finite number of steps per sample.
@@ -91,8 +92,6 @@ class Scenario:
 
     def with_changes(self, **changes) -> "Scenario":
         """A copy with some fields replaced (e.g. ``errors=...`` for a sweep over ρ)."""
-        from dataclasses import replace
-
         return replace(self, **changes)
 
     @classmethod
@@ -141,16 +140,12 @@ class Scenario:
 
     def check_fits(self, gyros: int | None = None, rows: int = 1, what: str | None = None) -> None:
         """Refuse up front an array that cannot fit in memory, naming the estimate."""
-        from hil.config import check_memory
-
         n = self.gyros if gyros is None else int(gyros)
         check_memory(self.memory_bytes(n, rows),
                      what or f"{self.source or self.name}: {n} gyros × {len(self.axes)} axes, {rows} samples a block")
 
 
 def _settle(sec: Section) -> float:
-    from hil.units import MAX_DURATION
-
     v = sec.number("settle", 0.0, minimum=0.0)
     if v > MAX_DURATION:
         raise BadInput(f"{sec.where}.settle: must be <= {MAX_DURATION:.0f} s, got {v!r}")
@@ -174,8 +169,6 @@ def load_scenario(name_or_path: str) -> Scenario:
     if name_or_path in builtin_names():
         res = resources.files("hil.scenarios") / f"{name_or_path}.toml"
         text = res.read_text()
-        from hil.config import tomllib
-
         return Scenario.from_dict(tomllib.loads(text), f"scenario {name_or_path}", text=text)
     path = Path(name_or_path)
     if path.suffix != ".toml" and not path.exists():

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import BadInput
+from hil.paths import input_file
 
 AXES = ("x", "y", "z")
 _UNITS = {"rad/s": 1.0, "deg/s": math.pi / 180.0}
@@ -107,8 +108,6 @@ def load_table(path: str | Path, column: str | int = 1, units: str = "rad/s") ->
     Bad content (a text cell, NaN, a ragged row, time not strictly increasing)
     is BadInput naming the file and line.
     """
-    from hil.paths import input_file
-
     path = Path(input_file(path, "stimulus table"))
     scale = _unit_scale(units, f"{path}: units")
     try:
