@@ -30,13 +30,13 @@ def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coef
     from hil.block import STATES_SUFFIX
     from hil.config import load_toml
     from replay.align import aligned
-    from replay.info import log_info
+    from replay.info import log_outline
     from replay.ros2_import import open_log
 
     if draws < 1:
         raise BadInput(f"--draws: must be >= 1, got {draws}")
     spec = load_spec(load_toml(spec_path), spec_path) if spec_path else None
-    info = log_info(run, topics, stamp=stamp, as_array=as_array)
+    info = log_outline(run, topics, stamp=stamp, as_array=as_array)
     arrays = {a["name"]: a for a in info["arrays"] if not a["name"].endswith(STATES_SUFFIX)}
     if array is None:
         if len(arrays) != 1:

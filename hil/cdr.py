@@ -431,6 +431,18 @@ def decode_sample_block(data) -> StoredSamples:
                          raw.reshape(n, c), status.reshape(n, c), seq)
 
 
+def sample_block_header(data) -> tuple[str, tuple[str, ...], str, int]:
+    """(array, channel names, units, rows) of a ``SampleBlock`` message, read from its
+    header only (the arrays that follow are not touched)."""
+    r = CdrReader(data)
+    r.stamp()
+    r.string()
+    array = r.string()
+    channels = _channel_names(r)
+    units = r.string()
+    return array, channels, units, r.u32()
+
+
 def decode_rate_block(data, recv_ns: int = 0) -> RateBlock:
     """Decode a ``gyrobench_msgs/msg/RateBlock``."""
     r = CdrReader(data)

@@ -19,8 +19,10 @@ import numpy as np
 
 from hil.block import Status
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE,
-                     decode_estimate_block, decode_event, decode_rate_block, decode_sample_block)
-from hil.log import EVENTS_TOPIC, metadata_kind
+                     decode_estimate_block, decode_event, decode_rate_block, decode_sample_block,
+                     CdrError, sample_block_header)
+from hil.errors import BadInput
+from hil.log import EVENTS_TOPIC, metadata_kind, sample_topic
 from replay.reader import LogReader
 
 #: Version of the ``hil info --json`` schema.
@@ -219,6 +221,70 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
         "metadata": [{"name": n, "data": d} for n, d in meta if metadata_kind(n) not in ("device", "losses")],
         "attachments": atts,
     }
+
+
+def log_outline(path, topics=(), *, stamp: str = "header", as_array: str | None = None) -> dict:
+    """What a report needs to know before it streams a log: the ``arrays`` (name, topic,
+    units, rows, rate_hz, channels), ``truth`` (None when the log has none) and ``fused``
+    (topic, array, method, axes) entries of :func:`log_info`, with the same values.
+
+    One pass over the sample messages reading only each block's header (its row
+    count); the rate comes from the first blocks, the truth and estimate topics from
+    their first message. A ROS 2 IMU bag is described by :func:`log_info`."""
+    from replay.ros2_import import open_log
+
+    with open_log(path, topics, stamp=stamp, as_array=as_array) as r:
+        if not isinstance(r, LogReader):
+            return log_info(path, topics, stamp=stamp, as_array=as_array)
+        arrays: dict[str, dict] = {}
+        last_t: dict[str, int] = {}
+        topic_array = {sample_topic(a): a for a in r.arrays()}
+        for m in r.messages(list(topic_array)):
+            if m.schema_name != SAMPLE_BLOCK_TYPE:
+                continue
+            a = arrays.get(m.channel.topic)
+            if a is None or a["rate_hz"] is None:
+                # full decode until the sample period is known (as _ArrayStats finds it)
+                s = r.decode(decode_sample_block, m)
+                if s.t_ns.size == 0:
+                    continue
+                if a is None:
+                    a = arrays[m.channel.topic] = {
+                        "name": s.array, "topic": m.channel.topic, "units": s.units, "rows": 0,
+                        "rate_hz": None, "channels": [{"name": c} for c in s.channels]}
+                t = s.t_ns if m.channel.topic not in last_t else np.concatenate(([last_t[m.channel.topic]], s.t_ns))
+                dt = np.diff(t)
+                pos = dt[dt > 0]
+                if pos.size:
+                    a["rate_hz"] = 1e9 / float(np.median(pos))
+                last_t[m.channel.topic] = int(s.t_ns[-1])
+                a["rows"] += int(s.t_ns.size)
+            else:
+                try:
+                    a["rows"] += sample_block_header(m.data)[3]
+                except CdrError as e:
+                    raise BadInput(f"{r.path}: message on {m.channel.topic} at log time {m.log_time} ns "
+                                   f"does not decode as {m.schema_name}: {e}") from None
+        truth = None
+        first = next(iter(r.truth()), None)
+        if first is not None:
+            truth = {"axes": list(first.axes)}
+        for name, topic in ((a, t) for t, a in topic_array.items() if t not in arrays):
+            arrays[topic] = {"name": name, "topic": topic, "units": "", "rows": 0, "rate_hz": None,
+                             "channels": [{"name": c} for c in r.array_channels(name)]}
+        # estimate topics in the order their first message comes in log time (as log_info lists them)
+        todo = {c.topic for c in r.channels.values() if r.schema_name(c) == ESTIMATE_BLOCK_TYPE}
+        fused = {}
+        for m in (r.messages(sorted(todo)) if todo else ()):
+            if m.schema_name != ESTIMATE_BLOCK_TYPE or m.channel.topic in fused:
+                continue
+            b = r.decode(decode_estimate_block, m)
+            fused[m.channel.topic] = {"topic": m.channel.topic, "array": b.array, "method": b.method,
+                                      "axes": list(b.axes)}
+            if len(fused) == len(todo):
+                break
+    return {"version": INFO_VERSION, "path": str(path), "arrays": list(arrays.values()), "truth": truth,
+            "fused": list(fused.values())}
 
 
 def format_info(info: dict) -> str:

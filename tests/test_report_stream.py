@@ -17,7 +17,7 @@ from fusion.report import subset_plan
 from fusion.report_run import run_fleet, run_report
 from hil.scenario import Scenario
 from hil.simulate import simulate
-from replay.reader import read_blocks, read_truth
+from replay.reader import LogReader, read_blocks, read_truth
 
 D2R = math.pi / 180
 RATE = 10.0
@@ -60,9 +60,10 @@ def test_spilled_long_tau_equal_allantools_and_batch():
     assert _rel(res.dev, ad) < 1e-9
 
 
-def _reference(path, draws=3):
-    """The report's numbers from whole arrays with the batch functions."""
-    blk = read_blocks(path, "bench")
+def _reference(path, draws=3, array="bench", rate=RATE, fused=None):
+    """The report's numbers from whole arrays with the batch functions; ``fused``: the
+    method whose estimates (minus the truth, where the filter gave one) are a series."""
+    blk = read_blocks(path, array)
     tr = read_truth(path)
     truth = np.interp(blk.t_ns, tr.t_ns, tr.values[:, list(tr.axes).index("z")])
     err = blk.values - truth[:, None]
@@ -70,27 +71,29 @@ def _reference(path, draws=3):
     for c, name in enumerate(blk.channels):
         series[name] = err[:, c]
     series["average"] = err.mean(axis=1)
+    if fused:
+        with LogReader(path) as r:
+            est = list(r.estimates(array, fused))
+        t = np.concatenate([b.t_ns for b in est])
+        v = np.concatenate([b.value[:, 0] for b in est])
+        ok = np.isfinite(v)
+        series[fused] = v[ok] - np.interp(t[ok], tr.t_ns, tr.values[:, list(tr.axes).index("z")])
     out = {}
     max_m = 1 << int(math.floor(math.log2(err.shape[0] // 4)))  # the report's τ range: up to a quarter
     for name, e in series.items():
-        res = allan.oadev(e, RATE, m=allan.grid_m("octave", max_m))
+        res = allan.oadev(e, rate, m=allan.grid_m("octave", max_m))
         out[name] = (res, fit_coefficients(res), slope_coefficients(res), float(np.mean(e * e)))
     imp = {}
     for k, idx in subset_plan(err.shape[1], draws, 0):
         e = err[:, idx].mean(axis=1)
-        sub_m = min(1 << int(math.floor(math.log2(e.size // 4))), 1 << int(math.floor(math.log2(100 * RATE))))
-        res = allan.oadev(e, RATE, m=allan.grid_m("octave", sub_m))
+        sub_m = min(1 << int(math.floor(math.log2(e.size // 4))), 1 << int(math.floor(math.log2(100 * rate))))
+        res = allan.oadev(e, rate, m=allan.grid_m("octave", sub_m))
         imp.setdefault(k, []).append((float(np.mean(e * e)),
                                       to_deg_per_sqrt_hour(fit_coefficients(res, terms="QNBK").N)))
     return out, imp
 
 
-@pytest.mark.parametrize("ring_m", [report_mod.RING_M, 8])
-def test_streaming_report_equals_whole_array_reference(static_log, tmp_path, monkeypatch, ring_m):
-    monkeypatch.setattr(report_mod, "RING_M", ring_m)   # 8: most τ come through the spill file
-    rep, _files, _ = run_report(str(static_log), tmp_path / "rep", progress=False)
-    assert rep["settle_s"] == 0 and rep["rows_without_reference"] == 0
-    ref, imp = _reference(static_log)
+def _assert_report_equals_reference(rep, ref, imp):
     got = {s["name"]: s for s in rep["series"]}
     assert set(got) == set(ref)
     for name, (res, fit, slope, mse) in ref.items():
@@ -112,11 +115,57 @@ def test_streaming_report_equals_whole_array_reference(static_log, tmp_path, mon
         assert table[k]["draws"] == len(rows)
         assert _rel(table[k]["mse"], np.mean([r[0] for r in rows])) < 1e-9
         assert _rel(table[k]["arw_deg_per_sqrt_h"], np.mean([r[1] for r in rows])) < 1e-9
+
+
+@pytest.mark.parametrize("ring_m", [report_mod.RING_M, 8])
+def test_streaming_report_equals_whole_array_reference(static_log, tmp_path, monkeypatch, ring_m):
+    monkeypatch.setattr(report_mod, "RING_M", ring_m)   # 8: most τ come through the spill file
+    rep, _files, _ = run_report(str(static_log), tmp_path / "rep", progress=False)
+    assert rep["settle_s"] == 0 and rep["rows_without_reference"] == 0
+    ref, imp = _reference(static_log)
+    _assert_report_equals_reference(rep, ref, imp)
+    got = {s["name"]: s for s in rep["series"]}
     # the channels' curves against allantools too
     blk = read_blocks(static_log, "bench")
     s = got[blk.channels[0]]
     _, ad, _, _ = allantools.oadev(blk.values[:, 0] - 0.0, rate=RATE, data_type="freq", taus=np.array(s["tau"]))
     assert _rel(s["sigma"], ad) < 1e-9
+
+
+def test_streaming_report_equals_the_batch_numbers_on_the_demo_log(demo_run, tmp_path):
+    """The demo's own log (16 channels, truth, online ratekf estimates): every series,
+    coefficient and improvement row of the streamed report equals the batch oadev path."""
+    out, r, _ = demo_run
+    assert r.returncode == 0, r.stderr
+    log = out / "demo.mcap"
+    before = log.read_bytes()
+    rep, _files, _ = run_report(str(log), tmp_path / "rep", progress=False)
+    assert rep["rate_hz"] == 100.0 and rep["samples"] == 30_000
+    assert [s["name"] for s in rep["series"] if s["kind"] == "fused"] == ["ratekf"]
+    ref, imp = _reference(log, array=rep["array"], rate=rep["rate_hz"], fused="ratekf")
+    _assert_report_equals_reference(rep, ref, imp)
+    assert log.read_bytes() == before
+
+
+def test_log_outline_gives_what_log_info_gives(demo_run, static_log, tmp_path):
+    """The report's first look at a log (headers only) equals hil info's full pass."""
+    from replay.info import log_info, log_outline
+
+    fused_log = tmp_path / "fused.mcap"
+    from fusion.fuse_run import fuse_log
+
+    fuse_log(str(static_log), str(fused_log), "average")
+    for log in (demo_run[0] / "demo.mcap", static_log, fused_log):
+        a, b = log_info(str(log)), log_outline(str(log))
+        keys = ("name", "topic", "units", "rows", "rate_hz")
+        assert [{k: x[k] for k in keys} for x in a["arrays"]] == [{k: x[k] for k in keys} for x in b["arrays"]]
+        assert [[c["name"] for c in x["channels"]] for x in a["arrays"]] == \
+            [[c["name"] for c in x["channels"]] for x in b["arrays"]]
+        assert (a["truth"] is None) == (b["truth"] is None)
+        keys = ("topic", "array", "method", "axes")
+        assert [{k: f[k] for k in keys} for f in a["fused"]] == [{k: f[k] for k in keys} for f in b["fused"]]
+    assert log_outline(str(fused_log))["fused"][0]["method"] == "average"
+    assert log_outline(str(static_log))["arrays"][0]["rows"] == 18_000
 
 
 def test_fleet_report_writes_one_report_per_log_and_a_table(tmp_path):
