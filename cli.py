@@ -238,12 +238,14 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @click.option("--method", "coeff_method", type=click.Choice(["fit", "slope"]), default="slope", show_default=True,
               help="How coefficients are read from the Allan curve: slope = regions the curve shows (IEEE 952), fit = five-term cross-check.")
 @click.option("--draws", type=click.IntRange(1, 10_000), default=3, show_default=True, help="Random subsets per k for the improvement.")
+@click.option("--workers", type=click.IntRange(1, 256), default=None,
+              help="Threads the series are computed on (default: one per core; the numbers do not change).")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 @click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
               help="Also write the spec's checks as JUnit XML (needs --spec; docs/ci.md).")
 @_topic_option
-def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json, junit_path, topics,
-           stamp, as_array) -> None:
+def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, workers, as_json, junit_path,
+           topics, stamp, as_array) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec.
 
     RUN may be a folder of logs: one report per log in OUT/<log>/ and the fleet table OUT/fleet.*."""
@@ -257,7 +259,8 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
     _check_junit_option(junit_path, spec_path, run)
     if Path(run).is_dir() and not is_ros2_bag(run):
         fleet, files, failures = run_fleet(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
-                                           junit_path=junit_path, progress=False if as_json else None)
+                                           junit_path=junit_path, progress=False if as_json else None,
+                                           workers=workers)
         if as_json:
             click.echo(Path(files["json"]).read_text().rstrip())
         else:
@@ -268,7 +271,7 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
     else:
         rep, files, failures = run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
                                           topics=topics, stamp=stamp, as_array=as_array, junit_path=junit_path,
-                                          progress=False if as_json else None)
+                                          progress=False if as_json else None, workers=workers)
         if as_json:
             click.echo(Path(files["json"]).read_text().rstrip())
         else:

@@ -18,11 +18,14 @@ on each in a child process and prints the child's peak RSS (VmHWM of
 the two peaks (the bound must not depend on the length):
 
     python benchmarks/bench_report.py --memory 1h,6h [--channels 64] [--dir DIR]
+
+With ``--dir`` the simulated logs are kept in DIR and reused by later runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -73,18 +76,21 @@ print(f"VMHWM_KB {hwm} WALL_S {wall:.2f}", file=sys.stderr)
 
 
 def memory(durations: str, channels: int, where: str | None) -> None:
-    import os
     import subprocess
 
     root = __file__.rsplit("/benchmarks/", 1)[0]
     with tempfile.TemporaryDirectory(dir=where) as d:
         peaks = {}
         for dur in durations.split(","):
-            log = Path(d) / f"static-{dur}.mcap"
+            # --dir keeps the simulated logs there and reuses them (a 6 h x 64 ch log takes long)
+            log = Path(where or d) / f"static-{channels}ch-{dur}.mcap"
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-c", "import cli; cli.main()", "simulate", "--scenario", "static",
-                            "--duration", dur, "--channels", str(channels), "-o", str(log)], check=True, cwd=root,
-                           stdout=subprocess.DEVNULL)
+            if not (where and log.exists()):
+                part = Path(d) / log.name
+                subprocess.run([sys.executable, "-c", "import cli; cli.main()", "simulate", "--scenario", "static",
+                                "--duration", dur, "--channels", str(channels), "-o", str(part)], check=True,
+                               cwd=root, stdout=subprocess.DEVNULL)
+                os.replace(part, log)
             t_sim = time.perf_counter() - t0
             r = subprocess.run([sys.executable, "-c", CHILD, "report", str(log), "-o", str(Path(d) / f"rep-{dur}")],
                                cwd=root, capture_output=True, text=True)
@@ -96,7 +102,8 @@ def memory(durations: str, channels: int, where: str | None) -> None:
             print(f"{channels} ch x {dur} at 100 Hz ({os.path.getsize(log) / 1e6:.0f} MB log, simulated in "
                   f"{t_sim:.0f} s): hil report peak RSS {peaks[dur]:.0f} MB (target <= 500), {float(wall):.1f} s wall; "
                   f"load average {os.getloadavg()[0]:.1f}")
-            log.unlink()
+            if not where:
+                log.unlink()
         vals = list(peaks.values())
         if len(vals) > 1:
             print(f"peak RSS ratio longest/shortest: {vals[-1] / vals[0]:.3f} (target within 10 %)")
@@ -107,7 +114,7 @@ def main() -> None:
     ap.add_argument("--samples", type=float, default=1e6)
     ap.add_argument("--channels", type=int, default=6)
     ap.add_argument("--memory", default=None, help="durations, e.g. 1h,6h: peak RSS of hil report on 64 ch")
-    ap.add_argument("--dir", default=None, help="where the --memory logs go (default: the temp folder)")
+    ap.add_argument("--dir", default=None, help="where the --memory logs are kept and reused (default: a temp folder)")
     args = ap.parse_args()
     if args.memory:
         memory(args.memory, 64 if args.channels == 6 else args.channels, args.dir)
@@ -124,15 +131,25 @@ def main() -> None:
         write_log(Path(d) / "warm.mcap", 20_000, c)
         cli.cli.main(args=["report", str(Path(d) / "warm.mcap"), "-o", str(Path(d) / "warm")], standalone_mode=False)
         t0, c0 = time.perf_counter(), time.process_time()
-        cli.cli.main(args=["report", str(log), "-o", str(Path(d) / "report")], standalone_mode=False)
+        cli.cli.main(args=["report", str(log), "-o", str(Path(d) / "report"), "--workers", "1"],
+                     standalone_mode=False)
         t_ours, c_ours = time.perf_counter() - t0, time.process_time() - c0
+        t0, c0 = time.perf_counter(), time.process_time()
+        cli.cli.main(args=["report", str(log), "-o", str(Path(d) / "report2"), "--workers", "2"],
+                     standalone_mode=False)
+        t_two, c_two = time.perf_counter() - t0, time.process_time() - c0
+        same = all((Path(d) / "report" / f).read_bytes() == (Path(d) / "report2" / f).read_bytes()
+                   for f in ("coefficients.csv", "allan.csv", "improvement.csv"))
         t0, c0 = time.perf_counter(), time.process_time()
         for i in range(c):
             allantools.oadev(data[:, i], rate=100.0, data_type="freq", taus="octave")
         t_peer, c_peer = time.perf_counter() - t0, time.process_time() - c0
     # CPU time of this process is what one core spends; wall time also holds the
     # waits of a machine shared with other work.
-    print(f"hil report, {c} channels x {n:.0e} samples: {t_ours:.2f} s wall, {c_ours:.2f} s CPU (target <= 15 s)")
+    print(f"hil report --workers 1, {c} channels x {n:.0e} samples: {t_ours:.2f} s wall, {c_ours:.2f} s CPU "
+          f"(target <= 15 s on one core)")
+    print(f"hil report --workers 2: {t_two:.2f} s wall, {c_two:.2f} s CPU; speed-up on two cores "
+          f"{t_ours / t_two:.2f}x (wall), CSVs identical: {same}; load average {os.getloadavg()[0]:.1f}")
     print(f"allantools oadev of the same {c} channels:   {t_peer:.2f} s wall, {c_peer:.2f} s CPU")
     print(f"ratio report / allantools oadev (CPU): {c_ours / c_peer:.2f}")
 

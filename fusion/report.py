@@ -83,8 +83,12 @@ class ReportBuilder:
     """
 
     def __init__(self, array: str, channels, rate: float, total_rows: int, *, has_reference: bool,
-                 settle_ns: int = 0, draws: int = 3, seed: int = 0, fused_name: str | None = None) -> None:
+                 settle_ns: int = 0, draws: int = 3, seed: int = 0, fused_name: str | None = None,
+                 pool=None) -> None:
         from fusion.allan import StreamingAllan
+
+        #: an executor (``map``) the series' updates run on, or None: one after the other
+        self.pool = pool
 
         self.array = array
         self.channels = tuple(channels)
@@ -141,9 +145,26 @@ class ReportBuilder:
                 return
         ref = reference if reference is not None else 0.0
         err = values - (ref[:, None] if reference is not None else 0.0)
-        for c, s in enumerate(self.series[:-1]):
-            s.add(np.ascontiguousarray(err[:, c]))
-        self.series[-1].add(err.mean(axis=1))
+        # Every series is independent of the others: on a pool its kernels (nogil)
+        # run side by side, each doing exactly what it does alone (same bits).
+        jobs = [(s, c) for c, s in enumerate(self.series[:-1])]
+        jobs.append((self.series[-1], None))
+        jobs += [(s, idx) for (_k, idx), s in zip(self.plan, self.subsets)]
+
+        def add(job, err=err):
+            s, pick = job
+            if pick is None:
+                s.add(err.mean(axis=1))
+            elif isinstance(pick, int):
+                s.add(np.ascontiguousarray(err[:, pick]))
+            else:
+                s.add(err[:, pick].mean(axis=1))
+
+        if self.pool is None:
+            for job in jobs:
+                add(job)
+        else:
+            list(self.pool.map(add, jobs))
         if self.fused is not None and fused is not None:
             # The fused series starts when the filter gives estimates (NaN before).
             ok = np.isfinite(fused)
@@ -151,8 +172,6 @@ class ReportBuilder:
             self.fused.add(f_err)
             self.fused.plot_t.append(t_ns[ok][:: self._decim])
             self.fused.plot_v.append(f_err[:: self._decim])
-        for (k, idx), s in zip(self.plan, self.subsets):
-            s.add(err[:, idx].mean(axis=1))
         # Decimated copies for the time-series plot (every d-th row of the record),
         # for the first eight channels and the average.
         pick = slice((-self.rows) % self._decim, None, self._decim)
@@ -684,11 +703,20 @@ def _rechunk(stream, chunk_rows: int = CHUNK_ROWS):
 def build_report(stream, *, log_path: str, array: str, channels, rate: float, total_rows: int, units: str,
                  scale_factor: float | None = None, has_reference: bool = False, settle_ns: int = 0,
                  fused_method: str | None = None, fused_axes=None, draws: int = 3, seed: int = 0,
-                 method: str = "slope", progress: bool | None = None) -> dict:
+                 method: str = "slope", progress: bool | None = None, workers: int | None = None) -> dict:
     """A report from ``stream`` = iterable of (SampleBlock, truth[n, 3] | None, fused[n, a] | None)
-    (``replay.align.aligned`` gives exactly that)."""
+    (``replay.align.aligned`` gives exactly that). ``workers``: threads the series are
+    updated on (default: one per core; the numbers do not depend on it)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     from fusion.average import channel_groups
     from hil.progress import Progress
+
+    workers = workers or os.cpu_count() or 1
+    if workers < 1:
+        raise BadInput(f"--workers: must be >= 1, got {workers}")
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="report") if workers > 1 else None
 
     if units == "z" and not scale_factor:
         raise BadInput(f"{log_path}: array {array!r} holds demodulator output z; a scale factor is needed")
@@ -700,7 +728,8 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
     for axis, idx in groups.items():
         builders[axis] = ReportBuilder(array, [channels[i] for i in idx], rate, total_rows,
                                        has_reference=has_reference, settle_ns=settle_ns, draws=draws, seed=seed,
-                                       fused_name=f"{fused_method}" if fused_method and axis in fused_axes else None)
+                                       fused_name=f"{fused_method}" if fused_method and axis in fused_axes else None,
+                                       pool=pool)
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
     try:
         for block, truth, fused in _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels))))):
@@ -721,4 +750,6 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
     finally:
         for b in builders.values():
             b.close()
+        if pool is not None:
+            pool.shutdown()
     return merge(results, log_path)

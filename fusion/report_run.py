@@ -23,9 +23,11 @@ FLEET_JSON_VERSION = 1
 
 
 def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="slope", draws=3,
-               topics=(), stamp="header", as_array=None, *, junit_path=None, progress: bool | None = None):
+               topics=(), stamp="header", as_array=None, *, junit_path=None, progress: bool | None = None,
+               workers: int | None = None):
     """Read the log (replay), build the report (fusion), check the spec, write the files
-    (and the JUnit XML of the spec's checks); returns (report, files, failures)."""
+    (and the JUnit XML of the spec's checks); returns (report, files, failures).
+    ``workers``: threads for the series (default one per core; same numbers for any)."""
     from fusion.report import build_report, check_spec, load_spec, write_report
     from hil.block import STATES_SUFFIX
     from hil.config import load_toml
@@ -69,7 +71,7 @@ def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coef
                            has_reference=info["truth"] is not None,
                            settle_ns=int(float(sim.get("settle_s", "0")) * 1e9),
                            fused_method=fused_method, fused_axes=fused_axes, draws=draws, method=coeff_method,
-                           progress=progress)
+                           progress=progress, workers=workers)
     failures = check_spec(rep, spec, spec_path) if spec else []
     if spec:
         rep["spec"] = {"file": spec_path, "passed": not failures, "failures": failures}
@@ -137,7 +139,7 @@ FLEET_COLUMNS = ("log", "array", "axis", "channels", "duration_s", "rate_hz", "b
 
 
 def run_fleet(folder, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="slope", draws=3,
-              *, junit_path=None, progress: bool | None = None):
+              *, junit_path=None, progress: bool | None = None, workers: int | None = None):
     """A report per log of ``folder`` into ``out_dir/<log name>/`` and the fleet table
     (``fleet.csv``, ``fleet.json``, ``fleet.html``); returns (fleet dict, files, failures),
     each failure naming its log under ``"log"``."""
@@ -148,7 +150,7 @@ def run_fleet(folder, out_dir, spec_path=None, array=None, fused_method=None, co
     for log in logs:
         sub = out / (log.stem if log.is_file() else log.name)
         rep, _files, fails = run_report(str(log), sub, spec_path, array, fused_method, coeff_method, draws,
-                                        progress=progress)
+                                        progress=progress, workers=workers)
         rows += fleet_row(log, rep, sub, fails, checked=spec_path is not None)
         failures += [dict(f, log=log.name) for f in fails]
         if junit_path:

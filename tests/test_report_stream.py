@@ -147,6 +147,18 @@ def test_streaming_report_equals_the_batch_numbers_on_the_demo_log(demo_run, tmp
     assert log.read_bytes() == before
 
 
+def test_report_on_two_threads_gives_the_same_bits_as_one(static_log, tmp_path):
+    reps = [run_report(str(static_log), tmp_path / f"w{w}", progress=False, workers=w)[0] for w in (1, 2)]
+    docs = [json.loads((tmp_path / f"w{w}" / "report.json").read_text()) for w in (1, 2)]
+    for d in docs:
+        d.pop("files")
+    assert docs[0] == docs[1]
+    for a, b in zip(reps[0]["series"], reps[1]["series"]):
+        assert a["sigma"] == b["sigma"] and a["mse"] == b["mse"]
+        assert all(np.array_equal(x, y) for x, y in zip(a["_plot"], b["_plot"]))
+    assert reps[0]["improvement"] == reps[1]["improvement"]
+
+
 def test_log_outline_gives_what_log_info_gives(demo_run, static_log, tmp_path):
     """The report's first look at a log (headers only) equals hil info's full pass."""
     from replay.info import log_info, log_outline
