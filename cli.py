@@ -17,6 +17,7 @@ import click
 
 from hil.console import duration as _duration, json_option as _json_option, out_option as _out_option  # noqa: I001
 from hil.console import print_json as _print_json, run, speed as _speed, topic_option as _topic_option
+from hil.console import force_option as _force_option
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -32,6 +33,7 @@ def cli() -> None:
 @cli.command()
 @click.option("--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False),
               help="Folder for the outputs.")
+@_force_option("out_dir")
 def demo(out_dir: str) -> None:
     """The main job on emulated devices: record an emulated 16-gyro array, fuse, report; then the seed scenario."""
     from fusion.demo import run_demo
@@ -43,6 +45,7 @@ def demo(out_dir: str) -> None:
 @cli.command()
 @click.option("--out", "out_dir", default=None, type=click.Path(file_okay=False),
               help="Write bode.png and step.png here.")
+@_force_option("out_dir")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/cli-json.md).")
 def model(out_dir: str | None, as_json: bool) -> None:
     """Seed §13 transfer function (Bode, step PNG), the model's resonances and S."""
@@ -61,6 +64,7 @@ def model(out_dir: str | None, as_json: bool) -> None:
               help="Seed of every random draw.")
 @click.option("--states", is_flag=True, help="Also log the truth model's nine states per channel.")
 @_out_option("RUN.mcap or RUN.csv.")
+@_force_option("out", inputs=("scenario",))
 @_json_option("Print a JSON summary.")
 def simulate(scenario: str, duration: float, gyros: int | None, seed: int, states: bool, out: str,
              as_json: bool) -> None:
@@ -89,6 +93,7 @@ def info(run: str, as_json: bool, topics, stamp, as_array) -> None:
 @cli.command()
 @click.argument("src", metavar="IN.mcap", type=click.Path(dir_okay=False))
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="Finalized copy.")
+@_force_option("out", inputs=("src",))
 @click.option("--json", "as_json", is_flag=True, help="Print the counts as JSON.")
 def recover(src: str, out: str, as_json: bool) -> None:
     """Salvage a crashed, truncated or damaged log into a finalized one."""
@@ -108,6 +113,7 @@ def recover(src: str, out: str, as_json: bool) -> None:
               help="Units of the values (else the file's '# units:' line).")
 @click.option("--array", default=None, help="Array name (else '# array:' or 'csv').")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap")
+@_force_option("out", inputs=("csv_path",))
 def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
     """Turn a CSV (docs/csv-format.md) into a gyrobench log."""
     from replay.csvio import import_csv
@@ -120,6 +126,7 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
 @cli.command("export")
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("-o", "--out", required=True, type=click.Path(), help="DATA.csv, or DIR for --format ros2-imu")
+@_force_option("out", inputs=("run",))
 @click.option("--format", "fmt", type=click.Choice(["csv", "ros2-imu"]), default="csv", show_default=True,
               help="csv, or ros2-imu: a rosbag2 directory of sensor_msgs/msg/Imu (docs/log-format.md).")
 @click.option("--array", default=None, help="Array to export (needed if the log has several).")
@@ -133,7 +140,7 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
               help="ros2-imu: MCAP chunk compression, lz4 (default, fastest), zstd (smallest) or none.")
 @_topic_option
 def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average, fused_method, topics,
-               stamp, as_array, compression) -> None:
+               stamp, as_array, compression, force: bool = False) -> None:
     """Write one array of a log as CSV (t_ns + one column per channel) or a ROS 2 IMU bag."""
     from hil.errors import BadInput
     from replay.ros2_import import open_log
@@ -146,7 +153,8 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
         devs = [d.strip() for d in devices.split(",") if d.strip()] if devices else None
         with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
             res = export_ros2_imu(run, out, array=array, devices=devs, average=average,
-                                  fused=fused_method, reader=r, compression=compression or "lz4")
+                                  fused=fused_method, reader=r, compression=compression or "lz4",
+                                  overwrite=force)
         click.echo(f"{res['output']}: {res['messages']} sensor_msgs/msg/Imu messages on "
                    f"{len(res['topics'])} topics from {res['rows']} rows of array {res['array']}")
         return
@@ -197,6 +205,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("--method", required=True, help="raw, average, ivw, ekf or ratekf (docs/fusion.md).")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="OUT.mcap: the input plus estimates.")
+@_force_option("out", "plot_dir", inputs=("run",))
 @click.option("--array", "arrays", multiple=True, help="Fuse only this array (repeatable; default: all).")
 @click.option("--mask", default=None, help="Comma-separated channels to leave out.")
 @click.option("--output", "ekf_output", type=click.Choice(["x6", "x8"]), default=None,
@@ -230,6 +239,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @cli.command()
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Report folder.")
+@_force_option("out_dir", "junit_path", inputs=("run", "spec_path"))
 @click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
               help="SPEC.toml with limits per coefficient and channel (docs/report-schema.md); failures exit 1.")
 @click.option("--array", default=None, help="Array to report on (needed if the log has several).")
@@ -241,9 +251,13 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 @click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
               help="Also write the spec's checks as JUnit XML (needs --spec; docs/ci.md).")
+@click.option("--accel-noise-density", type=float, default=None,
+              help="Kalibr imu.yaml: accelerometer_noise_density, m/s²/√Hz (the log has no accelerometer).")
+@click.option("--accel-random-walk", type=float, default=None,
+              help="Kalibr imu.yaml: accelerometer_random_walk, m/s³/√Hz (docs/ros2.md).")
 @_topic_option
 def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as_json, junit_path, topics,
-           stamp, as_array) -> None:
+           stamp, as_array, accel_noise_density=None, accel_random_walk=None) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec.
 
     RUN may be a folder of logs: one report per log in OUT/<log>/ and the fleet table OUT/fleet.*."""
@@ -268,7 +282,11 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, as
     else:
         rep, files, failures = run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
                                           topics=topics, stamp=stamp, as_array=as_array, junit_path=junit_path,
-                                          progress=False if as_json else None)
+                                          progress=False if as_json else None,
+                                          accel={"accel_noise_density": accel_noise_density,
+                                                 "accel_random_walk": accel_random_walk})
+        for line in rep.get("kalibr", {}).get("messages", []):
+            click.echo(f"hil: {line}", err=True)
         if as_json:
             click.echo(Path(files["json"]).read_text().rstrip())
         else:
@@ -322,6 +340,7 @@ def _int_list(ctx, param, value):
 @click.option("--workers", type=click.IntRange(1, 1024), default=None, help="Local worker processes (default: all cores).")
 @click.option("--dask", "dask_addr", default=None, help="tcp://HOST:PORT of a Dask scheduler, or 'local'.")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@_force_option("out_dir", "junit_path", inputs=("scenario", "spec_path"))
 @click.option("--json", "as_json", is_flag=True, help="Print sweep.json to stdout.")
 @click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
               help="SPEC.toml of MSE limits per method and N (docs/ci.md); failures exit 1.")
@@ -438,8 +457,10 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
 
 @cli.command()
 @click.argument("config", metavar="CONFIG", type=click.Path(dir_okay=False))
-@click.option("--duration", required=True, callback=_duration, help="Recording time: 10s, 5m, 2h.")
+@click.option("--duration", default=None, callback=_duration,
+              help="Recording time: 10s, 5m, 1m30s (default: until Ctrl-C or SIGTERM, real clock only).")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap")
+@_force_option("out", inputs=("config",))
 @click.option("--port", "ports", multiple=True,
               help="Read this port (path or pyserial URL) instead of the configured one; NAME=PATH with several arrays.")
 @click.option("--reconnect", is_flag=True, help="After a hang-up, reopen the port and carry on (else exit 3).")
@@ -455,7 +476,7 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 @click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
               help="With --fuse: fault detection and isolation, [fdi] of the config (docs/fdi.md).")
-def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
+def record(config: str, duration: float | None, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
            fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
            allow_overload: bool = False, fdi: str = "on") -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
@@ -483,6 +504,9 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
     bench = load_bench(config, port=port, reconnect=recon)
     budget = check_budget(bench, allow_overload=allow_overload)
     kind = _record_clock(clock_kind, bench)
+    if duration is None and kind == "virtual":
+        raise BadInput("--duration: needed with the virtual clock (it runs as fast as the CPU allows); "
+                       "give --duration, or --clock real to record until Ctrl-C")
     _warm_for_record(bench, fuse_method)  # before any port or bus is opened
     bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
                                    duration_s=duration)
@@ -496,7 +520,7 @@ def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool
     view = _live_view(live, live_allow_remote)
     if view is not None:
         sinks = [view.sink(sinks[0] if sinks else None)]
-    meter = BenchMeter(duration, f"record -> {out}")
+    meter = BenchMeter(float("inf") if duration is None else duration, f"record -> {out}")
     from hil.errors import DeviceError
 
     watched = meter.wrap(sources) if view is None else view.watch(meter.wrap(sources))
@@ -669,15 +693,16 @@ def _scan_iio(root: str | None, as_json: bool, with_bus: bool) -> None:
 @cli.command()
 @_scan_options
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="bench.toml to write.")
-@click.option("--force", is_flag=True, help="Overwrite an existing file.")
+@_force_option("out", inputs=("emulate",))
 @_overload_option
-def init(bus: int | None, emulate: str | None, out: str, force: bool, allow_overload: bool = False) -> None:
+def init(bus: int | None, emulate: str | None, out: str, allow_overload: bool = False) -> None:
     """Write a bench config from what a scan finds (loadable by `hil record`)."""
     from drivers.bench import init_config
     from hil.paths import check_output
 
     check_output(out, [emulate])
-    _, results, budget = init_config(out, bus=bus, emulate=emulate, force=force, allow_overload=allow_overload)
+    _, results, budget = init_config(out, bus=bus, emulate=emulate, force=True,  # --force checked it
+                                     allow_overload=allow_overload)
     _print_budget(budget)
     gyros = sum(1 for r in results for d in r.devices if d.part)
     muxes = sum(len(r.muxes) for r in results)

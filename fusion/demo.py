@@ -31,6 +31,11 @@ import numpy as np
 DEMO_SECONDS = 300.0
 #: Gyros of the demo's static array.
 DEMO_GYROS = 16
+#: The emulated array has no accelerometer; Kalibr's imu.yaml needs both accelerometer
+#: keys, so the demo gives them as a user would (--accel-noise-density/--accel-random-walk):
+#: the example IMU of Kalibr's own kalibr_calibrate_imu_camera usage text (m/s²/√Hz, m/s³/√Hz).
+#: The files mark them "given, not measured" (docs/ros2.md).
+DEMO_ACCEL = {"accel_noise_density": 0.006, "accel_random_walk": 0.0002}
 #: The seed part of the demo: numbers of sensors, Monte Carlo runs per N, seconds per run.
 SEED_NS = (1, 4, 16)
 SEED_RUNS = 8
@@ -216,7 +221,7 @@ def run_demo(out_dir: str | Path):
     res, run, scenario = record_static(out)
     yield (f"recorded {res.duration_s:g} s of {DEMO_GYROS} emulated gyros ({scenario.name} scenario, "
            f"{scenario.sample_rate:g} Hz) with online fusion (ratekf) -> {run}")
-    rep, files, _ = run_report(str(run), out / "report")
+    rep, files, _ = run_report(str(run), out / "report", accel=DEMO_ACCEL)
     seed = seed_comparison(out / "seed")
     add_to_report(files["html"], seed)
     yield from summary_lines(rep, seed)

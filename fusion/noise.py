@@ -13,7 +13,7 @@ C.1–C.5; DESIGN.md §4), all in SI units of the rate input (rad/s):
 `slope_coefficients` reads each term off a line of the nominal slope fitted
 where the local slope of the curve is near that value; `fit_coefficients` fits
 the sum of the five terms by weighted non-negative least squares. Converters
-give °/√h, °/h, °/h/√h; `kalibr_imu_yaml` writes Kalibr's imu.yaml.
+give °/√h, °/h, °/h/√h; fusion.kalibr writes Kalibr's imu.yaml from them.
 """
 
 from __future__ import annotations
@@ -409,50 +409,3 @@ def model_deviation(coeffs: NoiseCoefficients, taus) -> np.ndarray:
     c = np.array([0.0 if not math.isfinite(v) else v * v
                   for v in (coeffs.Q, coeffs.N, coeffs.B, coeffs.K, coeffs.R)])
     return np.sqrt(_design(taus, "QNBKR") @ c)
-
-
-# --------------------------------------------------------------------------- Kalibr
-
-# Kalibr's IMU noise model (github.com/ethz-asl/kalibr/wiki/IMU-Noise-Model) uses
-# continuous-time densities: gyroscope_noise_density σ_g [rad/s/√Hz] is the white
-# rate noise, read off the Allan deviation at τ = 1 s (our N); gyroscope_random_walk
-# σ_bg [rad/s²/√Hz] drives the bias random walk, read at τ = 3 s on the +½ slope
-# (our K); update_rate [Hz] discretises them (σ_gd = σ_g·√rate, σ_bgd = σ_bg/√rate).
-# Key names and layout as in the wiki page "YAML formats" (imu.yaml).
-
-
-def kalibr_imu_yaml(coeffs: NoiseCoefficients, update_rate: float, *, rostopic="/imu0",
-                    accelerometer_noise_density=None, accelerometer_random_walk=None,
-                    inflate: float = 1.0) -> str:
-    """Text of a Kalibr imu.yaml. `inflate` multiplies both gyro densities (the
-    wiki suggests margins for unmodelled effects); accelerometer keys are written
-    only when given (a gyro bench does not measure them)."""
-    n, k = coeffs.N * inflate, coeffs.K * inflate
-    for name, v in (("gyroscope_noise_density (N)", n), ("gyroscope_random_walk (K)", k)):
-        if not (math.isfinite(v) and v > 0):
-            raise BadInput(f"Kalibr imu.yaml: {name} not identified ({v!r}); use the fit "
-                           "coefficients or a longer record")
-    rate = float(update_rate)
-    if not (math.isfinite(rate) and rate > 0):
-        raise BadInput(f"Kalibr imu.yaml: update_rate must be positive Hz, got {update_rate!r}")
-    lines = []
-    if accelerometer_noise_density is not None:
-        lines.append(f"accelerometer_noise_density: {float(accelerometer_noise_density):.6e}"
-                     "  # [ m / s^2 / sqrt(Hz) ]")
-    if accelerometer_random_walk is not None:
-        lines.append(f"accelerometer_random_walk: {float(accelerometer_random_walk):.6e}"
-                     "  # [ m / s^3 / sqrt(Hz) ]")
-    lines += [
-        f"gyroscope_noise_density: {n:.6e}  # [ rad / s / sqrt(Hz) ] white rate noise (N)",
-        f"gyroscope_random_walk: {k:.6e}  # [ rad / s^2 / sqrt(Hz) ] bias random walk (K)",
-        f"rostopic: {rostopic}",
-        f"update_rate: {rate:g}  # [ Hz ]",
-    ]
-    return "\n".join(lines) + "\n"
-
-
-def write_kalibr_imu_yaml(path, coeffs: NoiseCoefficients, update_rate: float, **kw) -> None:
-    """Write kalibr_imu_yaml(...) to path."""
-    text = kalibr_imu_yaml(coeffs, update_rate, **kw)
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(text)

@@ -506,9 +506,10 @@ def _fmt(v) -> str:
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4g}"
 
 
-def write_report(report: dict, out_dir, *, kalibr: bool = True) -> dict:
+def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | None = None) -> dict:
     """report.json, report.html (self-contained), coefficients.csv, allan.csv, improvement.csv,
-    allan.png, improvement.png, timeseries.png and imu.yaml (Kalibr) into ``out_dir``."""
+    allan.png, improvement.png, timeseries.png and the Kalibr imu.yaml files (fusion.kalibr;
+    ``accel``: its accelerometer keyword arguments) into ``out_dir``."""
     import base64
     import html
     import json
@@ -542,19 +543,11 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True) -> dict:
     (out / "improvement.csv").write_text("\n".join(lines) + "\n")
     files["improvement_csv"] = str(out / "improvement.csv")
     if kalibr:
-        from fusion.noise import NoiseCoefficients, write_kalibr_imu_yaml
+        from fusion.kalibr import write_kalibr_files
 
-        best = _best(report, "average")
-        if best is not None:
-            si = best["coefficients"][method]["si"]
-            c = NoiseCoefficients(**{k: (si[k] or 0.0) for k in "QNBKR"}, method=method)
-            try:
-                write_kalibr_imu_yaml(out / "imu.yaml", c, report["rate_hz"])
-                files["imu_yaml"] = str(out / "imu.yaml")
-            except BadInput as e:
-                # A short record may not show every term Kalibr needs (e.g. RRW).
-                files["imu_yaml"] = None
-                report["notes"] = report.get("notes", []) + [f"imu.yaml not written: {e}"]
+        written, messages = write_kalibr_files(report, out, **(accel or {}))
+        files["imu_yaml"] = written.get("imu.yaml")
+        report["kalibr"] = {"files": sorted(written.values()), "messages": messages}
     files["json"] = str(out / "report.json")
     files["html"] = str(out / "report.html")
     report["files"] = files
@@ -594,6 +587,7 @@ table{{border-collapse:collapse}}tr:nth-child(even){{background:#f4f4f4}}tr.aver
 ({report['duration_s']:.1f} s after a settling window of {report['settle_s']:g} s). Analysed: {report['analysed']}.
 Coefficients by {method} (IEEE Std 952); overlapping Allan deviation with 68 % confidence bands.</p>
 {spec_html}
+{_kalibr_html(report)}
 <h2>Noise coefficients</h2>
 <table><tr><th>series</th><th>axis</th><th>kind</th>{head}<th>MSE (rad/s)²</th></tr>{body}</table>
 <h2>Allan deviation</h2>{img('allan_png')}
@@ -604,6 +598,20 @@ Coefficients by {method} (IEEE Std 952); overlapping Allan deviation with 68 % c
 </body></html>
 """)
     return files
+
+
+def _kalibr_html(report: dict) -> str:
+    """The Kalibr files written and what was bounded or missing (fusion.kalibr)."""
+    import html
+    from pathlib import Path
+
+    k = report.get("kalibr") or {}
+    files, msgs = k.get("files", []), k.get("messages", [])
+    if not files and not msgs:
+        return ""
+    names = ", ".join(html.escape(Path(p).name) for p in files) or "none"
+    return (f"<h2>Kalibr imu.yaml</h2><p>Written: {names}.</p>"
+            + "".join(f"<p>{html.escape(m)}</p>" for m in msgs))
 
 
 def _best(report: dict, kind: str):

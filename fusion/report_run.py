@@ -23,9 +23,11 @@ FLEET_JSON_VERSION = 1
 
 
 def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="slope", draws=3,
-               topics=(), stamp="header", as_array=None, *, junit_path=None, progress: bool | None = None):
+               topics=(), stamp="header", as_array=None, *, junit_path=None, progress: bool | None = None,
+               accel: dict | None = None):
     """Read the log (replay), build the report (fusion), check the spec, write the files
-    (and the JUnit XML of the spec's checks); returns (report, files, failures)."""
+    (and the JUnit XML of the spec's checks); returns (report, files, failures).
+    ``accel``: ``accel_noise_density``/``accel_random_walk`` for the Kalibr files (fusion.kalibr)."""
     from fusion.report import build_report, check_spec, load_spec, write_report
     from hil.block import STATES_SUFFIX
     from hil.config import load_toml
@@ -73,7 +75,7 @@ def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coef
     failures = check_spec(rep, spec, spec_path) if spec else []
     if spec:
         rep["spec"] = {"file": spec_path, "passed": not failures, "failures": failures}
-    files = write_report(rep, out_dir)
+    files = write_report(rep, out_dir, accel=accel)
     if junit_path:
         from fusion.junit import report_suite, write_junit
 

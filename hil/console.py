@@ -38,6 +38,35 @@ def out_option(help_text: str, **kw):
     return click.option("-o", "--out", "out", required=kw.pop("required", True), help=help_text, **kw)
 
 
+def force_option(*outputs: str, inputs: tuple[str, ...] = ()):
+    """``--force``: allow the command to overwrite its outputs, the parameters named
+    ``outputs`` (e.g. ``"out"``, ``"junit_path"``). Before any work, an output that is
+    one of the ``inputs`` parameters' files is refused (even with ``--force``), then an
+    existing output that holds data is refused without ``--force`` (hil.paths, exit 2).
+    A command with a ``force`` parameter is given the flag too."""
+    import functools
+    import inspect
+
+    def decorate(f):
+        takes_force = "force" in inspect.signature(f).parameters   # e.g. to replace a bag's files
+
+        @functools.wraps(f)
+        def checked(*args, force: bool = False, **kwargs):
+            from hil.paths import distinct_output, refuse_existing
+
+            outs = [kwargs.get(name) for name in outputs]
+            for out in outs:
+                if out is not None:
+                    distinct_output([kwargs.get(name) for name in inputs], out)
+            refuse_existing(outs, force)
+            return f(*args, **kwargs, **({"force": force} if takes_force else {}))
+
+        return click.option("--force", "force", is_flag=True,
+                            help="Overwrite an existing output (else it is refused).")(checked)
+
+    return decorate
+
+
 def topic_option(f):
     """``--topic T`` (repeatable), ``--stamp``, ``--as-array``: how to read a ROS 2 IMU bag (docs/log-format.md)."""
     f = click.option("--as-array", "as_array", default=None,
@@ -127,5 +156,5 @@ def run(group: click.Group, argv: list[str] | None = None) -> int:
     return code
 
 
-__all__ = ["SPEED_RANGE", "duration", "json_option", "one_line", "out_option", "output_arg", "print_json", "run",
-           "speed", "topic_option"]
+__all__ = ["SPEED_RANGE", "duration", "force_option", "json_option", "one_line", "out_option", "output_arg",
+           "print_json", "run", "speed", "topic_option"]

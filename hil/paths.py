@@ -72,6 +72,40 @@ def check_output(out, inputs=()) -> str:
     return out
 
 
+def holds_data(path) -> bool:
+    """Does ``path`` hold something a write would destroy: a non-empty file or a non-empty
+    folder (directly or through a symlink)? An absent path, an empty file (as ``mktemp``
+    leaves), an empty folder and a device or FIFO (``-o /dev/stdout``) hold nothing."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    if stat.S_ISREG(st.st_mode):
+        return st.st_size > 0
+    if stat.S_ISDIR(st.st_mode):
+        try:
+            with os.scandir(path) as it:
+                return next(it, None) is not None
+        except OSError:
+            return True          # a folder we cannot list may hold anything
+    return False
+
+
+def refuse_existing(paths, force: bool) -> None:
+    """Refuse to overwrite an output that holds data unless ``force`` (``--force``).
+
+    ``paths`` is one path or several (None entries are skipped): a command's
+    output file or folder, and any extra output it writes (``--junit``,
+    ``--plot``). Like ``ros2 bag record -o``, nothing is replaced by accident.
+    """
+    if force:
+        return
+    for p in ([paths] if isinstance(paths, (str, os.PathLike)) else list(paths)):
+        if p is not None and holds_data(p):
+            kind = "folder" if os.path.isdir(p) else "file"
+            raise BadInput(f"{p}: the output {kind} exists; give --force to overwrite it")
+
+
 def free_link_path(link) -> str:
     """A path where a symlink may be placed: absent, or a symlink this tool left (to a pty).
 

@@ -27,6 +27,7 @@ the log as a ``losses`` metadata record per source (docs/log-format.md), which
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import threading
 import time
@@ -100,27 +101,31 @@ class RecordResult:
                 "interrupted": self.interrupted, "error": self.error, "losses": self.losses}
 
 
-def record(sources: "list[Source]", out, duration_s: float, *, clock: Clock | None = None,
+def record(sources: "list[Source]", out, duration_s: float | None, *, clock: Clock | None = None,
            sinks: "tuple[Sink, ...] | list[Sink]" = (), config_text: str | None = None,
            config_name: str = "bench.toml", metadata: RunMetadata | None = None, devices: list | None = None,
            progress: bool | None = None, log_kwargs: dict | None = None) -> RecordResult:
-    """Record every source for ``duration_s`` seconds of clock time into ``out``.
+    """Record every source for ``duration_s`` seconds of clock time into ``out``
+    (None: until SIGINT/SIGTERM, which end it as a normal, finalized recording).
 
     ``metadata``: the run's records (hil.metadata); the recorder fills in
     ``recording``. ``devices``: the device records, if not the sources' own."""
     clock = clock or VirtualClock()
     if devices is None:
         devices = [d for s in sources for d in s.devices()]
-    meta = replace(metadata or RunMetadata(), recording=Recording(clock.kind, float(duration_s)))
+    until_stopped = duration_s is None
+    meta = replace(metadata or RunMetadata(),
+                   recording=Recording(clock.kind, math.inf if until_stopped else float(duration_s)))
     result = RecordResult(str(out), 0.0)
-    end_ns = int(round(duration_s * 1e9))
+    end_ns = _UNTIL_STOPPED_NS if until_stopped else int(round(duration_s * 1e9))
     log = LogWriter(out, config_toml=config_text, config_name=config_name, devices=devices,
                     metadata=meta.records(), **(log_kwargs or {}))
     loop = Pipeline(log, sinks)
-    bar = Progress(duration_s, f"record -> {out}", " s", enabled=progress)
+    bar = Progress(math.inf if until_stopped else duration_s, f"record -> {out}", " s", enabled=progress)
     stop: list[int] = []
     for src in sources:
-        src.limit(end_ns)
+        if not until_stopped:
+            src.limit(end_ns)
     try:
         with _stop_on_signals(stop, log):
             now = 0
@@ -138,7 +143,7 @@ def record(sources: "list[Source]", out, duration_s: float, *, clock: Clock | No
                     for truth in src.take_truth():
                         log.write_truth(truth.t_ns, truth.omega, axes=("x", "y", "z"))
                 bar.update(clock.tick_ns / 1e9, _drops(loop))
-            if result.error is None and not stop and now >= end_ns:
+            if result.error is None and not stop and now >= end_ns and not until_stopped:
                 for src in sources:
                     loop.write(*src.drain(end_ns))
             loop.flush()
@@ -162,6 +167,10 @@ def record(sources: "list[Source]", out, duration_s: float, *, clock: Clock | No
         err.result = result  # the summary so far, for `record --json`
         raise err
     return result
+
+
+#: The end of a recording with no duration: later than any clock reaches (292 years).
+_UNTIL_STOPPED_NS = 2**63 - 1
 
 
 @contextlib.contextmanager

@@ -333,6 +333,23 @@ class _Topic:
     count: int = 0
 
 
+def _clear_bag(path: Path) -> None:
+    """Remove the files of an earlier rosbag2 export in ``path`` (``--force``): its
+    ``metadata.yaml`` and ``.mcap`` files only; a folder holding anything else is kept
+    (and then refused), so ``--force`` never deletes what is not a bag."""
+    if not (path.is_dir() and (path / "metadata.yaml").is_file()):
+        return
+    entries = list(path.iterdir())
+    bag = [p for p in entries if p.is_file() and not p.is_symlink()
+           and (p.name == "metadata.yaml" or p.suffix == ".mcap")]
+    if len(bag) != len(entries):
+        other = next(p.name for p in entries if p not in bag)
+        raise BadInput(f"{path}: holds {other}, which is not part of a rosbag2 export; "
+                       "--force replaces only an earlier export")
+    for p in bag:
+        p.unlink()
+
+
 @dataclass
 class Ros2ImuBag:
     """A rosbag2 directory being written (``metadata.yaml`` + ``<name>_0.mcap``)."""
@@ -340,9 +357,12 @@ class Ros2ImuBag:
     path: Path
     compression: str = "lz4"
     topics: dict = field(default_factory=dict)
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
+        if self.overwrite:
+            _clear_bag(self.path)
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise BadInput(f"{self.path}: exists and is not an empty directory "
                            "(a rosbag2 export writes a new directory)")
@@ -507,14 +527,15 @@ def present_rows(rate: np.ndarray) -> np.ndarray:
 
 def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None,
                     average: bool = False, fused: str | None = None, reader=None,
-                    batch_messages: int = 0, compression: str = "lz4") -> dict:
+                    batch_messages: int = 0, compression: str = "lz4", overwrite: bool = False) -> dict:
     """Write one array of a log as a rosbag2 directory of ``sensor_msgs/msg/Imu``.
 
     ``devices``: a subset of device names (default: all); ``average``: add the
     array average topic; ``fused``: add the estimates of this fusion method;
     ``batch_messages``: messages encoded per step (default: about one MCAP
     chunk, BATCH_BYTES); ``compression``: lz4 (default), zstd or none
-    (:data:`EXPORT_COMPRESSIONS`).
+    (:data:`EXPORT_COMPRESSIONS`); ``overwrite``: replace an earlier export in
+    ``out_dir`` (its metadata.yaml and .mcap files, nothing else).
     Returns a summary: output, array, topics with their message counts.
     """
     own = reader is None
@@ -542,7 +563,7 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
                 raise BadInput(f"{log_path}: no fused estimates by {fused!r} for array {array!r} "
                                f"(methods: {', '.join(sorted(methods)) or 'none'})")
         scale = _scale(r)
-        bag = Ros2ImuBag(Path(out_dir), compression=compression)
+        bag = Ros2ImuBag(Path(out_dir), compression=compression, overwrite=overwrite)
         lays = {d: bag.add_topic(device_topic(array, d), d) for d in devs}
         avg = bag.add_topic(average_topic(array), f"{array}_average") if average else None
         fus = bag.add_topic(fused_imu_topic(array, fused), f"{array}_{fused}") if fused else None

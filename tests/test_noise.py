@@ -128,22 +128,6 @@ def test_unit_converters():
     assert u["K_deg_per_h_sqrt_h"] == pytest.approx(1) and u["Q_urad"] == pytest.approx(1)
 
 
-def test_kalibr_yaml(tmp_path):
-    c = noise.NoiseCoefficients(Q=0.0, N=1.6968e-4, B=1e-5, K=1.9393e-5, R=0.0, method="fit")
-    path = tmp_path / "imu.yaml"
-    noise.write_kalibr_imu_yaml(path, c, 200.0)
-    fields = {}
-    for line in path.read_text().splitlines():
-        key, _, value = line.partition(":")
-        fields[key.strip()] = value.split("#")[0].strip()
-    assert float(fields["gyroscope_noise_density"]) == pytest.approx(1.6968e-4, rel=1e-6)
-    assert float(fields["gyroscope_random_walk"]) == pytest.approx(1.9393e-5, rel=1e-6)
-    assert float(fields["update_rate"]) == 200.0 and fields["rostopic"] == "/imu0"
-    assert "accelerometer_noise_density" not in fields
-    with pytest.raises(BadInput, match="gyroscope_random_walk"):
-        noise.kalibr_imu_yaml(noise.NoiseCoefficients(0, 1e-4, 0, math.nan, 0, "slope"), 100.0)
-
-
 # --------------------------------------------------------------------------- shaped outputs
 # Emulated static channels shaped as each part's output chain (drivers.chips
 # output_shaping): white rate noise at the filter's rate through the modelled

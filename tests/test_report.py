@@ -43,7 +43,8 @@ def long_log(tmp_path_factory):
         "errors": {"arw": ARW, "bias_instability": BI, "rrw": RRW, "bi_tau": [0.5, 300.0]},
     }, "long-static")
     simulate(sc, 4 * 3600.0, d / "run.mcap", seed=4)
-    r = hil("report", str(d / "run.mcap"), "-o", str(d / "report"))
+    r = hil("report", str(d / "run.mcap"), "-o", str(d / "report"), "--accel-noise-density", "0.006",
+            "--accel-random-walk", "0.0002")      # Kalibr's imu.yaml needs them (docs/ros2.md)
     assert r.returncode == 0, r.stderr
     return d, json.loads((d / "report" / "report.json").read_text())
 
@@ -76,8 +77,9 @@ def test_outputs_are_written(long_log):
     assert html.count("data:image/png;base64,") == 3 and "<img" in html
     yaml = (out / "imu.yaml").read_text()
     avg = next(s for s in rep["series"] if s["kind"] == "average")
-    assert f"gyroscope_noise_density: {avg['coefficients']['fit']['si']['N']:.6e}"[:38] in yaml or \
-        "gyroscope_noise_density" in yaml
+    si = avg["coefficients"][rep["coefficient_method"]]["si"]
+    assert f"gyroscope_noise_density: {si['N']:.6e}" in yaml
+    assert f"gyroscope_random_walk: {si['K']:.6e}" in yaml and "K, identified" in yaml
 
 
 @pytest.fixture(scope="module")
