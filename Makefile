@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/hil demo --out demo-out
+	$(BIN)/hil demo --out demo-out --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
