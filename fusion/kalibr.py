@@ -111,7 +111,8 @@ def _axis_values(series: dict, method: str, duration_s: float):
     c = series["coefficients"][method]
     n = c["si"].get("N")
     if n is None:
-        n = series["coefficients"]["fit"]["si"].get("N")   # the white part is always fitted
+        raise BadInput(f"{series['name']}: gyroscope_noise_density (N) not identified "
+                       f"({c.get('notes', {}).get('N', 'no τ-region with slope −½')})")
     k = c["si"].get("K")
     if k is not None and k > 0:
         return n, k, "K, identified", None
@@ -152,12 +153,17 @@ def kalibr_imus(report: dict, *, accel_noise_density: float | None = None,
             groups.setdefault("", []).append(s)
     out, messages, bounded = {}, [], []
     for dev, series in groups.items():
-        vals = [_axis_values(s, method, dur) for s in series]
+        name = "imu.yaml" if dev == "" else f"imu_{dev}.yaml"
+        try:
+            vals = [_axis_values(s, method, dur) for s in series]
+        except BadInput as e:
+            messages.append(f"{name} not written: {e}")
+            continue
         if dev == "":
             messages += [m for *_, m in vals if m]        # the array's file: every axis said
         elif any(m for *_, m in vals):
             bounded.append(dev)
-        n = max(v[0] for v in vals if v[0] is not None) if any(v[0] is not None for v in vals) else math.nan
+        n = max(v[0] for v in vals)
         i_k = max(range(len(vals)), key=lambda i: vals[i][1])
         comments = {"gyroscope_noise_density": "N, largest axis",
                     "gyroscope_random_walk": vals[i_k][2] + ", largest axis",
@@ -166,8 +172,12 @@ def kalibr_imus(report: dict, *, accel_noise_density: float | None = None,
                     "update_rate": "sample rate of the log"}
         imu = KalibrImu(average_topic(array) if dev == "" else device_topic(array, dev), float(rate), n,
                         vals[i_k][1], float(accel_noise_density), float(accel_random_walk), comments)
-        imu.check()
-        out["imu.yaml" if dev == "" else f"imu_{dev}.yaml"] = imu
+        try:
+            imu.check()
+        except BadInput as e:           # e.g. no white-noise region at all: that file is left out
+            messages.append(f"{name} not written: {e}")
+            continue
+        out[name] = imu
     if bounded:
         messages.append(f"imu_<device>.yaml: gyroscope_random_walk (K) not identified in {dur:.0f} s for "
                         f"{len(bounded)} of {len(groups) - ('' in groups)} devices ({', '.join(bounded[:4])}"
