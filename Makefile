@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/hil demo --out demo-out
+	$(BIN)/hil demo --out demo-out --force
 
 # two workers, a test file (or the files sharing a session fixture) per worker: tests/conftest.py
 PYTEST_WORKERS ?= 2

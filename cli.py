@@ -20,6 +20,7 @@ from hil.console import print_json as _print_json, run, speed as _speed, topic_o
 from hil.console import check_junit_option as _check_junit_option, echo_lines as _echo_lines
 from hil.console import int_list as _int_list, overload_option as _overload_option, scan_options as _scan_options
 from hil.console import spec_failed as _spec_failed
+from hil.console import force_option as _force_option
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -35,6 +36,7 @@ def cli() -> None:
 @cli.command()
 @click.option("--out", "out_dir", default="demo-out", show_default=True, type=click.Path(file_okay=False),
               help="Folder for the outputs.")
+@_force_option("out_dir")
 def demo(out_dir: str) -> None:
     """The main job on emulated devices: record an emulated 16-gyro array, fuse, report; then the seed scenario."""
     from fusion.demo import run_demo
@@ -46,6 +48,7 @@ def demo(out_dir: str) -> None:
 @cli.command()
 @click.option("--out", "out_dir", default=None, type=click.Path(file_okay=False),
               help="Write bode.png and step.png here.")
+@_force_option("out_dir")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (docs/cli-json.md).")
 def model(out_dir: str | None, as_json: bool) -> None:
     """Seed §13 transfer function (Bode, step PNG), the model's resonances and S."""
@@ -64,6 +67,7 @@ def model(out_dir: str | None, as_json: bool) -> None:
               help="Seed of every random draw.")
 @click.option("--states", is_flag=True, help="Also log the truth model's nine states per channel.")
 @_out_option("RUN.mcap or RUN.csv.")
+@_force_option("out", inputs=("scenario",))
 @_json_option("Print a JSON summary.")
 def simulate(scenario: str, duration: float, gyros: int | None, seed: int, states: bool, out: str,
              as_json: bool) -> None:
@@ -89,6 +93,7 @@ def info(run: str, as_json: bool, topics, stamp, as_array) -> None:
 @cli.command()
 @click.argument("src", metavar="IN.mcap", type=click.Path(dir_okay=False))
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="Finalized copy.")
+@_force_option("out", inputs=("src",))
 @click.option("--json", "as_json", is_flag=True, help="Print the counts as JSON.")
 def recover(src: str, out: str, as_json: bool) -> None:
     """Salvage a crashed, truncated or damaged log into a finalized one."""
@@ -105,6 +110,7 @@ def recover(src: str, out: str, as_json: bool) -> None:
               help="Units of the values (else the file's '# units:' line).")
 @click.option("--array", default=None, help="Array name (else '# array:' or 'csv').")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap")
+@_force_option("out", inputs=("csv_path",))
 def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
     """Turn a CSV (docs/csv-format.md) into a gyrobench log."""
     from replay.convert import import_log
@@ -115,6 +121,7 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
 @cli.command("export")
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("-o", "--out", required=True, type=click.Path(), help="DATA.csv, or DIR for --format ros2-imu")
+@_force_option("out", inputs=("run",))
 @click.option("--format", "fmt", type=click.Choice(["csv", "ros2-imu"]), default="csv", show_default=True,
               help="csv, or ros2-imu: a rosbag2 directory of sensor_msgs/msg/Imu (docs/log-format.md).")
 @click.option("--array", default=None, help="Array to export (needed if the log has several).")
@@ -128,13 +135,13 @@ def import_cmd(csv_path: str, rate, units, array, out: str) -> None:
               help="ros2-imu: MCAP chunk compression, lz4 (default, fastest), zstd (smallest) or none.")
 @_topic_option
 def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average, fused_method, topics,
-               stamp, as_array, compression) -> None:
+               stamp, as_array, compression, force: bool = False) -> None:
     """Write one array of a log as CSV (t_ns + one column per channel) or a ROS 2 IMU bag."""
     from replay.convert import export_log
 
     click.echo(export_log(run, out, fmt, array=array, units=units, channels=channels, devices=devices,
                           average=average, fused=fused_method, compression=compression, topics=topics,
-                          stamp=stamp, as_array=as_array))
+                          stamp=stamp, as_array=as_array, force=force))
 
 
 @cli.command()
@@ -174,6 +181,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("--method", required=True, help="raw, average, ivw, ekf or ratekf (docs/fusion.md).")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="OUT.mcap: the input plus estimates.")
+@_force_option("out", "plot_dir", inputs=("run",))
 @click.option("--array", "arrays", multiple=True, help="Fuse only this array (repeatable; default: all).")
 @click.option("--mask", default=None, help="Comma-separated channels to leave out.")
 @click.option("--output", "ekf_output", type=click.Choice(["x6", "x8"]), default=None,
@@ -196,6 +204,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @cli.command()
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Report folder.")
+@_force_option("out_dir", "junit_path", inputs=("run", "spec_path"))
 @click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
               help="SPEC.toml with limits per coefficient and channel (docs/report-schema.md); failures exit 1.")
 @click.option("--array", default=None, help="Array to report on (needed if the log has several).")
@@ -209,9 +218,13 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 @click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
               help="Also write the spec's checks as JUnit XML (needs --spec; docs/ci.md).")
+@click.option("--accel-noise-density", type=float, default=None,
+              help="Kalibr imu.yaml: accelerometer_noise_density, m/s²/√Hz (the log has no accelerometer).")
+@click.option("--accel-random-walk", type=float, default=None,
+              help="Kalibr imu.yaml: accelerometer_random_walk, m/s³/√Hz (docs/ros2.md).")
 @_topic_option
 def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, workers, as_json, junit_path,
-           topics, stamp, as_array) -> None:
+           topics, stamp, as_array, accel_noise_density=None, accel_random_walk=None) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec.
 
     RUN may be a folder of logs: one report per log in OUT/<log>/ and the fleet table OUT/fleet.*."""
@@ -229,7 +242,11 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, wo
     else:
         rep, files, failures = run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
                                           topics=topics, stamp=stamp, as_array=as_array, junit_path=junit_path,
-                                          progress=False if as_json else None, workers=workers)
+                                          progress=False if as_json else None, workers=workers,
+                                          accel={"accel_noise_density": accel_noise_density,
+                                                 "accel_random_walk": accel_random_walk})
+        for line in rep.get("kalibr", {}).get("messages", []):
+            click.echo(f"hil: {line}", err=True)
         lines = report_lines(rep, files)
     click.echo(Path(files["json"]).read_text().rstrip()) if as_json else _echo_lines(lines)
     _spec_failed(failures, spec_path)
@@ -248,6 +265,7 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, wo
 @click.option("--workers", type=click.IntRange(1, 1024), default=None, help="Local worker processes (default: all cores).")
 @click.option("--dask", "dask_addr", default=None, help="tcp://HOST:PORT of a Dask scheduler, or 'local'.")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@_force_option("out_dir", "junit_path", inputs=("scenario", "spec_path"))
 @click.option("--json", "as_json", is_flag=True, help="Print sweep.json to stdout.")
 @click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
               help="SPEC.toml of MSE limits per method and N (docs/ci.md); failures exit 1.")
@@ -287,8 +305,10 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
 
 @cli.command()
 @click.argument("config", metavar="CONFIG", type=click.Path(dir_okay=False))
-@click.option("--duration", required=True, callback=_duration, help="Recording time: 10s, 5m, 2h.")
+@click.option("--duration", default=None, callback=_duration,
+              help="Recording time: 10s, 5m, 1m30s (default: until Ctrl-C or SIGTERM, real clock only).")
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="RUN.mcap")
+@_force_option("out", inputs=("config",))
 @click.option("--port", "ports", multiple=True,
               help="Read this port (path or pyserial URL) instead of the configured one; NAME=PATH with several arrays.")
 @click.option("--reconnect", is_flag=True, help="After a hang-up, reopen the port and carry on (else exit 3).")
@@ -304,7 +324,7 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 @click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
               help="With --fuse: fault detection and isolation, [fdi] of the config (docs/fdi.md).")
-def record(config: str, duration: float, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
+def record(config: str, duration: float | None, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
            fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
            allow_overload: bool = False, fdi: str = "on") -> None:
     """Record a bench's arrays (I2C gyros, serial arrays) into an MCAP log."""
@@ -346,9 +366,9 @@ def scan(bus: int | None, emulate: str | None, iio: bool, iio_root: str | None, 
 @cli.command()
 @_scan_options
 @click.option("-o", "--out", required=True, type=click.Path(dir_okay=False), help="bench.toml to write.")
-@click.option("--force", is_flag=True, help="Overwrite an existing file.")
+@_force_option("out", inputs=("emulate",))
 @_overload_option
-def init(bus: int | None, emulate: str | None, out: str, force: bool, allow_overload: bool = False) -> None:
+def init(bus: int | None, emulate: str | None, out: str, force: bool = False, allow_overload: bool = False) -> None:
     """Write a bench config from what a scan finds (loadable by `hil record`)."""
     from drivers.record_run import init_bench
 

@@ -137,11 +137,12 @@ class Recorded:
             if res.interrupted else None
 
 
-def record_bench(config: str, duration: float, out: str, *, ports=(), reconnect: bool = False,
+def record_bench(config: str, duration: float | None, out: str, *, ports=(), reconnect: bool = False,
                  clock_kind: str | None = None, allow_overload: bool = False, fusion: OnlineFusion | None = None,
                  live: Callable[[], LiveSinks | None] | None = None,
                  on_failure: Callable[[dict], None] | None = None) -> Recorded:
-    """Record the bench of ``config`` for ``duration`` seconds into ``out`` (``hil record``).
+    """Record the bench of ``config`` for ``duration`` seconds into ``out`` (``hil record``);
+    ``duration`` None records until SIGINT/SIGTERM (real clock only).
 
     ``live`` makes the live view once the sources are open (None: none);
     ``on_failure`` gets the JSON summary of a device failure, with the failure
@@ -157,6 +158,9 @@ def record_bench(config: str, duration: float, out: str, *, ports=(), reconnect:
     bench = load_bench(config, port=port, reconnect=recon)
     budget = check_budget(bench, allow_overload=allow_overload)
     kind = record_clock(clock_kind, bench)
+    if duration is None and kind == "virtual":
+        raise BadInput("--duration: needed with the virtual clock (it runs as fast as the CPU allows); "
+                       "give --duration, or --clock real to record until Ctrl-C")
     warm_record(bench, fusion)  # before any port or bus is opened
     bench, sources = build_sources(config, port=port, reconnect=recon, bench=bench, clock=kind,
                                    duration_s=duration)
@@ -164,7 +168,7 @@ def record_bench(config: str, duration: float, out: str, *, ports=(), reconnect:
     view = live() if live is not None else None
     if view is not None:
         sinks = [view.sink(sinks[0] if sinks else None)]
-    meter = BenchMeter(duration, f"record -> {out}")
+    meter = BenchMeter(float("inf") if duration is None else duration, f"record -> {out}")
     watched = meter.wrap(sources) if view is None else view.watch(meter.wrap(sources))
     try:
         res = record(watched, out, duration, clock=VirtualClock() if kind == "virtual" else RealClock(),

@@ -22,17 +22,19 @@ def _names(text: str | None, skip_empty: bool) -> list[str] | None:
 def export_log(run: str, out: str, fmt: str = "csv", *, array: str | None = None, units: str | None = None,
                channels: str | None = None, devices: str | None = None, average: bool = False,
                fused: str | None = None, compression: str | None = None, topics=(), stamp: str = "header",
-               as_array: str | None = None) -> str:
+               as_array: str | None = None, force: bool = False) -> str:
     """Export ``run`` to ``out`` as ``fmt`` (``csv`` or ``ros2-imu``) → the line saying what was written.
 
-    ``channels`` and ``devices`` are comma-separated subsets.
+    ``channels`` and ``devices`` are comma-separated subsets; ``force`` lets a
+    ros2-imu export replace an existing bag folder (``--force``).
     """
     if fmt == "ros2-imu":
         if units or channels:
             raise BadInput("--units/--channels: not for --format ros2-imu (rad/s, whole devices; use --devices)")
         with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
             res = export_ros2_imu(run, out, array=array, devices=_names(devices, True), average=average,
-                                  fused=fused, reader=r, compression=compression or "lz4")
+                                  fused=fused, reader=r, compression=compression or "lz4",
+                                  overwrite=force)
         return (f"{res['output']}: {res['messages']} sensor_msgs/msg/Imu messages on "
                 f"{len(res['topics'])} topics from {res['rows']} rows of array {res['array']}")
     if devices or average or fused or compression:
