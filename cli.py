@@ -223,6 +223,11 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
         for axis, m in (a.get("mse") or {}).items():
             click.echo(f"  {name}.{axis}: MSE against truth {m['mse']:.4e} (rad/s)², RMS {m['rms']:.4e} rad/s "
                        f"over {m['samples']} samples")
+        if "fdi" in a:
+            from fusion.fdi import health_lines
+
+            for line in health_lines(a["fdi"]):
+                click.echo(f"  {name}: {line}")
     for f in summary.get("plots", []):
         click.echo(f"wrote {f}")
 

@@ -183,13 +183,11 @@ class Fuser:
         if f is None or f.thresholds is None:
             return {}
         per = {}
-        for j, ch in enumerate(f.channels):
-            st = f.stats[j]
-            per[ch] = {"admitted_rows": int(st[ST_ADMITTED]), "outliers": int(st[ST_OUTLIERS]),
-                       "windows": int(st[ST_WINDOWS]),
-                       "exclusions": {name: int(st[ST_ONSET[bit]]) for bit, name in REASONS.items()},
-                       "excluded": bool(f.excl[j])}
-        return {"thresholds": f.thresholds.as_dict(f.channels), "channels": per}
+        onsets = [(name, ST_ONSET[bit]) for bit, name in REASONS.items()]
+        for ch, st, ex in zip(f.channels, f.stats.tolist(), f.excl.tolist()):
+            per[ch] = {"admitted_rows": st[ST_ADMITTED], "outliers": st[ST_OUTLIERS], "windows": st[ST_WINDOWS],
+                       "exclusions": {name: st[col] for name, col in onsets}, "excluded": ex}
+        return {"thresholds": f.thresholds_dict, "channels": per}
 
     def _fuse(self, t, y, valid) -> FusionResult:
         axes = self.avg.axes

@@ -385,6 +385,7 @@ class FDIMonitor:
         self.gstart = np.cumsum([0] + [len(g) for g in self.groups]).astype(np.int64)
         c = len(self.channels)
         self.thresholds: Thresholds | None = None
+        self.thresholds_dict: dict = {}
         self.row = 0
         self.excl = np.zeros(c, np.bool_)
         self.reason = np.zeros(c, np.int64)
@@ -410,6 +411,7 @@ class FDIMonitor:
 
     def calibrate(self, y: np.ndarray, valid: np.ndarray) -> None:
         self.thresholds = th = calibrate(y, valid, self.groups, self.sample_rate, self.settings)
+        self.thresholds_dict = th.as_dict(self.channels)  # fixed from here on: built once
         self.reg = th.regression.copy()
         self.offn = th.offset_rows.copy()
 
@@ -424,7 +426,7 @@ class FDIMonitor:
         if n == 0:
             return mask, []
         before = self.excl.copy()
-        fdi_kernel()(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_),
+        changes = fdi_kernel()(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_),
                      np.ascontiguousarray(stale, np.bool_), self.gidx, self.gstart, th.inv_sigma,
                      1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,
                      float(self.settings.spike_k), int(self.settings.spike_count), th.spike_rows, th.noise_rows,
@@ -432,7 +434,7 @@ class FDIMonitor:
                      self.healthy, self.cp, self.cn, self.reg, self.offn, self.rep, self.last, self.dead,
                      self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
         self.row += n
-        return mask, self._decisions(mask, before, t_ns)
+        return mask, (self._decisions(mask, before, t_ns) if changes else [])
 
     def _decisions(self, mask: np.ndarray, before: np.ndarray, t_ns: np.ndarray) -> list[Decision]:
         ex = (mask & EXCLUDED) != 0
@@ -484,6 +486,66 @@ def detection_delays(intervals: dict[str, list[dict]], faults) -> list[dict]:
     return out
 
 
+def config_faults(config_text: str | None, channels) -> list[tuple[str, int, str]]:
+    """The injected faults of a log's config attachment as (channel, onset ns, kind): the
+    ``[[faults]]`` of a scenario (``channel`` = index or name) or of a bench config (``device``:
+    each of its channels). Onsets are seconds of the log's time base; nothing for a config
+    without faults or one that does not parse."""
+    if not config_text:
+        return []
+    from hil.config import tomllib
+
+    try:
+        faults = tomllib.loads(config_text).get("faults", [])
+    except tomllib.TOMLDecodeError:
+        return []
+    out = []
+    for f in faults if isinstance(faults, list) else []:
+        if not isinstance(f, dict) or not isinstance(f.get("start", 0.0), (int, float)):
+            continue
+        onset, kind = int(round(float(f.get("start", 0.0)) * 1e9)), str(f.get("kind", ""))
+        ch, dev = f.get("channel"), f.get("device")
+        if isinstance(ch, int) and not isinstance(ch, bool) and 0 <= ch < len(channels):
+            out.append((channels[ch], onset, kind))
+        elif isinstance(ch, str) and ch in channels:
+            out.append((ch, onset, kind))
+        elif isinstance(dev, str):
+            out += [(c, onset, kind) for c in channels if c.startswith(dev + ".")]
+    return out
+
+
+def channel_health(t_ns: np.ndarray, mask: np.ndarray, channels, faults=()) -> dict:
+    """What ``hil fuse`` and ``hil report`` show of a mask: per excluded channel its intervals
+    (seconds, ``end_s`` None while still excluded) with reasons, rows excluded and, per injected
+    fault, the detection delay."""
+    iv = excluded_intervals(t_ns, mask, channels)
+    ex = (np.asarray(mask) & EXCLUDED) != 0
+    per = {}
+    for j, ch in enumerate(channels):
+        if ch not in iv:
+            continue
+        per[ch] = {"excluded_rows": int(np.count_nonzero(ex[:, j])),
+                   "intervals": [{"start_s": i["start_ns"] / 1e9,
+                                  "end_s": None if i["end_ns"] is None else i["end_ns"] / 1e9,
+                                  "reasons": i["reasons"]} for i in iv[ch]]}
+    return {"rows": int(mask.shape[0]), "excluded": per, "faults": detection_delays(iv, faults)}
+
+
+def health_lines(health: dict) -> list[str]:
+    """The text lines of :func:`channel_health`: one per excluded channel, one per injected fault."""
+    out = []
+    for ch, e in health["excluded"].items():
+        spans = ", ".join(f"{i['start_s']:.4f}–{'end' if i['end_s'] is None else format(i['end_s'], '.4f')} s"
+                          f" ({', '.join(i['reasons'])})" for i in e["intervals"])
+        out.append(f"FDI excluded {ch}: {spans}")
+    for d in health["faults"]:
+        found = f"detected after {d['delay_s'] * 1e3:.2f} ms" if d["detected"] else "not detected"
+        out.append(f"FDI fault {d['kind']} on {d['channel']} at {d['onset_s']:g} s: {found}")
+    if not health["excluded"]:
+        out.append(f"FDI: no channel excluded in {health['rows']} rows")
+    return out
+
+
 def scenario_faults(scenario, channels) -> list[tuple[str, int, str]]:
     """The fault truth of a scenario (hil.scenario.Scenario) as (channel name, onset ns, kind)."""
     out = []
@@ -495,5 +557,6 @@ def scenario_faults(scenario, channels) -> list[tuple[str, int, str]]:
 
 __all__ = ["FDISettings", "FDIMonitor", "Decision", "Thresholds", "calibrate", "settings_from", "cusum_arl",
            "cusum_threshold", "ramp_delay", "repeat_run", "excluded_intervals", "detection_delays",
-           "scenario_faults", "consensus_residuals", "MASK_METHOD", "EVENT_KIND", "DEAD", "STUCK", "SPIKES",
+           "scenario_faults", "config_faults", "channel_health", "health_lines", "consensus_residuals", "MASK_METHOD",
+           "EVENT_KIND", "DEAD", "STUCK", "SPIKES",
            "STEP", "NOISE", "OUTLIER", "MASKED", "EXCLUDED", "REASONS"]

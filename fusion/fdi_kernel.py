@@ -114,12 +114,15 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
             noise_lo, nu, h, spike_k, spike_count, spike_rows, noise_rows, dead_rows, readmit_rows,
             ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, reg, offn, rep, last, dead, ring,
             ringpos, ws, ws2, wn, noise_flag, stats, mask):
+    """Monitor the rows of a block; returns the number of exclusions and re-admissions in it."""
     n = y.shape[0]
     ng = gstart.shape[0] - 1
     scratch = np.empty(y.shape[1])
     cons = np.empty(y.shape[1])
+    changes = 0
     for k in range(n):
         row = row0 + k
+        window_end = (row + 1) % noise_rows == 0
         for g in range(ng):
             have = row_consensus(y, k, valid, excl, gidx, gstart[g], gstart[g + 1], scratch, cons)
             for q in range(gstart[g], gstart[g + 1]):
@@ -184,7 +187,7 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                         wn[c] += 1
                 if cp[c] > h or cn[c] > h:
                     alarm |= 8
-                if (row + 1) % noise_rows == 0:
+                if window_end:
                     if wn[c] >= noise_rows // 2 and wn[c] >= 2:
                         v = (ws2[c] - ws[c] * ws[c] / wn[c]) / (wn[c] - 1)
                         noise_flag[c] = 0
@@ -202,6 +205,7 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                 if not excl[c]:
                     stats[c, 0] += 1
                     if alarm != 0:
+                        changes += 1
                         excl[c] = True
                         reason[c] = alarm
                         healthy[c] = 0
@@ -226,6 +230,7 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                     else:
                         healthy[c] += 1
                     if healthy[c] >= readmit_rows:
+                        changes += 1
                         excl[c] = False
                         reason[c] = 0
                         cp[c] = 0.0
@@ -238,4 +243,4 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                 if outlier:
                     out |= 32
                 mask[k, c] = out
-    return 0
+    return changes

@@ -322,3 +322,33 @@ def test_i2c_nack_burst_excluded_then_readmitted_online_equals_replay(tmp_path, 
     with LogReader(tmp_path / "off.mcap") as r:
         assert not list(r.estimates("board", MASK_METHOD))
         assert not [e for e in r.events() if e.kind == EVENT_KIND]
+
+
+def test_fuse_reports_each_channels_exclusions_and_the_delay_against_the_injected_fault(tmp_path, capsys):
+    """`hil fuse` shows per channel the excluded intervals with reasons and, for the faults of
+    the log's scenario, the detection delay: the same numbers as the mask in the output log."""
+    import json
+
+    run, out = tmp_path / "stuck.mcap", tmp_path / "fused.mcap"
+    code, _, err = run_cli(["simulate", "--scenario", "stuck", "--duration", "0.8s", "--channels", "8",
+                            "--seed", "3", "-o", run], capsys)
+    assert code in (0, None), err
+    code, text, err = run_cli(["fuse", run, "--method", "average", "-o", out, "--json"], capsys)
+    assert code in (0, None), err
+    fdi = json.loads(text)["arrays"]["stuck"]["fdi"]
+    with LogReader(out) as r:
+        m = concat_estimates(list(r.estimates("stuck", MASK_METHOD)))
+    ex = (m.value.astype(np.uint8) & EXCLUDED) != 0
+    j = m.axes.index("g05.z")
+    first = int(np.argmax(ex[:, j]))
+    assert set(fdi["excluded"]) == {"g05.z"} and ex[:, j].any() and not np.delete(ex, j, axis=1).any()
+    (iv,) = fdi["excluded"]["g05.z"]["intervals"]
+    assert iv["start_s"] == m.t_ns[first] / 1e9 and iv["end_s"] is None and "stuck" in iv["reasons"]
+    assert fdi["excluded"]["g05.z"]["excluded_rows"] == int(ex[:, j].sum()) == m.n - first
+    (d,) = fdi["faults"]
+    assert (d["channel"], d["kind"], d["onset_s"], d["detected"]) == ("g05.z", "stuck", 0.5, True)
+    assert d["delay_s"] == pytest.approx(max(0.0, m.t_ns[first] / 1e9 - 0.5), abs=1e-12)
+    assert 0.0 <= d["delay_s"] <= 0.05
+    code, text, err = run_cli(["fuse", run, "--method", "average", "-o", tmp_path / "f2.mcap"], capsys)
+    assert f"stuck: FDI excluded g05.z: {iv['start_s']:.4f}–end s (" in text
+    assert f"stuck: FDI fault stuck on g05.z at 0.5 s: detected after {d['delay_s'] * 1e3:.2f} ms" in text
