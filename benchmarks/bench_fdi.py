@@ -5,8 +5,10 @@ channel so the monitors have something to do) are emulated once; the same
 blocks (0.05 s each, as the recorder hands them over) are then fused by a
 streaming ``fusion.api.Fuser`` with ``fdi=None`` and ``fdi=True``, for the
 seed EKF and for the plain average. Each run is repeated and the best wall
-time kept; the printed ratio (with / without − 1) is what FDI adds. The
-compiled kernels are loaded before the timing starts.
+time kept; the printed ratio (with / without − 1) is what FDI adds, over the
+whole stream and over the blocks after the first released rows (the monitors'
+calibration on the first 4000 rows is a one-time cost, in the first ratio
+only). The compiled kernels are loaded before the timing starts.
 
     python benchmarks/bench_fdi.py [SECONDS] [REPEATS]
 
@@ -35,18 +37,23 @@ def blocks(seconds: float):
     return emu, [emu.read(BLOCK)[0] for _ in range(int(round(seconds * FS / BLOCK)))]
 
 
-def run(emu, bl, method: str, fdi) -> tuple[float, int]:
+def run(emu, bl, method: str, fdi) -> tuple[float, float]:
+    """Wall time of the whole stream, and of the blocks after the one that releases the first
+    rows (the noise variances and, with FDI, the monitors' calibration: a one-time cost)."""
     f = Fuser(method, emu.channels, sample_rate=FS, units="z", fdi=fdi)
     t0 = time.perf_counter()
     rows = 0
+    t_ready = None
     for b in bl:
         rows += f.process(b).estimates.n
+        if t_ready is None and rows:
+            t_ready = time.perf_counter()
     rows += f.flush().estimates.n
-    wall = time.perf_counter() - t0
+    t1 = time.perf_counter()
     assert rows == sum(b.n for b in bl)
     if fdi:
         assert bool(f.fdi.excl[0]) and not f.fdi.excl[1:].any()  # the stuck channel, and only it
-    return wall, rows
+    return t1 - t0, t1 - t_ready
 
 
 def main() -> None:
@@ -59,12 +66,15 @@ def main() -> None:
             run(warm_emu, warm, method, fdi)  # load the kernels
     print(f"{N} channels × {seconds:g} s at {FS / 1e3:g} kHz, blocks of {BLOCK} rows, best of {repeats}")
     for method in ("ekf", "average"):
-        best = {}
+        whole, steady = {}, {}
         for fdi in (None, True):
-            best[fdi] = min(run(emu, bl, method, fdi)[0] for _ in range(repeats))
-        added = best[True] / best[None] - 1.0
-        print(f"  {method:8s} without FDI {best[None]:7.3f} s ({seconds / best[None]:5.2f}× real time), "
-              f"with {best[True]:7.3f} s: FDI adds {added * 100:5.1f} %")
+            times = [run(emu, bl, method, fdi) for _ in range(repeats)]
+            whole[fdi] = min(t[0] for t in times)
+            steady[fdi] = min(t[1] for t in times)
+        print(f"  {method:8s} without FDI {whole[None]:7.3f} s ({seconds / whole[None]:5.2f}× real time), "
+              f"with {whole[True]:7.3f} s: FDI adds {(whole[True] / whole[None] - 1) * 100:5.1f} %; "
+              f"after the first rows (calibration done) {steady[None]:6.3f} s against {steady[True]:6.3f} s: "
+              f"adds {(steady[True] / steady[None] - 1) * 100:5.1f} %")
 
 
 if __name__ == "__main__":

@@ -64,7 +64,9 @@ EVENT_KIND = "fdi"
 ST_ADMITTED, ST_OUTLIERS, ST_WINDOWS = 0, 1, 2
 #: Column of the exclusion onsets caused by each test, in REASONS order.
 ST_ONSET = {DEAD: 3, STUCK: 4, SPIKES: 5, STEP: 6, NOISE: 7}
-_N_STATS = 8
+#: Column of the rows in which the step test ran on an admitted channel (armed, no outlier).
+ST_STEP_ROWS = 8
+_N_STATS = 9
 
 #: Residual scale from the median absolute deviation of a normal variable.
 _MAD_SCALE = 1.482602218505602
@@ -546,6 +548,62 @@ def health_lines(health: dict) -> list[str]:
     return out
 
 
+#: Time bins of the mask plot: a long log is drawn bin by bin (the worst state of each bin).
+PLOT_BINS = 2000
+
+
+def plot_mask(t_ns: np.ndarray, mask: np.ndarray, channels, path, faults=(), title: str = "") -> str:
+    """The mask over time: one row per channel, white while used, orange in a bin with an outlier
+    dropped, red while excluded; the onsets of injected faults as black ticks."""
+    from matplotlib.colors import ListedColormap
+
+    from fusion.plots import pyplot, save
+
+    m = np.asarray(mask)
+    state = np.where((m & EXCLUDED) != 0, 2, np.where((m & OUTLIER) != 0, 1, 0)).astype(np.int8)
+    n = state.shape[0]
+    edges = np.unique(np.linspace(0, n, min(n, PLOT_BINS) + 1).astype(np.int64))[:-1]
+    binned = np.maximum.reduceat(state, edges, axis=0) if n else state
+    t = (np.asarray(t_ns, np.float64) - float(t_ns[0])) / 1e9 if n else np.zeros(1)
+    t0 = float(t_ns[0]) / 1e9 if n else 0.0
+    fig, ax = pyplot().subplots(figsize=(9, 0.9 + 0.22 * len(channels)))
+    ax.imshow(binned.T, aspect="auto", interpolation="nearest", vmin=0, vmax=2,
+              cmap=ListedColormap(["#ffffff", "#ff9f1c", "#d62828"]),
+              extent=(t0, t0 + (t[-1] if n else 1.0), len(channels) - 0.5, -0.5))
+    for ch, onset, kind in faults:
+        if ch in channels:
+            j = list(channels).index(ch)
+            ax.plot([onset / 1e9] * 2, [j - 0.45, j + 0.45], color="black", lw=1.5)
+            ax.annotate(kind, (onset / 1e9, j), xytext=(3, 0), textcoords="offset points", fontsize=7,
+                        va="center")
+    ax.set_yticks(range(len(channels)))
+    ax.set_yticklabels(channels, fontsize=7)
+    ax.set_xlabel("time (s)")
+    ax.set_title(title or "FDI mask: white used, orange outlier dropped, red excluded; black: fault onset")
+    return save(fig, path)
+
+
+def log_health(reader, array: str, out_dir=None) -> tuple[dict | None, str | None]:
+    """The FDI mask of ``array`` in a fused log (``reader``: replay.reader.LogReader): what
+    :func:`channel_health` says of it, against the faults of the log's config attachment, and
+    its plot ``fdi_mask.png`` in ``out_dir``; (None, None) when the log has no mask."""
+    from pathlib import Path
+
+    from hil.block import concat_estimates
+
+    parts = list(reader.estimates(array, MASK_METHOD))
+    if not parts:
+        return None, None
+    m = concat_estimates(parts)
+    mask = m.value.astype(np.uint8)
+    faults = config_faults(reader.config_toml(), m.axes)
+    png = None
+    if out_dir is not None:
+        png = plot_mask(m.t_ns, mask, m.axes, Path(out_dir) / "fdi_mask.png", faults,
+                        f"{array}: FDI mask (white used, orange outlier dropped, red excluded)")
+    return channel_health(m.t_ns, mask, m.axes, faults), png
+
+
 def scenario_faults(scenario, channels) -> list[tuple[str, int, str]]:
     """The fault truth of a scenario (hil.scenario.Scenario) as (channel name, onset ns, kind)."""
     out = []
@@ -557,6 +615,7 @@ def scenario_faults(scenario, channels) -> list[tuple[str, int, str]]:
 
 __all__ = ["FDISettings", "FDIMonitor", "Decision", "Thresholds", "calibrate", "settings_from", "cusum_arl",
            "cusum_threshold", "ramp_delay", "repeat_run", "excluded_intervals", "detection_delays",
-           "scenario_faults", "config_faults", "channel_health", "health_lines", "consensus_residuals", "MASK_METHOD",
+           "scenario_faults", "config_faults", "channel_health", "health_lines", "plot_mask",
+           "log_health", "consensus_residuals", "MASK_METHOD",
            "EVENT_KIND", "DEAD", "STUCK", "SPIKES",
            "STEP", "NOISE", "OUTLIER", "MASKED", "EXCLUDED", "REASONS"]

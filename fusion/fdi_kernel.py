@@ -172,6 +172,8 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                             x = s * inv_sqrt_kappa[c]
                             cp[c] = max(0.0, cp[c] + x - nu)
                             cn[c] = max(0.0, cn[c] - x - nu)
+                            if not excl[c]:
+                                stats[c, 8] += 1  # an in-control row of the step test
                         if not excl[c] and cp[c] < 0.25 * h and cn[c] < 0.25 * h:
                             # the channel's offset and scale against the consensus: running
                             # means, then exponential ones over ref_rows (frozen while excluded

@@ -67,7 +67,7 @@ def fuse_summary(out: str, method: str, counts: dict, sink, plot_dir: str | None
     """Counts, diagnostics and (when the log has the truth) the error of each array's
     estimate in the fused log ``out``; plots into ``plot_dir`` when given."""
     from fusion.metrics import mse_against
-    from fusion.fdi import MASK_METHOD, channel_health, config_faults
+    from fusion.fdi import log_health
     from replay.reader import LogReader
 
     summary = {"version": FUSE_JSON_VERSION, "output": out, "method": method, "counts": counts, "arrays": {},
@@ -93,11 +93,9 @@ def fuse_summary(out: str, method: str, counts: dict, sink, plot_dir: str | None
                     summary["plots"].append(plot_estimate(est, tt, tv, truth[0].axes,
                                                           Path(plot_dir) / f"{array}-{method}.png",
                                                           settle_ns=settle_ns))
-            masks = list(r.estimates(array, MASK_METHOD))
-            if masks:  # FDI: excluded intervals, reasons and delays against the injected faults
-                m = concat_estimates(masks)
-                entry["fdi"] = channel_health(m.t_ns, m.value.astype(np.uint8), m.axes,
-                                              config_faults(r.config_toml(), m.axes))
+            health, _ = log_health(r, array)  # FDI: excluded intervals, reasons, delays against the faults
+            if health is not None:
+                entry["fdi"] = health
             summary["arrays"][array] = entry
             fuser = sink.fuser(array)
             if plot_dir and fuser is not None and fuser.store_states and f"{array}{STATES_SUFFIX}" in r.arrays():

@@ -70,10 +70,18 @@ def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coef
                            settle_ns=int(float(sim.get("settle_s", "0")) * 1e9),
                            fused_method=fused_method, fused_axes=fused_axes, draws=draws, method=coeff_method,
                            progress=progress)
+        from fusion.fdi import log_health
+
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        health, mask_png = log_health(r, array, out_dir)  # a fused log's FDI mask: intervals, delays, plot
+        if health is not None:
+            rep["fdi"] = health
     failures = check_spec(rep, spec, spec_path) if spec else []
     if spec:
         rep["spec"] = {"file": spec_path, "passed": not failures, "failures": failures}
     files = write_report(rep, out_dir)
+    if mask_png:
+        files["fdi_mask_png"] = mask_png
     if junit_path:
         from fusion.junit import report_suite, write_junit
 

@@ -71,7 +71,8 @@ class SweepSpec:
     def key(self, sc: Scenario) -> str:
         """A digest of everything that changes a task's result."""
         text = json.dumps({"scenario": repr(sc), "duration": self.duration, "seed": self.seed,
-                           "methods": list(self.methods), "version": JSON_VERSION}, sort_keys=True)
+                           "methods": list(self.methods), "version": JSON_VERSION,
+                           **({"fdi_columns": 1} if sc.faults else {})}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -108,6 +109,41 @@ def run_task(scenario: Scenario, n: int, run: int, duration: float, seed: int,
             value = est.value[:, 0]  # rad/s for every method
             err = value[keep[: value.shape[0]]] - omega
             out["mse"][name] = float(np.mean(err**2))
+    if scenario.faults:
+        out.update(fault_mse(scenario, n, task_seed(seed, n, run), block, truth, methods))
+    return out
+
+
+def fault_mse(scenario: Scenario, n: int, seed: int, block, truth, methods: tuple[str, ...]) -> dict:
+    """For a scenario with faults: the MSE of each method with FDI on (``mse_fdi``) and that of the
+    healthy array of the N − k channels no fault touches (``mse_healthy``, the same seed, no FDI).
+    The first-channel ``raw`` estimate has no FDI column: it uses one channel whatever the mask."""
+    from fusion.api import fuse
+    from fusion.fdi import scenario_faults
+    from hil.emulator import EmulatedArray
+
+    axis = "xyz".index(scenario.axes[0])
+    out = {"mse_fdi": {}, "mse_healthy": {}}
+    needed = sorted({m.split("_")[0] for m in methods})
+
+    def mse(res, blk_truth, key):
+        keep = blk_truth.t_ns >= scenario.settle * 1e9
+        for name, est in {res.estimates.method: res.estimates, **res.extra}.items():
+            if name in methods:
+                v = est.value[:, 0]
+                out[key][name] = float(np.mean((v[keep[: v.shape[0]]] - blk_truth.omega[keep, axis]) ** 2))
+
+    emu = EmulatedArray(scenario, gyros=n, seed=seed)
+    for method in needed:
+        if method != "raw":
+            mse(fuse(block, method, sample_rate=emu.sample_rate, scale_factor=emu.nominal_S, fdi=True), truth,
+                "mse_fdi")
+    good = n - len({ch for ch, _, _ in scenario_faults(scenario, emu.channels)})
+    if good >= 1:
+        healthy = EmulatedArray(scenario.with_changes(faults=()), gyros=good, seed=seed)
+        hb, ht = healthy.read(block.n)
+        for method in needed:
+            mse(fuse(hb, method, sample_rate=healthy.sample_rate, scale_factor=healthy.nominal_S), ht, "mse_healthy")
     return out
 
 
@@ -124,6 +160,15 @@ def floor_mse(scenario: Scenario, duration: float) -> float:
     return float(np.mean((est[keep] - truth.omega[keep, axis]) ** 2))
 
 
+def _mean_ci(v: np.ndarray) -> tuple[float, float, float]:
+    """Mean of the runs and its 95 % Student-t interval (NaN bounds from one run)."""
+    from scipy import stats
+
+    mean = float(np.mean(v))
+    half = float(stats.t.ppf(0.975, v.size - 1) * np.std(v, ddof=1) / math.sqrt(v.size)) if v.size > 1 else math.nan
+    return mean, mean - half, mean + half
+
+
 @dataclass
 class SweepResult:
     spec: SweepSpec
@@ -133,12 +178,15 @@ class SweepResult:
 
     def rows(self) -> list[dict]:
         """Mean and 95 % confidence interval over runs per (N, method), fixed order."""
-        from scipy import stats
-
         by = {}
         for t in sorted(self.tasks, key=lambda t: (t["n"], t["run"])):
             for m, v in t["mse"].items():
                 by.setdefault((t["n"], m), []).append(v)
+        extra = {}  # FDI on and the healthy N − k array, for scenarios with faults
+        for t in sorted(self.tasks, key=lambda t: (t["n"], t["run"])):
+            for col in ("mse_fdi", "mse_healthy"):
+                for m, v in t.get(col, {}).items():
+                    extra.setdefault((col, t["n"], m), []).append(v)
         ref = {n: np.mean(v) for (n, m), v in by.items() if m == "raw"}
         rows = []
         for n in sorted(set(self.spec.ns)):
@@ -146,15 +194,14 @@ class SweepResult:
                 v = np.array(by.get((n, m), []))
                 if v.size == 0:
                     continue
-                mean = float(np.mean(v))
-                if v.size > 1:
-                    half = float(stats.t.ppf(0.975, v.size - 1) * np.std(v, ddof=1) / math.sqrt(v.size))
-                else:
-                    half = float("nan")
-                row = {"n": n, "method": m, "mse": mean, "mse_lo": mean - half, "mse_hi": mean + half,
+                mean, lo, hi = _mean_ci(v)
+                row = {"n": n, "method": m, "mse": mean, "mse_lo": lo, "mse_hi": hi,
                        "runs": int(v.size), "noise": mean - self.floor}
                 if n in ref:
                     row["improvement"] = float(ref[n] / mean)
+                for col in ("mse_fdi", "mse_healthy"):
+                    if (col, n, m) in extra:
+                        row[col], row[f"{col}_lo"], row[f"{col}_hi"] = _mean_ci(np.array(extra[(col, n, m)]))
                 rows.append(row)
         return rows
 
@@ -310,6 +357,8 @@ def write_outputs(result: SweepResult, out_dir: str | Path) -> dict:
 
     (root / "sweep.json").write_text(json.dumps(strict_json(data), indent=1, allow_nan=False) + "\n")
     cols = ["n", "method", "mse", "mse_lo", "mse_hi", "runs", "noise", "improvement"]
+    if any("mse_fdi" in r or "mse_healthy" in r for r in data["rows"]):
+        cols += ["mse_fdi", "mse_fdi_lo", "mse_fdi_hi", "mse_healthy", "mse_healthy_lo", "mse_healthy_hi"]
     lines = [",".join(cols)] + [",".join(repr(r.get(c, "")) if not isinstance(r.get(c), str) else r[c]
                                          for c in cols) for r in data["rows"]]
     (root / "sweep.csv").write_text("\n".join(lines) + "\n")

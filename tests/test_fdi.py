@@ -11,7 +11,7 @@ from scipy import stats
 
 import cli
 from fusion.api import Fuser, fuse
-from fusion.fdi import (EVENT_KIND, EXCLUDED, MASK_METHOD, FDISettings, cusum_arl, detection_delays,
+from fusion.fdi import (EVENT_KIND, EXCLUDED, MASK_METHOD, ST_STEP_ROWS, FDISettings, cusum_arl, detection_delays,
                         excluded_intervals, ramp_delay, scenario_faults)
 from hil.block import SampleBlock, concat, concat_estimates
 from hil.emulator import EmulatedArray
@@ -134,7 +134,7 @@ def test_an_hour_of_a_healthy_array_has_no_false_exclusion():
     res = f.flush()
     assert f.fdi.row == 360_000
     assert excluded == 0 and not res.decisions
-    assert not f.fdi.stats[:, 3:].any()
+    assert not f.fdi.stats[:, 3:ST_STEP_ROWS].any()  # no exclusion onset of any test
 
 
 @pytest.mark.soak
@@ -142,7 +142,7 @@ def test_an_hour_of_the_emulated_static_array_has_no_false_exclusion():
     f, _, emu, t, mask, _, _ = stream("static", 3600.0, block=60_000)
     assert mask.shape == (360_000, 16)
     assert not np.any(mask & EXCLUDED)
-    assert not f.fdi.stats[:, 3:].any()
+    assert not f.fdi.stats[:, 3:ST_STEP_ROWS].any()  # no exclusion onset of any test
 
 
 def poisson_ci(k, level=0.999):
@@ -176,15 +176,18 @@ def test_false_alarm_rates_at_lowered_thresholds_match_the_documented_probabilit
     print(f"noise: {k} alarms in {windows} windows, expected {0.01 * windows:.1f}")
     assert lo <= 0.01 * windows <= hi
     # CUSUM: two sides, each with in-control run length 1/p_step samples (Siegmund); counted
-    # over the rows after the 1 s of offset learning. The monitor learns each channel's offset
-    # as it goes (docs/fdi.md §3.4), which raises the rate above that of a CUSUM on a residual
-    # of known mean: measured 1.2× at this run length, the bound below.
+    # over the rows in which the test ran on an admitted channel (the kernel counts them: the
+    # offset learning starts from the calibration rows, so it arms before step_arm of
+    # processed rows). The monitor learns each channel's offset as it goes (docs/fdi.md §3.4),
+    # which raises the rate above that of a CUSUM on a residual of known mean: measured 1.10×
+    # (a plain CUSUM on N(0, 1) at this ν and h: 0.985×), the bound below.
     f, *_ = stream("seed", 3.0, seed=9, fdi=lowered(p_step=1e-3, step_min=50.0, step_arm=1.0))
     st = f.fdi.stats
-    rows, k = st[:, 0].sum() - 16 * f.fdi.thresholds.arm_rows, st[:, 6].sum()
+    rows, k = st[:, ST_STEP_ROWS].sum(), st[:, 6].sum()
     lo, hi = poisson_ci(k)
-    print(f"step: {k} alarms in {rows} armed channel-rows, documented {2e-3 * rows:.0f}")
-    assert lo <= 1.3 * 2e-3 * rows and 2e-3 * rows <= hi
+    print(f"step: {k} alarms in {rows} armed channel-rows, documented {2e-3 * rows:.0f}, "
+          f"99.9 % interval of the measured mean {lo:.0f}–{hi:.0f}: ratio {k / (2e-3 * rows):.3f}")
+    assert lo <= 1.15 * 2e-3 * rows and 2e-3 * rows <= hi
 
 
 def test_siegmund_run_length_is_that_of_a_simulated_cusum():
@@ -352,3 +355,42 @@ def test_fuse_reports_each_channels_exclusions_and_the_delay_against_the_injecte
     code, text, err = run_cli(["fuse", run, "--method", "average", "-o", tmp_path / "f2.mcap"], capsys)
     assert f"stuck: FDI excluded g05.z: {iv['start_s']:.4f}–end s (" in text
     assert f"stuck: FDI fault stuck on g05.z at 0.5 s: detected after {d['delay_s'] * 1e3:.2f} ms" in text
+    # hil report on the fused log: the same intervals and delays in report.json, and the mask plot
+    code, text, err = run_cli(["report", out, "-o", tmp_path / "rep", "--json"], capsys)
+    assert code in (0, None), err
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert rep["fdi"] == fdi
+    from matplotlib.image import imread
+
+    px = np.round(imread(tmp_path / "rep" / "fdi_mask.png")[:, :, :3] * 255).astype(int)
+    red = np.all(px == (0xd6, 0x28, 0x28), axis=2)  # the excluded colour: one channel's row, late in time
+    rows, cols = np.nonzero(red)
+    assert red.sum() > 100 and np.ptp(rows) < px.shape[0] / 8 and cols.min() > 0.5 * px.shape[1]
+
+
+def test_sweep_of_a_fault_scenario_shows_the_mse_with_fdi_on_and_off_beside_the_healthy_array(tmp_path, capsys):
+    """`hil sweep --scenario stuck`: per N the average's MSE without FDI, with it, and that of the
+    N − 1 channels no fault touches; each task's columns are those of independent fusions."""
+    import json
+
+    from fusion.sweep import task_seed
+
+    out = tmp_path / "sw"
+    code, text, err = run_cli(["sweep", "--scenario", "stuck", "--n", "8", "--runs", "3", "--duration", "1.5s",
+                               "--methods", "average", "--workers", "1", "-o", out, "--json"], capsys)
+    assert code in (0, None), err
+    (row,) = json.loads(text)["rows"]
+    print(f"stuck, N = 8: MSE off {row['mse']:.3e}, FDI on {row['mse_fdi']:.3e}, "
+          f"healthy N−1 {row['mse_healthy']:.3e} (rad/s)²")
+    assert row["mse_lo"] > row["mse_fdi_hi"]  # the stuck channel drags the plain average down
+    assert row["mse_fdi_hi"] >= row["mse_healthy_lo"] and row["mse_fdi_lo"] <= 1.2 * row["mse_healthy_hi"]
+    # one task by hand: the healthy column is the fault-free scenario with 7 gyros, same seed
+    sc = load_scenario("stuck")
+    emu = EmulatedArray(sc.with_changes(faults=()), gyros=7, seed=task_seed(0, 8, 1))
+    b, truth = emu.read(30_000)
+    est = fuse(b, "average", scale_factor=emu.nominal_S).estimates.value[:, 0]
+    keep = truth.t_ns >= sc.settle * 1e9
+    task = json.loads((out / "tasks" / "n0008-r0001.json").read_text())
+    assert task["mse_healthy"]["average"] == float(np.mean((est[keep] - truth.omega[keep, 2]) ** 2))
+    header = (out / "sweep.csv").read_text().splitlines()[0].split(",")
+    assert {"mse_fdi", "mse_healthy"} <= set(header)
