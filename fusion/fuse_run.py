@@ -16,6 +16,7 @@ import numpy as np
 
 from hil.block import STATES_SUFFIX, concat, concat_estimates
 from hil.errors import BadInput
+from fusion.fdi import health_lines
 from hil.paths import strict_json
 
 #: Version of the ``hil fuse --json`` summary (docs/fusion.md).
@@ -67,6 +68,7 @@ def fuse_summary(out: str, method: str, counts: dict, sink, plot_dir: str | None
     """Counts, diagnostics and (when the log has the truth) the error of each array's
     estimate in the fused log ``out``; plots into ``plot_dir`` when given."""
     from fusion.metrics import mse_against
+    from fusion.fdi import log_health
     from replay.reader import LogReader
 
     summary = {"version": FUSE_JSON_VERSION, "output": out, "method": method, "counts": counts, "arrays": {},
@@ -92,6 +94,9 @@ def fuse_summary(out: str, method: str, counts: dict, sink, plot_dir: str | None
                     summary["plots"].append(plot_estimate(est, tt, tv, truth[0].axes,
                                                           Path(plot_dir) / f"{array}-{method}.png",
                                                           settle_ns=settle_ns))
+            health, _ = log_health(r, array)  # FDI: excluded intervals, reasons, delays against the faults
+            if health is not None:
+                entry["fdi"] = health
             summary["arrays"][array] = entry
             fuser = sink.fuser(array)
             if plot_dir and fuser is not None and fuser.store_states and f"{array}{STATES_SUFFIX}" in r.arrays():
@@ -118,12 +123,16 @@ def plot_ekf_states(reader, array: str, fuser, plot_dir) -> str:
 
 
 def fuse_lines(summary: dict, out: str, method: str):
-    """What ``hil fuse`` prints: the rows written, each axis's error against the truth, the plots."""
+    """What ``hil fuse`` prints: the rows written, each axis's error against the truth,
+    each excluded channel's intervals and the fault delays (FDI), the plots."""
     yield (f"{out}: {method} estimates of {len(summary['arrays'])} array(s), {summary['counts']['estimates']} rows "
            f"(with the method's secondary outputs)")
     for name, a in summary["arrays"].items():
         for axis, m in (a.get("mse") or {}).items():
             yield (f"  {name}.{axis}: MSE against truth {m['mse']:.4e} (rad/s)², RMS {m['rms']:.4e} rad/s "
                    f"over {m['samples']} samples")
+        if "fdi" in a:
+            for line in health_lines(a["fdi"]):
+                yield f"  {name}: {line}"
     for f in summary.get("plots", []):
         yield f"wrote {f}"
