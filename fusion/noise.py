@@ -294,8 +294,7 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
                                                  "neighbouring slopes")
         else:
             values["B"] = float(dev[i]) / B_FLOOR
-            lo, hi = _bounds_at(res, taus[i])
-            interval["B"] = (lo / B_FLOOR, hi / B_FLOOR)
+            interval["B"] = (a, b)            # the floor's points; the interval is set below
             tau_range["B"] = (float(taus[a]), float(taus[b]))
             tau_b = float(taus[i])
     if "K" not in regions and math.isfinite(tau_b):
@@ -336,6 +335,9 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
         values[name] = math.exp(ref)
         interval[name] = (math.exp(ref - z * lse), math.exp(ref + z * lse))
         tau_range[name] = (float(taus[a]), float(taus[b]))
+    if "B" in interval:
+        a, b = interval["B"]
+        interval["B"] = minimum_interval(taus[a:b + 1], v[a:b + 1], float(dev[i]), values, z)
     return NoiseCoefficients(method="slope", tau_B=tau_b, interval=interval, tau_range=tau_range,
                              notes=notes, **values)
 
@@ -350,10 +352,43 @@ def _resolved_flat(log_t, log_s, v, a, b, z, tol) -> bool:
     return z * se_end <= SLOPE_RESOLUTION and abs(s_end) < 0.25 and abs(s_end) <= z * se_end + tol
 
 
-def _bounds_at(res: AllanResult, tau: float) -> tuple[float, float]:
-    """(lower, upper) confidence bounds of ``res`` at its τ nearest ``tau``."""
-    k = int(np.argmin(np.abs(res.taus - tau)))
-    return float(res.dev_lo[k]), float(res.dev_hi[k])
+#: Draws of the minimum of a floor's log-deviations (minimum_interval): the
+#: 16 % and 84 % quantiles are then known to about ±0.01 in ln σ.
+MIN_DRAWS = 4000
+
+
+def minimum_interval(taus, v, sigma_min: float, values: dict, z: float = 1.0,
+                     iterations: int = 3) -> tuple[float, float]:
+    """68 % interval of B = floor/0.6643 from the read-off σ_min over a floor's
+    points ``taus`` with log-variances ``v`` (docs/allan.md, "Interval of B").
+
+    σ_min is the lowest of correlated estimates of a curve that is not exactly
+    flat: the neighbours' share N²/τ + K²τ/3 lifts it, the pick of the lowest
+    of several noisy points lowers it. Both are taken into account by a
+    parametric bootstrap: ln σ̂_i = ln σ_i + e_i with σ_i² = floor² + the
+    identified N and K shares at τ_i, e ~ N(0, C), C_ij = min(v_i, v_j) (the
+    nested model of _diff_var); the quantiles of ln(min_i σ̂_i / floor) give
+    the interval of ln floor. The floor the model uses is iterated from
+    σ_min. A fixed seed: the same curve gives the same interval."""
+    taus = np.asarray(taus, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    share = np.zeros_like(taus)
+    for k, f in (("N", 1.0 / taus), ("K", taus / 3.0)):
+        if math.isfinite(values.get(k, math.nan)):
+            share += values[k] ** 2 * f
+    order = np.argsort(v, kind="stable")
+    steps = np.sqrt(np.maximum(np.diff(np.concatenate([[0.0], v[order]])), 0.0))
+    rng = np.random.default_rng(952)
+    # nested: e sorted by v is a sum of independent increments of variance Δv
+    e = np.empty((MIN_DRAWS, v.size))
+    e[:, order] = np.cumsum(rng.standard_normal((MIN_DRAWS, v.size)) * steps, axis=1)
+    p = 0.5 * math.erfc(z / math.sqrt(2.0))
+    floor = sigma_min
+    for _ in range(iterations):
+        ln_min = np.min(0.5 * np.log(floor ** 2 + share) + e, axis=1) - math.log(floor)
+        floor = sigma_min * math.exp(-float(np.median(ln_min)))
+    q_lo, q_hi = np.quantile(ln_min, (p, 1.0 - p))
+    return (sigma_min * math.exp(-q_hi) / B_FLOOR, sigma_min * math.exp(-q_lo) / B_FLOOR)
 
 
 def _design(taus, names):

@@ -252,30 +252,36 @@ def test_two_fold_sample_and_hold_is_not_read_as_noise():
     assert rel(fit.N, SH_N) > 0.15          # the global fit is bent by the hold
 
 
-def test_intervals_cover_the_configured_values(capsys):
-    """68 % intervals of N cover the configured value in 60-76 % of 256 channels.
-    B's interval (the χ² interval of σ_min, NIST SP 1065 §5.3) is printed: it is
-    not narrower than 68 % (the pick of the minimum is not in it, so it is wider
-    than nominal in this set-up)."""
-    rate, rows, C = 10.0, 1 << 14, 256
-    n_true, b_true = 1e-3, 2e-4
-    model = ErrorModel(arw=n_true, bias_instability=b_true, bi_tau=(1.0, 1e5))
-    y = ErrorProcess(model, C, rate, seed=11).noise(rows)
-    hit = {"N": 0, "B": 0}
-    seen = {"N": 0, "B": 0}
-    for c in range(C):
+def coverage(rate, rows, channels, model, seed, terms):
+    """Fraction of identified channels whose 68 % interval holds the configured value."""
+    y = ErrorProcess(model, channels, rate, seed=seed).noise(rows)
+    true = {"N": model.arw, "B": model.bias_instability}
+    hit, seen = dict.fromkeys(terms, 0), dict.fromkeys(terms, 0)
+    for c in range(channels):
         co = noise.slope_coefficients(allan.oadev(y[:, c], rate))
-        for k, true in (("N", n_true), ("B", b_true)):
+        for k in terms:
             if k in co.interval:
                 seen[k] += 1
                 lo, hi = co.interval[k]
-                hit[k] += lo <= true <= hi
-    cov = {k: hit[k] / seen[k] for k in hit}
+                hit[k] += lo <= true[k] <= hi
+    return {k: hit[k] / seen[k] for k in terms}, seen
+
+
+def test_intervals_cover_the_configured_values(capsys):
+    """68 % intervals cover the configured value in 60-76 % of >= 200 identified
+    channels, for N (white noise with a far floor) and for B (a floor from ~20 s
+    to the end of 1.8 h records). B's interval is the parametric bootstrap of the
+    minimum read-off (noise.minimum_interval); the χ² interval of σ at the
+    minimum alone covered 80 % of such channels."""
+    cov_n, seen_n = coverage(10.0, 1 << 14, 256, ErrorModel(arw=1e-3, bias_instability=2e-4,
+                                                               bi_tau=(1.0, 1e5)), 11, "N")
+    cov_b, seen_b = coverage(10.0, 1 << 16, 320, ErrorModel(arw=1e-3, bias_instability=3.4e-4,
+                                                               bi_tau=(1.0, 1e5)), 11, "B")
     with capsys.disabled():
-        print(f"\ninterval coverage over {C} channels: N {cov['N']:.3f} ({seen['N']} identified), "
-              f"B {cov['B']:.3f} ({seen['B']} identified)")
-    assert seen["N"] == C and seen["B"] >= 0.4 * C
-    assert 0.60 <= cov["N"] <= 0.76 and cov["B"] >= 0.60, cov
+        print(f"\ninterval coverage: N {cov_n['N']:.3f} over {seen_n['N']} channels, "
+              f"B {cov_b['B']:.3f} over {seen_b['B']} channels")
+    assert seen_n["N"] == 256 and seen_b["B"] >= 200, (seen_n, seen_b)
+    assert 0.60 <= cov_n["N"] <= 0.76 and 0.60 <= cov_b["B"] <= 0.76, (cov_n, cov_b)
 
 
 def test_readoffs_agree_with_allantools_and_an_ieee952_readoff():
