@@ -37,19 +37,19 @@ from fusion.ekf_filterpy import SeedEKFReference, f_seed, jacobian_seed, noise_i
 RUNS = 3
 
 
-def median_time(fn) -> float:
-    """Median wall time of RUNS calls."""
-    return median_times(fn)[0]
+def median_time(fn, runs: int = RUNS) -> float:
+    """Median wall time of ``runs`` calls."""
+    return median_times(fn, runs)[0]
 
 
-def median_times(fn) -> tuple[float, float]:
+def median_times(fn, runs: int = RUNS) -> tuple[float, float]:
     """Median wall time and median CPU time of this thread over RUNS calls.
 
     On a shared machine the CPU time leaves out the time the process waited for
     a core; for the single-threaded filters it is the better measure of their cost.
     """
     wall, cpu = [], []
-    for _ in range(RUNS):
+    for _ in range(runs):
         t0, c0 = time.perf_counter(), time.thread_time()
         fn()
         cpu.append(time.thread_time() - c0)
@@ -116,6 +116,7 @@ def main() -> None:
     tn, zn = t_ns[:n], z[:n]
 
     t_fast, c_fast = np.array(median_times(lambda: SeedEKF(FS).process(tn, zn, R))) / n
+    SeedEKF(FS, periodic=True).process(t_ns[:10], z[:10], R)
     t_dense, c_dense = np.array(median_times(lambda: SeedEKF(FS, dense=True).process(tn, zn, R))) / n
     t_exact, c_exact = np.array(median_times(lambda: SeedEKFReference(FS).process(tn, zn, R))) / n
 
@@ -145,14 +146,36 @@ def main() -> None:
     print(f"real time: {sim:.1f} s of 20 kHz data filtered in {el:.3f} s wall / {cpu:.3f} s CPU on one core "
           f"(median of {RUNS})  ->  {sim / el:.1f}x / {sim / cpu:.1f}x real time")
 
+    # the periodic steady-state gain (engine "numba-periodic"): the same series, the same process
+    el_p, cpu_p = median_times(lambda: SeedEKF(FS, periodic=True).process(t_ns, z, R))
+    f = SeedEKF(FS, periodic=True)
+    out_p = f.process(t_ns, z, R)
+    out_e = SeedEKF(FS).process(t_ns, z, R)
+    om = np.tile(om1, reps)
+    sel_all = (t_ns % 1_000_000_000) >= 0.05e9
+    mse_e = float(np.mean((out_e.omega_x6[sel_all] - om[sel_all]) ** 2))
+    mse_p = float(np.mean((out_p.omega_x6[sel_all] - om[sel_all]) ** 2))
+    c = f.periodic_counts
+    print(f"periodic gain (engine numba-periodic): {el_p / t_ns.size * 1e6:.3f} / {cpu_p / t_ns.size * 1e6:.3f} µs "
+          f"per update wall / CPU -> {sim / el_p:.1f}x / {sim / cpu_p:.1f}x real time, "
+          f"{el / el_p:.2f}x / {cpu / cpu_p:.2f}x the exact kernel, {t_plain / (el_p / t_ns.size):.0f}x / "
+          f"{c_plain / (cpu_p / t_ns.size):.0f}x the plain filterpy EKF; "
+          f"{c['table_samples'] / t_ns.size:.1%} of the samples on the gain table; "
+          f"MSE of x̂6 {mse_p:.4e} against the exact filter's {mse_e:.4e}")
+
     k = a.streams
     zs = np.stack([z1 * (1 + 0.1 * i) + SIGMA * rng.standard_normal(z1.size) for i in range(k)])
     run_ekf_many(t1[:10], zs[:, :10], R, FS, threads=2)  # compile / load the cache
-    t_one = median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=1))
-    t_two = median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=2))
-    print(f"{k} independent 20 kHz streams of 1 s (median of {RUNS}): 1 thread {t_one:.3f} s, "
-          f"2 threads {t_two:.3f} s  ->  scaling {t_one / t_two:.2f}x on 2 cores "
-          f"({k / t_two:.1f}x real time for the {k} streams together)")
+    # 1 and 2 threads alternate, so that a change of the machine's load hits both alike
+    ones, twos = [], []
+    for _ in range(RUNS):
+        ones.append(median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=1), runs=1))
+        twos.append(median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=2), runs=1))
+    t_one, t_two = float(np.median(ones)), float(np.median(twos))
+    ratios = " ".join(f"{a_ / b_:.2f}" for a_, b_ in zip(ones, twos))
+    print(f"{k} independent 20 kHz streams of 1 s (median of {RUNS}, 1 and 2 threads alternating): "
+          f"1 thread {t_one:.3f} s, 2 threads {t_two:.3f} s  ->  scaling {t_one / t_two:.2f}x on 2 cores "
+          f"(pairs: {ratios}; {k / t_two:.1f}x real time for the {k} streams together)")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     if not math.isfinite(t_fast):
         sys.exit(1)

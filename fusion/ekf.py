@@ -81,7 +81,7 @@ import numpy as np
 from hil.errors import BadInput
 
 from fusion.ekf_common import (DEFAULT_SUBSTEP_RATE, FLAG_GAP, FLAG_NO_UPDATE, EKFOutput, EKFSettings, EKFState,
-                               EKFTiming, check_times, empty_output, from_u, initial_state, log_counts,
+                               EKFTiming, carrier_cycle, check_times, empty_output, from_u, initial_state, log_counts,
                                output_from_rows, q6_for_rate_psd, transform_matrix)
 
 __all__ = ["DEFAULT_SUBSTEP_RATE", "ENGINES", "FLAG_GAP", "FLAG_NO_UPDATE", "EKFOutput", "EKFSettings", "EKFState",
@@ -106,11 +106,21 @@ class SeedEKF(EKFTiming):
     engine = "numba"
 
     def __init__(self, sample_rate: float, settings: EKFSettings | None = None, *, t0_ns: int | None = None,
-                 store_states: bool = False, check_spd: bool = False, dense: bool = False, **overrides) -> None:
+                 store_states: bool = False, check_spd: bool = False, dense: bool = False, periodic: bool = False,
+                 **overrides) -> None:
         self.init_timing(sample_rate, settings, overrides)
         settings = self.settings
         #: dense=True runs the dense kernel (the slow exact reference of the fast one)
         self.dense = bool(dense)
+        #: periodic=True runs the periodic-gain kernel (engine "numba-periodic", docs/fusion.md)
+        self.periodic = bool(periodic) and not self.dense
+        if self.periodic:
+            L = carrier_cycle(self.sample_rate, settings.params)
+            self.cycle = L
+            n = max(L, 1)
+            self._tables = (np.zeros((n, 9)), np.zeros((n, 9, 9)), np.zeros((n, 9, 9)), np.zeros(n))
+            self._mode = np.zeros(8, np.int64)
+            self._mode_R = np.full(1, np.nan)
         self.store_states = store_states
         self.check_spd = check_spd
         self.state: EKFState | None = None if t0_ns is None else initial_state(settings, t0_ns)
@@ -146,9 +156,16 @@ class SeedEKF(EKFTiming):
         states = np.empty((n if self.store_states else 0, 9))
         tstate = np.array([st.t_ns], np.int64)
         before = st.counts.copy()
-        kernel = ekf_kernel.ekf_run_dense if self.dense else ekf_kernel.ekf_run
-        bad = kernel(t_ns, z, R, st.x, st.P, tstate, st.counts, *self.kernel_args(), out, states,
-                     self.store_states, self.check_spd)
+        if self.periodic:
+            s = self.settings
+            bad = ekf_kernel.ekf_run_periodic(t_ns, z, R, st.x, st.P, tstate, st.counts, *self.kernel_args(), out,
+                                              states, self.store_states, self.check_spd, self.cycle,
+                                              float(s.periodic_tol), float(s.periodic_nis_max),
+                                              int(s.periodic_refresh), *self._tables, self._mode, self._mode_R)
+        else:
+            kernel = ekf_kernel.ekf_run_dense if self.dense else ekf_kernel.ekf_run
+            bad = kernel(t_ns, z, R, st.x, st.P, tstate, st.counts, *self.kernel_args(), out, states,
+                         self.store_states, self.check_spd)
         st.t_ns = int(tstate[0])
         self.bad_spd += int(bad)
         log_counts("EKF", before, st.counts)
@@ -159,18 +176,26 @@ class SeedEKF(EKFTiming):
         c = self.state.counts if self.state is not None else np.zeros(4, np.int64)
         return dict(updates=int(c[0]), skipped_bad=int(c[1]), gaps=int(c[2]), lost_in_gaps=int(c[3]))
 
+    @property
+    def periodic_counts(self) -> dict[str, int]:
+        """Periodic-gain engine: samples updated with the table's gain, times the table locked,
+        unlocks by a large NIS, and whether it is locked now (all 0 for the other engines)."""
+        ps = self._mode if self.periodic else np.zeros(8, np.int64)
+        return dict(table_samples=int(ps[4]), locks=int(ps[6]), nis_unlocks=int(ps[5]), locked=int(ps[2]))
+
 
 #: The EKF engines by name: "numba" (the fast kernel), "numba-dense" (the dense
-#: kernel, its exact reference), "filterpy" (fusion/ekf_filterpy.py, slow).
-ENGINES = ("numba", "numba-dense", "filterpy")
+#: kernel, its exact reference), "numba-periodic" (the fast kernel with the periodic
+#: steady-state gain once converged, docs/fusion.md), "filterpy" (fusion/ekf_filterpy.py, slow).
+ENGINES = ("numba", "numba-dense", "numba-periodic", "filterpy")
 
 
 def make_ekf(sample_rate: float, settings: EKFSettings | None = None, *, engine: str = "numba",
              t0_ns: int | None = None, store_states: bool = False, **overrides):
     """A streaming seed EKF of the named engine (:data:`ENGINES`); all have ``process`` and ``counts``."""
-    if engine in ("numba", "numba-dense"):
+    if engine in ("numba", "numba-dense", "numba-periodic"):
         return SeedEKF(sample_rate, settings, t0_ns=t0_ns, store_states=store_states,
-                       dense=engine == "numba-dense", **overrides)
+                       dense=engine == "numba-dense", periodic=engine == "numba-periodic", **overrides)
     if engine == "filterpy":
         from fusion.ekf_filterpy import SeedEKFReference
 
@@ -185,7 +210,8 @@ def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate:
     """Filter a whole series with the seed EKF.
 
     ``engine``: "numba" (the fast kernel), "numba-dense" (the dense kernel, its
-    exact reference) or "filterpy" (the filterpy reference, slow).
+    exact reference), "numba-periodic" (periodic steady-state gain once converged)
+    or "filterpy" (the filterpy reference, slow).
     """
     f = make_ekf(sample_rate, settings, engine=engine, t0_ns=t0_ns, store_states=store_states, **overrides)
     return f.process(t_ns, z, R)

@@ -57,6 +57,11 @@ class EKFSettings:
     gap_factor:   Δt above gap_factor × nominal period is a gap
     carrier_t0_ns: time at which the drive phase w0·t is zero (the truth model's t = 0)
     params:   the model coefficients (seed §11)
+    periodic_tol, periodic_nis_max, periodic_refresh: the periodic-gain engine only
+              ("numba-periodic", docs/fusion.md): the agreement of the gains over one
+              carrier cycle of samples that locks the gain table, the NIS above which a
+              locked sample goes back to the full filter, and the locked samples after
+              which the table is verified again
     """
 
     q2: float = 1e-2
@@ -68,6 +73,9 @@ class EKFSettings:
     gap_factor: float = 1.5
     carrier_t0_ns: int = 0
     params: GyroParams = GyroParams()
+    periodic_tol: float = 1e-4
+    periodic_nis_max: float = 25.0
+    periodic_refresh: int = 1000
 
     @property
     def q6(self) -> float:
@@ -95,6 +103,11 @@ class EKFSettings:
             raise BadInput(f"EKF setting p0: expected 9 positive standard deviations, got {self.p0!r}")
         if not (self.gap_factor > 1.0):
             raise BadInput(f"EKF setting gap_factor: expected > 1, got {self.gap_factor!r}")
+        if not (math.isfinite(self.periodic_tol) and self.periodic_tol >= 0 and self.periodic_nis_max > 0
+                and int(self.periodic_refresh) == self.periodic_refresh and self.periodic_refresh >= 1):
+            raise BadInput("EKF settings periodic_tol, periodic_nis_max, periodic_refresh: expected a tolerance ≥ 0, "
+                           f"an NIS > 0 and a whole number of samples ≥ 1, got {self.periodic_tol!r}, "
+                           f"{self.periodic_nis_max!r}, {self.periodic_refresh!r}")
         if not (self.substep_rate > 0 and math.isfinite(self.substep_rate)):
             raise BadInput(f"EKF setting substep_rate: expected a positive rate, got {self.substep_rate!r}")
 
@@ -170,6 +183,16 @@ def check_times(t_ns: np.ndarray, t_state_ns: int, where: str = "EKF") -> None:
         bad = 0 if int(t_ns[0]) <= int(t_state_ns) else int(np.flatnonzero(np.diff(t_ns) <= 0)[0]) + 1
         raise BadInput(f"{where}: timestamps must increase; sample {bad} has t_ns={int(t_ns[bad])} "
                        f"after {int(t_state_ns) if bad == 0 else int(t_ns[bad - 1])}")
+
+
+def carrier_cycle(sample_rate: float, params: GyroParams, max_samples: int = 1000) -> int:
+    """L: the fewest samples after which the carrier phase at the samples repeats (L·f0/fs a whole
+    number within 1e-9, f0 = w0/2π), or 0 if there is none up to ``max_samples``."""
+    r = params.w0 / (2.0 * math.pi) / float(sample_rate)
+    for n in range(1, max_samples + 1):
+        if abs(n * r - round(n * r)) < 1e-9:
+            return n
+    return 0
 
 
 class EKFTiming:

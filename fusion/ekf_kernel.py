@@ -460,6 +460,12 @@ def cov_block(P, B, seg, cf, Y):
 
 
 @numba.njit(cache=True, inline="always", fastmath=FMA)
+def rotate(sn, cs, sd, cd):
+    """(sin, cos) of a carrier phase (sn, cs) advanced by the angle of sin sd, cos cd."""
+    return sn * cd + cs * sd, cs * cd - sn * sd
+
+
+@numba.njit(cache=True, inline="always", fastmath=FMA)
 def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y):
     """x, P over one segment of m RK4 sub-steps from the carrier time tau0, in block form:
     the tangent recursion on B fused with the RK4 stages of x, then
@@ -492,13 +498,9 @@ def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y):
         m56 = j * h
         s0 = sn
         # carrier at the mid and the end of the sub-step (rotation by w0·h/2)
-        t_ = sn * cd + cs * sd
-        cs = cs * cd - sn * sd
-        sn = t_
+        sn, cs = rotate(sn, cs, sd, cd)
         sm = sn
-        t_ = sn * cd + cs * sd
-        cs = cs * cd - sn * sd
-        sn = t_
+        sn, cs = rotate(sn, cs, sd, cd)
         s1 = sn
         # stage 1 (at x)
         fx(x, s0, cf, dx)
@@ -569,3 +571,171 @@ def ekf_run_many(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_
     for f in numba.prange(nf):
         ekf_run(t_ns[f], z[f], R[f], x[f], P[f], tstate[f], counts[f], cf, h_nom_ns, period_ns,
                 gap_factor, carrier_t0_ns, inv_S, out[f], states, False, False)
+
+
+# ---------------------------------------------------------------------------
+# The periodic-gain kernel (engine "numba-periodic"; docs/fusion.md says when it applies).
+#
+# On a nominal sample grid whose carrier phase repeats every L samples (L·f0/fs
+# an integer: L = 20 at 20 kHz for the 3 kHz drive), the covariance of the
+# converged filter repeats with the carrier: P⁻, K and the innovation variance at
+# sample k equal those at k - L to the size of the Jacobian's dependence on the
+# slowly varying Ω. The kernel runs the full filter (ekf_run's steps) and keeps,
+# per phase of the cycle, the gain K, the prior P⁻, the posterior P⁺ and the
+# innovation variance. When L consecutive gains agree with those of the cycle
+# before to ``tol`` (each entry normalised by its Cauchy–Schwarz bound
+# sqrt(P_ii P_88)/S_innov; x5, which feeds nothing, left out), the filter locks:
+# x is propagated by RK4 alone and updated with the table's gain, the variances
+# and the NIS come from the table. It unlocks, and runs the full filter again
+# from the table's covariance, at
+#   - an interval that is not exactly one nominal period (gap, jitter): the table
+#     is then rebuilt from scratch;
+#   - a NaN sample, or a variance R other than the one the table was built with;
+#   - an innovation whose NIS against the table exceeds ``nis_max``;
+#   - every ``refresh`` locked samples: the next L full-filter gains must again
+#     agree with the table to ``tol`` before it locks again (the check that the
+#     linearisation along the current trajectory still gives the table's gain).
+# ps (int64[8]): phase, consecutive agreeing phases, locked, locked samples since
+# the lock, locked samples in all, unlocks by NIS, locks, spare; pf[0]: the R of the table.
+
+
+@numba.njit(cache=True, inline="always", fastmath=FMA)
+def propagate_state(x, tau0, seg, m, cf, sd, cd, w9):
+    """x over one segment of m RK4 sub-steps from the carrier time tau0 (no covariance): the
+    stages and carrier values of propagate_block. w9: float64[3, 9] scratch."""
+    w0 = cf[7]
+    xs, xa, dx = w9[0], w9[1], w9[2]
+    h = seg / m
+    hh = 0.5 * h
+    h6 = h / 6.0
+    ph = w0 * tau0
+    sn = math.sin(ph)
+    cs = math.cos(ph)
+    for j in range(m):
+        s0 = sn
+        sn, cs = rotate(sn, cs, sd, cd)
+        sm = sn
+        sn, cs = rotate(sn, cs, sd, cd)
+        s1 = sn
+        fx(x, s0, cf, dx)
+        for i in range(9):
+            xa[i] = dx[i]
+            xs[i] = x[i] + hh * dx[i]
+        fx(xs, sm, cf, dx)
+        for i in range(9):
+            xa[i] += 2.0 * dx[i]
+            xs[i] = x[i] + hh * dx[i]
+        fx(xs, sm, cf, dx)
+        for i in range(9):
+            xa[i] += 2.0 * dx[i]
+            xs[i] = x[i] + h * dx[i]
+        fx(xs, s1, cf, dx)
+        for i in range(9):
+            x[i] += h6 * (xa[i] + dx[i])
+
+
+@numba.njit(cache=True, inline="always")
+def gain_change(P, Sv, Kt):
+    """max over i ≠ 5 (1-based) of |P_i8/Sv - Kt_i| / (sqrt(P_ii P_88)/Sv): the change of the gain
+    against the table's, each entry relative to its Cauchy–Schwarz bound."""
+    d = 0.0
+    for i in range(9):
+        if i == 4:
+            continue
+        sc = math.sqrt(P[i, i] * P[7, 7]) / Sv
+        if sc > 0.0:
+            e = abs(P[i, 7] / Sv - Kt[i]) / sc
+            if not e <= d:
+                d = e
+    return d
+
+
+@numba.njit(cache=True, fastmath=FMA)
+def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
+                     inv_S, out, states_out, store_states, check_spd, L, tol, nis_max, refresh,
+                     Kt, Pm, Pp, Sv, ps, pf):
+    """ekf_run with the periodic steady-state gain (above); the same arguments, then the cycle
+    length L (0: never lock), tol, nis_max, refresh, the tables Kt[L, 9], Pm[L, 9, 9],
+    Pp[L, 9, 9], Sv[L] and the mode ps, pf, all carried in place from one block to the next."""
+    w0 = cf[7]
+    b0 = cf[3]
+    w9 = np.empty((3, 9))
+    Bw = np.empty((4, 6, 8))
+    Y = np.empty((9, 9))
+    L_ = np.zeros((9, 9))
+    bad_spd = 0
+    hh_last = -1.0
+    sd = 0.0
+    cd = 1.0
+    period_i = np.int64(round(period_ns))
+    if period_i != period_ns or L < 1:
+        period_i = np.int64(-1)  # a period of no whole ns, or no cycle: never nominal
+    for k in range(t_ns.shape[0]):
+        dt_ns = t_ns[k] - tstate[0]
+        nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
+        hh = 0.5 * (seg / m)
+        if hh != hh_last:
+            sd = math.sin(w0 * hh)
+            cd = math.cos(w0 * hh)
+            hh_last = hh
+        tau0 = (tstate[0] - carrier_t0_ns) * 1e-9
+        zk = z[k]
+        Rk = R[k]
+        nominal = nseg == 1 and dt_ns == period_i
+        ph = ps[0]
+        propagated = False
+        if ps[2] == 1:
+            if nominal and zk == zk and Rk == pf[0] and ps[3] < refresh:
+                propagate_state(x, tau0, seg, m, cf, sd, cd, w9)
+                innov = zk - x[7]
+                nis = innov * innov / Sv[ph]
+                if nis <= nis_max:
+                    for i in range(9):
+                        x[i] += Kt[ph, i] * innov
+                    tstate[0] = t_ns[k]
+                    counts[0] += 1
+                    store_row(out, states_out, k, x, Pp[ph], inv_S, nis, 0, b0, store_states)
+                    ps[0] = ph + 1 if ph + 1 < L else 0
+                    ps[3] += 1
+                    ps[4] += 1
+                    continue
+                # an innovation the table's gain does not explain: the full filter from its prior
+                P[:, :] = Pm[ph]
+                propagated = True
+                ps[5] += 1
+            else:
+                P[:, :] = Pp[ph - 1 if ph > 0 else L - 1]
+            ps[2] = 0
+            ps[1] = 0
+        if not propagated:
+            for g in range(nseg):
+                propagate_block(x, P, tau0 + g * seg, seg, m, cf, sd, cd, w9, Bw, Y)
+        record = nominal and zk == zk and Rk > 0.0 and Rk < np.inf
+        if record:
+            if Rk != pf[0]:
+                pf[0] = Rk
+                ps[1] = 0
+            sv = P[7, 7] + Rk
+            if gain_change(P, sv, Kt[ph]) <= tol:
+                ps[1] += 1
+            else:
+                ps[1] = 0
+            for i in range(9):
+                Kt[ph, i] = P[i, 7] / sv
+            Pm[ph, :, :] = P
+            Sv[ph] = sv
+        else:
+            ps[1] = 0
+        bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L_, inv_S, b0, out, states_out,
+                              store_states, check_spd)
+        if record:
+            Pp[ph, :, :] = P
+            if ps[1] >= L:
+                ps[2] = 1
+                ps[3] = 0
+                ps[6] += 1
+        if nominal:
+            ps[0] = ph + 1 if ph + 1 < L else 0
+        else:
+            ps[0] = 1 if L > 1 else 0  # the cycle restarts at this sample
+    return bad_spd

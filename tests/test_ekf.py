@@ -425,12 +425,13 @@ def test_engine_registry_builds_each_engine_and_the_modules_form_no_cycle():
 
     t_ns, z = _noisy_seed(300, seed=12)
     outs = {e: make_ekf(FS, engine=e).process(t_ns, z, SIGMA**2) for e in ENGINES}
-    assert set(ENGINES) == {"numba", "numba-dense", "filterpy"}
-    assert [type(make_ekf(FS, engine=e)).engine for e in ENGINES] == ["numba", "numba", "filterpy"]
-    for e in ENGINES[1:]:
+    assert set(ENGINES) == {"numba", "numba-dense", "numba-periodic", "filterpy"}
+    assert [type(make_ekf(FS, engine=e)).engine for e in ENGINES] == ["numba", "numba", "numba", "filterpy"]
+    assert [make_ekf(FS, engine=e).periodic for e in ENGINES[:3]] == [False, False, True]
+    for e in ENGINES[1:]:  # 300 samples: the periodic engine has not locked yet, it is the exact filter
         assert _rel(outs[e].omega_x6, outs["numba"].omega_x6) < 1e-9, e
         assert _rel(outs[e].var_x8, outs["numba"].var_x8) < 1e-9, e
-    with pytest.raises(BadInput, match="'numba', 'numba-dense' or 'filterpy'"):
+    with pytest.raises(BadInput, match="'numba', 'numba-dense', 'numba-periodic' or 'filterpy'"):
         make_ekf(FS, engine="scipy")
     here = Path(ekf.__file__).parent
     for name in ("ekf_common.py", "ekf_filterpy.py", "ekf_kernel.py", "ratekf_kernel.py"):
