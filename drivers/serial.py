@@ -383,7 +383,7 @@ class StreamCounters:
     frames: int = 0  # frames accepted
     rows: int = 0  # rows accepted (including rows before the recording started)
     rows_out: int = 0  # rows handed out in blocks
-    rows_early: int = 0  # rows sampled before the recording started (dropped)
+    rows_early: int = 0  # rows sampled before the recording started (dropped, or lost before its first row)
     seq_gaps: int = 0  # gaps (a jump of the frame sequence number by more than one)
     frames_lost: int = 0  # frames missing by sequence number
     rows_lost: int = 0  # rows missing (from device time; nominal rows per frame if inconsistent)
@@ -403,10 +403,28 @@ class SerialStream:
     turns everything decoded since the last call into one block (or None).
     Sequence numbers are tracked here (not only in the decoder) so a gap
     across a reopen of the port (:meth:`resync`) is still counted.
+
+    Start-up (``settle_ns`` > 0): a device may hold frames it sampled while the
+    host was not reading yet (its transmit buffer, the USB and tty buffers);
+    they arrive in a burst, faster than real time, and their arrival times say
+    nothing of when they were sampled. :meth:`block` therefore hands out
+    nothing until the arrivals have caught up with the device clock
+    (:meth:`_caught_up`, at most ``max_settle_ns``); the clock line is
+    then fitted to the frames of the last ``window_ns`` only, and the burst's
+    rows map to the device-clock times before the start where they belong
+    (``rows_early``, dropped) instead of to the moment they were read.
     """
 
-    def __init__(self, config: SerialConfig, *, clock: ClockMapper | None = None) -> None:
+    def __init__(self, config: SerialConfig, *, clock: ClockMapper | None = None,
+                 settle_ns: int = 0, max_settle_ns: int = 3_000_000_000,
+                 window_ns: int = 100_000_000, tolerance_ns: int = 2_000_000) -> None:
         self.config = config
+        self.tolerance_ns = int(tolerance_ns)
+        self.settle_ns = int(settle_ns)
+        self.max_settle_ns = int(max_settle_ns)
+        self.window_ns = int(window_ns)
+        self._settled = self.settle_ns <= 0
+        self._observe_from: int | None = None  # while settling: observe frames received from here
         self.decoder = config.make_decoder(synced=False)
         self.clock = clock or ClockMapper()
         self.counters = StreamCounters()
@@ -460,10 +478,48 @@ class SerialStream:
             if batch.n_frames:
                 self._pending.append((batch, int(recv_ns)))
 
-    def block(self, recv_ns: int = 0) -> SampleBlock | None:
-        """Everything decoded since the last call, as one SampleBlock (None if nothing)."""
+    def _caught_up(self, now_ns: int) -> bool:
+        """Start-up: has the link caught up with the device?
+
+        Each read gives an offset ``o = arrival − device time`` (of its newest row).
+        While a backlog drains, the offsets fall (the host reads faster than the
+        device samples); once it has caught up they stay at the transport latency.
+        Caught up: the first frame is ``settle_ns`` old and the least offset of the
+        last ``window_ns`` is not below the least one before by more than
+        ``tolerance_ns`` (windows by arrival time, so a reader that was held up
+        does not look caught up). After ``max_settle_ns`` the stream goes on regardless
+        (a host that never catches up loses frames, and counts them)."""
+        first = self._pending[0][1]
+        age = now_ns - first
+        if age >= self.max_settle_ns:
+            return True
+        if age < self.settle_ns:
+            return False
+        t_us = np.concatenate([b.t_us for b, _ in self._pending]).astype(np.int64)
+        rows = np.concatenate([b.rows for b, _ in self._pending]).astype(np.int64)
+        dt = np.diff(t_us, prepend=t_us[0]) & _U32
+        dt = np.where(dt >= _HALF, dt - (1 << 32), dt)  # u32 µs wraps
+        newest = (np.cumsum(dt) + rows * self.T) * 1000.0  # device ns after each frame
+        last = np.cumsum([b.n_frames for b, _ in self._pending]) - 1
+        recv = np.array([r for _, r in self._pending], np.float64)
+        o = recv - newest[last]
+        recent = recv > recv[-1] - self.window_ns  # the reads of the last window (by arrival)
+        if recent.all():
+            return False
+        return o[recent].min() >= o[~recent].min() - self.tolerance_ns
+
+    def block(self, recv_ns: int = 0, *, now_ns: int | None = None) -> SampleBlock | None:
+        """Everything decoded since the last call, as one SampleBlock (None if nothing,
+        or still settling at start-up: ``now_ns`` is the current time on the arrival
+        times' base, by default ``recv_ns``)."""
         if not self._pending:
             return None
+        if not self._settled:
+            now = int(now_ns if now_ns is not None else recv_ns) or self._pending[-1][1]
+            if not self._caught_up(now):
+                return None
+            self._settled = True
+            self._observe_from = self._pending[-1][1] - self.window_ns
         pend, self._pending = self._pending, []
         seq = np.concatenate([b.seq for b, _ in pend]).astype(np.int64)
         tw = np.concatenate([b.t_us for b, _ in pend]).astype(np.int64)
@@ -502,16 +558,21 @@ class SerialStream:
                                               dev[e - 1] + rows[e - 1] * self.T)
         self.counters.frames += n
         self.counters.rows += int(rows.sum())
+        self._observe_from = None
         keep = t_ns >= 0
+        lost = np.where(reset, 0, np.where(d > 1, d - 1, 0))  # frames missing before each frame
         if not keep.all():
             self.counters.rows_early += int((~keep).sum())
             if not keep.any():
+                if self._index0 is None:
+                    self._gaps_before_start(gap_rows > 0, gap_rows, lost)
                 return None
             sel = np.flatnonzero(keep)
             samples, t_ns, row_index, rif, fidx = (samples[sel], t_ns[sel], row_index[sel],
                                                     rif[sel], fidx[sel])
         if self._index0 is None:
             self._index0 = int(row_index[0])
+            self._gaps_before_start((gap_rows > 0) & (index <= self._index0), gap_rows, lost)
         if self.end_rows is not None:
             # a gap whose next row is past the end: none of it lies between logged
             # rows; the part before the end is lost at the end, the rest after it
@@ -544,6 +605,18 @@ class SerialStream:
         self.counters.rows_out += int(t_ns.shape[0])
         return SampleBlock(cfg.name, cfg.names, t_ns, values, raw, status,
                            row_index - self._index0, int(recv_ns or recv[-1]), cfg.units)
+
+    def _gaps_before_start(self, before, gap_rows, lost) -> None:
+        """Gaps before the first row logged are not in the recording (the log cannot
+        show them): their rows were sampled before the start, like the early ones."""
+        if not before.any():
+            return
+        g = int(gap_rows[before].sum())
+        k = self.counters
+        k.rows_lost -= g
+        k.rows_early += g
+        k.frames_lost -= int(lost[before].sum())
+        k.seq_gaps -= int((lost[before] > 0).sum())
 
     def _segment(self, seq, tw, rows, recv, d, new_epoch, index, dev, gap_rows) -> None:
         """Bookkeeping for frames of one device epoch (no restart inside)."""
@@ -586,7 +659,11 @@ class SerialStream:
         index[:] = self._next_index + np.cumsum(gap_rows) + np.r_[0, np.cumsum(rows)[:-1]]
         if self.first_frame is None:
             self.first_frame = (int(seq[0]), int(tw[0]))
-        self.clock.observe(ends - T, recv)
+        fresh = recv >= self._observe_from if self._observe_from is not None else None
+        if fresh is not None and (fresh.any() or self.clock.ready):
+            self.clock.observe((ends - T)[fresh], recv[fresh])
+        else:
+            self.clock.observe(ends - T, recv)
         self._have = True
         self._last_seq = int(seq[-1])
         self._last_tw = int(tw[-1])
@@ -644,7 +721,9 @@ class SerialSource(Source):
 
     The port is opened (and its stale input discarded) when the source is
     built; a thread reads it from then on and stamps each chunk with
-    ``time.monotonic_ns``. ``poll(now_ns)`` decodes what arrived, maps device
+    ``time.monotonic_ns``. What it read before the first poll is dropped, and
+    the first rows wait ``settle_s`` or more until a backlog the device
+    buffered has drained (:class:`SerialStream`, start-up). ``poll(now_ns)`` decodes what arrived, maps device
     time to the recorder's time base and returns one block plus events:
 
     ``sync``       (info) the first frame: its sequence number and device time;
@@ -665,13 +744,14 @@ class SerialSource(Source):
 
     def __init__(self, config: SerialConfig, *, port: str | None = None,
                  reconnect: bool | None = None, host_time_ns=time.monotonic_ns,
-                 read_size: int = 1 << 16, event_interval_s: float = 1.0) -> None:
+                 read_size: int = 1 << 16, event_interval_s: float = 1.0,
+                 settle_s: float = 0.2) -> None:
         if port is not None or reconnect is not None:
             config = config.replace(port=port if port is not None else config.port,
                                     reconnect=config.reconnect if reconnect is None else reconnect)
         self.config = config
         self.name = config.name
-        self.stream = SerialStream(config)
+        self.stream = SerialStream(config, settle_ns=int(settle_s * 1e9))
         self._host_time = host_time_ns
         self._read_size = int(read_size)
         self._limiter = _Limiter(int(event_interval_s * 1e9))
@@ -842,7 +922,7 @@ class SerialSource(Source):
                 events.append(Event(int(now_ns), "reconnect",
                                     f"{self.config.port}: reopened after {down_s:.3f} s "
                                     f"({attempts} attempts)", "info", self.name))
-        block = self.stream.block(int(now_ns))
+        block = self.stream.block(int(now_ns), now_ns=self._host_time() - self._mono0)
         jumps = self.stream.clock.jumps
         for x_us, size in jumps[self._jumps_reported:]:
             self.stream.counters.clock_jumps += 1

@@ -602,3 +602,110 @@ def test_hangup_reconnects_when_asked(tmp_path):
     assert a["non_monotonic"] == 0
     # samples on both sides of the gap keep arriving: ~3 s minus the outage
     assert 0.6 * 3 * 5000 < b.n < 3 * 5000
+
+
+# --------------------------------------------------------------------------- start-up
+
+def test_backlog_from_before_the_start_is_not_logged_as_new(tmp_path):
+    """A host slow to start (a cold compile, a busy machine) leaves a second of frames
+    buffered on the device side; they arrive after the recording started, in a burst.
+    None of them may be logged as if sampled now: every logged row carries the time it
+    was sampled (within the transport latency), the first one at or after the start."""
+    from drivers.serial import SerialSource
+
+    c = SerialConfig.from_dict({**GOOD, "channels": 4, "rate": 20000.0, "rows": 20},
+                               "t.toml: [[serial]][0]")
+    c.warm_up()
+    dev = EmulatedSerialDevice(c, EmulationConf.from_dict({"scenario": "seed"}, "t"))
+    with dev:
+        hold = os.open(dev.path, os.O_RDONLY | os.O_NOCTTY)  # a host that connects, reads nothing
+        try:
+            time.sleep(1.0)  # the device buffers this second of frames
+            src = SerialSource(c, port=dev.path)
+        finally:
+            os.close(hold)
+        try:
+            blocks, t0 = [], time.monotonic_ns()
+            while time.monotonic_ns() - t0 < 1.5e9:
+                time.sleep(0.01)
+                b, _ = src.poll(time.monotonic_ns() - t0)
+                blocks += b
+        finally:
+            src.close()
+    from hil.block import concat
+
+    b = concat(blocks)
+    k = src.counters
+    assert dev.counters["overflow_frames"] == 0
+    # true sampling instant of each logged row, on the recorder's time base
+    seq0 = src.stream.first_frame[0]
+    rows = seq0 * c.rows + k["rows_early"] + b.seq
+    true_ns = dev._t0 * 1e9 + rows / c.rate * 1e9 - src._mono0
+    err_ms = (b.t_ns - true_ns) / 1e6
+    print(f"backlog start-up: {b.n} rows logged, {k['rows_early']} early, "
+          f"{src.bytes_before_start} bytes dropped unread; mapped - true: "
+          f"{err_ms.min():.2f} .. {err_ms.max():.2f} ms; first row sampled at "
+          f"{true_ns[0] / 1e6:.2f} ms")
+    assert k["rows_early"] > 0.5 * c.rate  # the buffered second, dropped as early
+    # each row is stamped when it was sampled, up to the link's latency (a few ms; tens
+    # on a loaded host), never the second it waited: so the first logged row was
+    # sampled after the start, less that latency
+    assert err_ms.max() < 50 and err_ms.min() > -5
+    assert true_ns[0] >= -err_ms.max() * 1e6 - 1e5
+    assert np.all(np.diff(b.t_ns) > 0) and np.array_equal(b.seq, np.arange(b.n))
+    assert b.n > 1.2 * c.rate  # and what was sampled since is there
+
+
+def _backlog_then_live(settle_ns: int):
+    """A device whose clock started 2 s before the recording: frames 0..2099 (2.1 s)
+    were buffered and arrive in a 0.1 s burst from the start, then frames arrive as
+    sampled (0.3 ms later); frames 2500..2980 (4810 rows) are lost on the link."""
+    c = cfg()  # 10 kHz, 10 rows per frame: 1 ms per frame
+    R = c.rows
+    n = 4000
+    counts = np.zeros((n * R, c.channels), np.int16)
+    counts[:, 0], counts[:, 1] = np.divmod(np.arange(n * R), 10_000)  # the device's row number
+    wire = frames_wire(np.arange(n), np.arange(n) * R * 100, counts, R)
+    sampled = -2_000_000_000 + (np.arange(n) * R + R - 1) * 100_000  # host ns of each last row
+    arrive = np.where(np.arange(n) < 2100, np.arange(n) * 100_000_000 // 2100,
+                      sampled + 300_000)
+    stream = SerialStream(c, settle_ns=settle_ns)
+    stream.end_rows = 15_000  # a 1.5 s recording
+    stream.feed(b"\x00", 0)
+    blocks = []
+    for k0 in range(0, n, 5):  # the host reads every 5 ms
+        ks = [k for k in range(k0, k0 + 5) if not 2500 <= k <= 2980]
+        if ks:
+            stream.feed(b"".join(wire[k] for k in ks), int(arrive[ks[-1]]))
+        b = stream.block(int(arrive[min(k0 + 4, n - 1)]))
+        if b is not None:
+            blocks.append(b)
+    from hil.block import concat
+
+    return concat(blocks), stream
+
+
+def test_a_start_up_backlog_is_dropped_and_a_real_hole_is_counted():
+    b, stream = _backlog_then_live(200_000_000)
+    k = stream.counters
+    row = b.raw[:, 0].astype(np.int64) * 10_000 + b.raw[:, 1]  # the device's row number
+    true_ns = -2_000_000_000 + row * 100_000
+    err_us = (b.t_ns - true_ns) / 1e3
+    print(f"backlog + hole: {b.n} rows, {k.rows_early} early, rows_lost {k.rows_lost} in "
+          f"{k.seq_gaps} gaps; first row sampled at {true_ns[0] / 1e6:.3f} ms; "
+          f"mapped - true {err_us.min():.0f} .. {err_us.max():.0f} us")
+    # the first row sampled after the start, less the transport latency no clock fit sees
+    assert -300_000 <= true_ns[0] <= 0 and row[0] == 20_000 - 3
+    assert k.rows_early == row[0]
+    assert (k.rows_lost, k.frames_lost, k.seq_gaps) == (4810, 481, 1)
+    assert b.n + k.rows_lost == 15_000 and b.seq[-1] + 1 == 15_000
+    assert np.count_nonzero(np.diff(b.seq) != 1) == 1 and np.diff(b.seq).max() == 4811
+    assert np.all(np.diff(b.t_ns) > 0)
+    assert 0 <= err_us.min() and err_us.max() < 1000  # the 0.3 ms latency, less its envelope
+
+
+def test_without_the_start_up_hold_the_backlog_is_stamped_as_new():
+    # what the hold prevents: the burst's rows read as sampled after the start
+    b, stream = _backlog_then_live(0)
+    row0 = int(b.raw[0, 0]) * 10_000 + int(b.raw[0, 1])
+    assert stream.counters.rows_early < 20_000 and row0 < 20_000
