@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion.fdi import health_lines
 from hil.block import STATES_SUFFIX, concat, concat_estimates
 from hil.errors import BadInput
-from fusion.fdi import health_lines
 from hil.paths import strict_json
 
 #: Version of the ``hil fuse --json`` summary (docs/fusion.md).
