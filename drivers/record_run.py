@@ -27,7 +27,7 @@ from hil.recorder import RealClock, RecordResult, VirtualClock, record
 
 from drivers.bench import build_emulators, build_sources, check_budget, init_config, scan_buses
 from drivers.config import BenchConfig, load_bench
-from drivers.warm import bench_kernel_files, warm_bench
+import drivers.warm as kernels  # called through the module, so a test may stand in for warm_bench
 
 
 class OnlineFusion(Protocol):
@@ -85,11 +85,11 @@ def record_metadata(sources, kind: str) -> RunMetadata:
 
 def warm_record(bench: BenchConfig, fusion: OnlineFusion | None = None) -> None:
     """Compile the recording's kernels now, saying so when they are not cached yet."""
-    files = bench_kernel_files(bench)
+    files = kernels.bench_kernel_files(bench)
     if fusion is not None:
         files += fusion.kernel_files()
     announce(files)
-    warm_bench(bench)
+    kernels.warm_bench(bench)
     if fusion is not None:
         fusion.warm()
 
