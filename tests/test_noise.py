@@ -218,14 +218,22 @@ def test_region_readoff_recovers_terms_through_each_chip_filter(part, odr, code)
     assert rel(n, output_arw(sh)) < 0.10, (n / output_arw(sh), output_arw(sh) / SH_N)
 
 
-def test_b_and_k_through_shaping():
-    """B and K (the long-τ terms) through a slow part's output chain: 8 channels of
-    11.6 h at 12.5 Hz (LSM6DSO, its modelled low-pass), floor from ~12 s to ~500 s."""
+@pytest.fixture(scope="module")
+def slow_chain():
+    """8 channels of 11.6 h at 12.5 Hz through the LSM6DSO's modelled low-pass,
+    with B and K: floor from ~12 s to ~500 s, then the +½ rise."""
     sh = chips.LSM6DSO.output_shaping(12.5, None, range_dps=250)
     rows, C = 1 << 19, 8
     y = Shaper(sh, C).process(ErrorProcess(ErrorModel(arw=SH_N), C, sh.rate_hz, seed=3).noise(rows))
     y += ErrorProcess(ErrorModel(bias_instability=SH_B, rrw=SH_K, bi_tau=(1.0, 1e4), bi_per_decade=1),
                       C, sh.odr_hz, seed=4).noise(rows)
+    return sh, y
+
+
+def test_b_and_k_through_shaping(slow_chain):
+    """B and K (the long-τ terms) through a slow part's output chain (slow_chain)."""
+    sh, y = slow_chain
+    C = y.shape[1]
     cs = [noise.slope_coefficients(allan.oadev(y[:, c], sh.odr_hz)) for c in range(C)]
     for c in cs:
         assert all(math.isfinite(getattr(c, k)) and getattr(c, k) > 0 for k in "NBK"), c.notes
@@ -284,9 +292,9 @@ def test_intervals_cover_the_configured_values(capsys):
     assert 0.60 <= cov_n["N"] <= 0.76 and 0.60 <= cov_b["B"] <= 0.76, (cov_n, cov_b)
 
 
-def test_readoffs_agree_with_allantools_and_an_ieee952_readoff():
+def test_readoffs_agree_with_allantools_and_an_ieee952_readoff(slow_chain):
     """Independent reference: allantools' OADEV and an IEEE 952 Annex C read-off
-    written here (σ at τ = 1 s on the −½ line; σ_min/0.6643)."""
+    written here (σ at τ = 1 s on the −½ line; σ_min/0.6643 and its τ)."""
     import allantools
 
     sh = chips.L3GD20H.output_shaping(100.0, 1)
@@ -299,6 +307,11 @@ def test_readoffs_agree_with_allantools_and_an_ieee952_readoff():
             abs(sq[i] / sq[i - 1] - 1) < 0.05 and taus[i] < 5.0]
     n_ref = float(np.mean(sq[flat]))
     assert rel(ours.N, n_ref) < 0.02, ours.N / n_ref
-    if math.isfinite(ours.B):
+    # B: σ_min/0.6643 of allantools' curve, on a record that shows the floor
+    sh, ys = slow_chain
+    for c in range(2):
+        ours = noise.slope_coefficients(allan.oadev(ys[:, c], sh.odr_hz))
+        taus, dev = allantools.oadev(ys[:, c], rate=sh.odr_hz, data_type="freq", taus="octave")[:2]
         b_ref = float(dev.min()) / math.sqrt(2 * math.log(2) / math.pi)
-        assert rel(ours.B, b_ref) < 0.02, ours.B / b_ref
+        assert math.isfinite(ours.B) and rel(ours.B, b_ref) < 0.02, (ours.B, b_ref)
+        assert ours.tau_B == pytest.approx(float(taus[np.argmin(dev)]))
