@@ -21,9 +21,14 @@ def pyplot():
 
 def save(fig, path, dpi: int = 100) -> str:
     """Lay out, write and close a figure; returns the path."""
+    from hil.paths import writing
+
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    pyplot().close(fig)
+    try:
+        with writing(path):
+            fig.savefig(path, dpi=dpi)
+    finally:
+        pyplot().close(fig)
     return str(path)
 
 

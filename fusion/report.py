@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hil.errors import BadInput
+from hil.paths import write_text
 
 JSON_VERSION = 1
 #: Coefficient keys of a report and a spec (NoiseCoefficients.in_units names).
@@ -526,20 +527,20 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True) -> dict:
             c = s["coefficients"][m]
             rows.append(",".join([s["name"], s["axis"], s["kind"], m] +
                                  [csv_cell(c.get(k)) for k, _ in _TABLE_KEYS] + [csv_cell(s["mse"])]))
-    (out / "coefficients.csv").write_text("\n".join(rows) + "\n")
+    write_text(out / "coefficients.csv", "\n".join(rows) + "\n")
     files["coefficients_csv"] = str(out / "coefficients.csv")
     lines = ["series,axis,tau_s,sigma,sigma_lo,sigma_hi,edf"]
     for s in report["series"]:
         lines += [",".join([s["name"], s["axis"]] + [csv_cell(x) for x in (t, v, lo, hi, e)])
                   for t, v, lo, hi, e in zip(s["tau"], s["sigma"], s["sigma_lo"], s["sigma_hi"], s["edf"])]
-    (out / "allan.csv").write_text("\n".join(lines) + "\n")
+    write_text(out / "allan.csv", "\n".join(lines) + "\n")
     files["allan_csv"] = str(out / "allan.csv")
     lines = ["axis,k,draws,mse,mse_min,mse_max,mse_ratio,arw_deg_per_sqrt_h,arw_ratio"]
     for axis, imp in report["improvement"].items():
         lines += [",".join([axis] + [csv_cell(r[c]) for c in ("k", "draws", "mse", "mse_min", "mse_max", "mse_ratio",
                                                           "arw_deg_per_sqrt_h", "arw_ratio")])
                   for r in imp["table"]]
-    (out / "improvement.csv").write_text("\n".join(lines) + "\n")
+    write_text(out / "improvement.csv", "\n".join(lines) + "\n")
     files["improvement_csv"] = str(out / "improvement.csv")
     if kalibr:
         from fusion.noise import NoiseCoefficients, write_kalibr_imu_yaml
@@ -560,7 +561,7 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True) -> dict:
     report["files"] = files
     public = {k: v for k, v in report.items()}
     public["series"] = [{k: v for k, v in s.items() if not k.startswith("_")} for s in report["series"]]
-    (out / "report.json").write_text(json.dumps(_clean(public), indent=1) + "\n")
+    write_text(out / "report.json", json.dumps(_clean(public), indent=1) + "\n")
 
     def img(key):
         data = base64.b64encode(Path(files[key]).read_bytes()).decode()
@@ -584,7 +585,7 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True) -> dict:
         spec_html = (f"<h2>Spec {html.escape(spec['file'])}: {verdict}</h2>"
                      + (f"<table><tr><th>series</th><th>key</th><th>value</th><th>min</th><th>max</th></tr>{fails}</table>"
                         if fails else ""))
-    (out / "report.html").write_text(f"""<!doctype html><html><head><meta charset="utf-8">
+    write_text(out / "report.html", f"""<!doctype html><html><head><meta charset="utf-8">
 <title>gyrobench report: {html.escape(report['array'])}</title>
 <style>body{{font-family:sans-serif;max-width:75em;margin:2em auto}}td,th{{padding:2px 8px;text-align:right}}
 table{{border-collapse:collapse}}tr:nth-child(even){{background:#f4f4f4}}tr.average,tr.fused{{font-weight:bold}}</style>

@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 from hil.errors import BadInput
+from hil.paths import write_text
 
 #: Fewest rows `hil report` accepts: the shortest Allan curve (τ0, 2τ0, 4τ0)
 #: needs 9 samples for one pair of averages at 4τ0.
@@ -175,12 +176,12 @@ def write_fleet(fleet: dict, out: Path) -> dict:
     from fusion.report import csv_cell
     from hil.paths import strict_json
 
-    (out / "fleet.json").write_text(json.dumps(strict_json(fleet), indent=1) + "\n")
+    write_text(out / "fleet.json", json.dumps(strict_json(fleet), indent=1) + "\n")
     lines = [",".join(FLEET_COLUMNS)]
     for r in fleet["rows"]:
         lines.append(",".join(csv_cell(r[c]) if not isinstance(r[c], str) and r[c] is not None
                               else _csv_text(r[c]) for c in FLEET_COLUMNS))
-    (out / "fleet.csv").write_text("\n".join(lines) + "\n")
+    write_text(out / "fleet.csv", "\n".join(lines) + "\n")
 
     def cell(v):
         if isinstance(v, float):
@@ -191,7 +192,7 @@ def write_fleet(fleet: dict, out: Path) -> dict:
     body = "".join("<tr>" + "".join(
         f"<td><a href='{html.escape(Path(r['report']).name)}/report.html'>{cell(r[c])}</a></td>" if c == "log"
         else f"<td>{cell(r[c])}</td>" for c in FLEET_COLUMNS if c != "report") + "</tr>" for r in fleet["rows"])
-    (out / "fleet.html").write_text(
+    write_text(out / "fleet.html",
         "<!doctype html><html><head><meta charset='utf-8'><title>gyrobench fleet report</title>"
         "<style>body{font-family:sans-serif;margin:2em}td,th{padding:2px 8px;text-align:right}"
         "table{border-collapse:collapse}tr:nth-child(even){background:#f4f4f4}</style></head><body>"

@@ -27,6 +27,7 @@ import numpy as np
 
 from hil.errormodel import ErrorModel
 from hil.errors import BadInput
+from hil.paths import write_text
 from hil.scenario import Scenario, load_scenario
 
 JSON_VERSION = 1
@@ -215,7 +216,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
     if stamp.exists() and stamp.read_text().strip() != key:
         raise BadInput(f"{root}: holds the tasks of a different sweep (other scenario, duration, seed or "
                        "methods); choose another -o or remove the folder")
-    stamp.write_text(key + "\n")
+    write_text(stamp, key + "\n")
     todo, done = [], []
     for n in sorted(set(spec.ns)):
         for run in range(spec.runs):
@@ -234,7 +235,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
     def keep(result: dict) -> None:
         p = _task_path(root, result["n"], result["run"])
         tmp = p.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result))
+        write_text(tmp, json.dumps(result))
         os.replace(tmp, p)
         done.append(result)
         bar.update(1)
@@ -308,11 +309,11 @@ def write_outputs(result: SweepResult, out_dir: str | Path) -> dict:
     data = result.to_json()
     from hil.paths import strict_json
 
-    (root / "sweep.json").write_text(json.dumps(strict_json(data), indent=1, allow_nan=False) + "\n")
+    write_text(root / "sweep.json", json.dumps(strict_json(data), indent=1, allow_nan=False) + "\n")
     cols = ["n", "method", "mse", "mse_lo", "mse_hi", "runs", "noise", "improvement"]
     lines = [",".join(cols)] + [",".join(repr(r.get(c, "")) if not isinstance(r.get(c), str) else r[c]
                                          for c in cols) for r in data["rows"]]
-    (root / "sweep.csv").write_text("\n".join(lines) + "\n")
+    write_text(root / "sweep.csv", "\n".join(lines) + "\n")
     png = _plot(data, root / "sweep.png")
     _html(data, root / "sweep.html", png)
     return {"json": str(root / "sweep.json"), "csv": str(root / "sweep.csv"), "png": str(png),
@@ -367,7 +368,7 @@ def _html(data: dict, path: Path, png: Path) -> None:
         f"<td>{r['noise']:.4e}</td><td>{r.get('improvement', float('nan')):.2f}</td></tr>"
         for r in data["rows"])
     slopes = "".join(f"<li>{html.escape(_LABELS.get(m, m))}: {s:.3f}</li>" for m, s in data["slopes"].items())
-    path.write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>Sweep {html.escape(data['scenario'])}</title>
+    write_text(path, f"""<!doctype html><html><head><meta charset="utf-8"><title>Sweep {html.escape(data['scenario'])}</title>
 <style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}td,th{{padding:2px 8px;text-align:right}}
 table{{border-collapse:collapse}}tr:nth-child(even){{background:#f3f3f3}}</style></head><body>
 <h1>MSE against N — scenario {html.escape(data['scenario'])}</h1>

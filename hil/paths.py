@@ -115,6 +115,13 @@ def writing(path):
         raise BadInput(f"{path}: cannot write: {e.strerror or e}") from None
 
 
+def write_text(path, text: str) -> None:
+    """Write a text output file (UTF-8); a full disk names the file (exit 3), and the
+    files written before it stay as they are."""
+    with writing(path):
+        Path(path).write_text(text, encoding="utf-8")
+
+
 def strict_json(obj):
     """NaN/inf to None and numpy values to Python ones, for strict JSON."""
     import numpy as np

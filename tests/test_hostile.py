@@ -331,3 +331,87 @@ def test_generated_scenario_value(bench, tmp_path, text):
         check(bench, ["simulate", "--scenario", "gen.toml", "--duration", "0.1s", "-o", "x.mcap"], codes=(2,))
     finally:
         p.unlink()
+
+
+# -- a disk that fills up in the folder writers and in the middle of a log ---------------
+
+@pytest.mark.parametrize("args,folder,victim,kept", [
+    (["report", "e.mcap", "-o", "rep"], "rep", "report.json", ["coefficients.csv", "allan.csv"]),
+], ids=["report"])
+def test_a_full_disk_in_a_folder_writer_names_the_file(bench, args, folder, victim, kept):
+    out = bench / folder
+    out.mkdir()
+    os.symlink("/dev/full", out / victim)  # that one file lands on a full disk
+    try:
+        code, _, err = run_cli(args, bench)
+        lines = err.strip().splitlines()
+        assert code == 3 and len(lines) == 1 and "Traceback" not in err, err
+        assert f"{folder}/{victim}: cannot write: No space left on device" in lines[0], lines[0]
+        for name in kept:  # what was written before the disk filled stays
+            assert (out / name).stat().st_size > 0
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+class _FillsUp(io.RawIOBase):
+    """A file that takes ``room`` bytes, then fails as a full disk does (ENOSPC)."""
+
+    def __init__(self, f, room: int) -> None:
+        self.f, self.room = f, room
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b) -> int:
+        if self.room <= 0:
+            raise OSError(28, "No space left on device")
+        n = min(len(b), self.room)
+        self.f.write(bytes(b[:n]))
+        self.room -= n
+        return n
+
+    def flush(self) -> None:
+        self.f.flush()
+
+    def close(self) -> None:
+        super().close()
+        self.f.close()
+
+
+def test_a_log_that_fills_the_disk_keeps_every_chunk_written_before(tmp_path):
+    """The disk fills up in the middle of a recording: the writer says which file, exit
+    3, and the chunks that reached the disk are all there for ``hil recover``."""
+    import numpy as np
+
+    from hil.block import SampleBlock
+    from hil.errors import DeviceError
+    from hil.log import LogWriter
+    from replay.recover import recover
+
+    path = tmp_path / "filling.mcap"
+    w = LogWriter(path, autoflush=False, flush_s=0.05)
+    w._mcap._f.flush()
+    head = path.stat().st_size  # magic, header, metadata: on disk before the disk fills
+    w._mcap._f = _FillsUp(w._mcap._f, 400_000)
+    rows, failed = 0, None
+    rng = np.random.default_rng(3)
+    for k in range(200):
+        t = (k * 1000 + np.arange(1000)) * 1_000_000  # 1 kHz, 1 s per block
+        v = rng.normal(size=(1000, 4))
+        try:
+            w.write_block(SampleBlock("a", ("c0", "c1", "c2", "c3"), t, v, np.zeros((1000, 4), np.int32),
+                                      np.zeros((1000, 4), np.uint8), k * 1000 + np.arange(1000), 0, "rad/s"))
+            rows += 1000
+        except DeviceError as e:
+            failed = str(e)
+            break
+    assert failed is not None and str(path) in failed and "No space left on device" in failed
+    with pytest.raises(DeviceError):
+        w.close()
+    assert w.closed
+    size = path.stat().st_size
+    assert size == head + 400_000  # all the disk took
+    report = recover(str(path), str(tmp_path / "back.mcap"))
+    kept = report.samples_kept
+    print(f"disk full after {size} bytes: {rows} rows written before it, {kept} recovered")
+    assert rows - 2 * 1000 <= kept <= rows + 1000  # at most the open chunk and its block are gone
