@@ -218,19 +218,19 @@ def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate:
 
 
 def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
-                 settings: EKFSettings | None = None, *, threads: int | None = None,
+                 settings: EKFSettings | None = None, *, threads: int | None = None, engine: str = "numba",
                  **overrides) -> list[EKFOutput]:
-    """Filter F independent series at once, spread over ``threads`` cores (numba prange).
+    """Filter F independent series at once, spread over ``threads`` cores.
 
     t_ns: int64[n] shared by every series, or [F, n]; z: float64[F, n]; R: scalar,
-    [F] or [F, n]. Each series gets its own SeedEKF started as :func:`run_ekf`
-    starts one (the drive's steady state one period before its first sample);
-    the results are the same bits as F calls of :func:`run_ekf`. ``threads``
-    defaults to numba's (all cores).
+    [F] or [F, n]. Each series gets its own filter of ``engine`` (a numba engine
+    of :data:`ENGINES`) started as :func:`run_ekf` starts one (the drive's steady
+    state one period before its first sample); the results are the same bits as F
+    calls of :func:`run_ekf`. The kernels release the GIL, so ``threads`` OS threads
+    (default: the number of cores) each filter every threads-th series, side by side.
     """
-    import numba
-
-    from fusion import ekf_kernel
+    import os
+    from concurrent.futures import ThreadPoolExecutor
 
     z = np.ascontiguousarray(np.atleast_2d(np.asarray(z, np.float64)))
     nf, n = z.shape
@@ -240,29 +240,25 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
     t_ns = np.ascontiguousarray(np.broadcast_to(t_ns, (nf, n)))
     R = np.asarray(R, np.float64)
     R = np.ascontiguousarray(np.broadcast_to(R[:, None] if R.ndim == 1 else R, (nf, n)))
-    filters = [SeedEKF(sample_rate, settings, **overrides) for _ in range(nf)]
+    if engine not in ENGINES[:3]:
+        raise BadInput(f"run_ekf_many: engine {engine!r}: expected one of {', '.join(map(repr, ENGINES[:3]))}")
+    filters = [make_ekf(sample_rate, settings, engine=engine, **overrides) for _ in range(nf)]
     if n == 0:
         return [empty_output(False) for _ in range(nf)]
-    for f, t in zip(filters, t_ns):
+    for f, t in zip(filters, t_ns):  # bad timestamps are refused before any thread starts
         f.start(int(t[0]))
         check_times(t, f.state.t_ns)
-    x = np.stack([f.state.x for f in filters])
-    P = np.stack([f.state.P for f in filters])
-    tstate = np.array([[f.state.t_ns] for f in filters], np.int64)
-    counts = np.zeros((nf, 4), np.int64)
-    out = np.empty((nf, n, 6))
-    args = (t_ns, z, R, x, P, tstate, counts, *filters[0].kernel_args(), out)
-    if threads is None:
-        ekf_kernel.ekf_run_many(*args)
+    res: list[EKFOutput | None] = [None] * nf
+    nt = max(1, min(int(threads) if threads else (os.cpu_count() or 1), nf))
+
+    def work(first: int) -> None:
+        for k in range(first, nf, nt):
+            res[k] = filters[k].process(t_ns[k], z[k], R[k])
+
+    if nt == 1:
+        work(0)
     else:
-        before = numba.get_num_threads()
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-        try:
-            ekf_kernel.ekf_run_many(*args)
-        finally:
-            numba.set_num_threads(before)
-    res = []
-    for k in range(nf):
-        log_counts("EKF", np.zeros(4, np.int64), counts[k])
-        res.append(output_from_rows(t_ns[k].copy(), out[k], None))
+        with ThreadPoolExecutor(nt) as pool:
+            for fut in [pool.submit(work, i) for i in range(nt)]:
+                fut.result()
     return res

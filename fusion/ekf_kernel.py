@@ -15,8 +15,11 @@ its flag and counts); ``store_row`` writes the row.
   the exact reference of the fast one;
 - ``ekf_run``: the same filter with the propagation in block form
   (``propagate_block``, below), the one SeedEKF runs;
-- ``ekf_run_many``: ``ekf_run`` over independent filters, spread over the
-  threads by ``numba.prange``.
+- ``ekf_run_periodic``: ``ekf_run`` with the periodic steady-state gain once
+  converged (engine "numba-periodic", below).
+
+The three release the GIL (``nogil=True``): fusion.ekf.run_ekf_many filters
+independent series on several OS threads side by side.
 """
 
 from __future__ import annotations
@@ -282,7 +285,7 @@ def propagate_dense(x, P, tau0, seg, m, cf, w9, W):
     add_half_w(P, hs, cf)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
                   inv_S, out, states_out, store_states, check_spd):
     """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
@@ -529,7 +532,7 @@ def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y):
     cov_block(P, B, seg, cf, Y)
 
 
-@numba.njit(cache=True, fastmath=FMA)
+@numba.njit(cache=True, nogil=True, fastmath=FMA)
 def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
             inv_S, out, states_out, store_states, check_spd):
     """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
@@ -560,17 +563,6 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
         bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out,
                               store_states, check_spd)
     return bad_spd
-
-
-@numba.njit(cache=True, parallel=True)
-def ekf_run_many(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
-                 inv_S, out):
-    """Independent filters f = 0..F-1 (rows of every argument), spread over the threads."""
-    nf = z.shape[0]
-    states = np.empty((0, 9))
-    for f in numba.prange(nf):
-        ekf_run(t_ns[f], z[f], R[f], x[f], P[f], tstate[f], counts[f], cf, h_nom_ns, period_ns,
-                gap_factor, carrier_t0_ns, inv_S, out[f], states, False, False)
 
 
 # ---------------------------------------------------------------------------
@@ -650,7 +642,7 @@ def gain_change(P, Sv, Kt):
     return d
 
 
-@numba.njit(cache=True, fastmath=FMA)
+@numba.njit(cache=True, nogil=True, fastmath=FMA)
 def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
                      inv_S, out, states_out, store_states, check_spd, L, tol, nis_max, refresh,
                      Kt, Pm, Pp, Sv, ps, pf):

@@ -7,7 +7,8 @@ exact filter ("numba", itself checked against the dense kernel and filterpy in t
   50 ms, and the MSE after 50 ms is not worse than the exact filter's;
 - gaps, jitter, NaN samples, a change of R and an outlier fall back to the full
   filter (counted), and it locks again;
-- block-by-block gives the same bits as one call.
+- block-by-block gives the same bits as one call, and run_ekf_many over two
+  threads the bits of one filter at a time.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 from fusion_seed_data import FS, SETTLE_S, SIGMA, gyros, truth
-from fusion.ekf import SeedEKF, make_ekf, run_ekf
+from fusion.ekf import SeedEKF, make_ekf, run_ekf, run_ekf_many
 from fusion.ekf_common import carrier_cycle
 from hil.errors import BadInput
 from hil.model import GyroParams
@@ -142,3 +143,21 @@ def test_periodic_settings_are_checked():
         SeedEKF(FS, periodic=True, periodic_tol=-1.0)
     with pytest.raises(BadInput, match="periodic_refresh"):
         SeedEKF(FS, periodic=True, periodic_refresh=0)
+
+
+def test_periodic_filters_over_threads_equal_one_by_one():
+    t_ns, z0, _ = truth(0.3)
+    rng = np.random.default_rng(6)
+    n_gyros = np.array([1.0, 16.0, 4.0])  # R = σ²/N as the noise added
+    z = np.array([1.0, -0.5, 2.0])[:, None] * z0[None] + SIGMA * rng.standard_normal((3, z0.size)) / np.sqrt(
+        n_gyros)[:, None]
+    R = SIGMA**2 / n_gyros
+    many = run_ekf_many(t_ns, z, R, FS, threads=2, engine="numba-periodic")
+    for k in range(3):
+        f = SeedEKF(FS, periodic=True)
+        one = f.process(t_ns, z[k], R[k])
+        assert f.periodic_counts["table_samples"] > 1000
+        for name in ("omega_x8", "var_x8", "omega_x6", "var_x6", "nis", "flags"):
+            assert np.array_equal(getattr(many[k], name), getattr(one, name), equal_nan=True), name
+    with pytest.raises(BadInput, match="engine 'filterpy'"):
+        run_ekf_many(t_ns, z, R, FS, engine="filterpy")
