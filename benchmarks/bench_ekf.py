@@ -9,8 +9,10 @@ model, data (seed scenario, N = 1) and sub-steps, timed in this one process:
 - exact tangent: fusion/ekf_filterpy.py, P by the exact Jacobian of the RK4 map
   (the same algorithm as fusion.ekf, dense numpy).
 
-Every time is the median of 3 runs. Then 6 independent 20 kHz streams (3 axes ×
-2 arrays) through ``fusion.ekf.run_ekf_many`` on 1 thread and on 2: the scaling.
+Every time is the median of 3 runs. The periodic-gain engine ("numba-periodic")
+on the real-time series beside the exact one, with its MSE. Then 6 independent
+20 kHz streams (3 axes × 2 arrays) through ``fusion.ekf.run_ekf_many`` on 1
+thread and on 2, alternating: the scaling.
 The machine's load average is printed beside the numbers. Run:
 
     .venv/bin/python benchmarks/bench_ekf.py [--seconds 2] [--ref-samples 1000] [--streams 6]
