@@ -462,6 +462,22 @@ def cov_block(P, B, seg, cf, Y):
     add_half_w(P, hs, cf)
 
 
+@numba.njit(cache=True, inline="always")
+def block_scratch():
+    """The block kernels' scratch, allocated once per call: w9[3, 9], Bw[4, 6, 8], Y[9, 9], L[9, 9]."""
+    return np.empty((3, 9)), np.empty((4, 6, 8)), np.empty((9, 9)), np.zeros((9, 9))
+
+
+@numba.njit(cache=True, inline="always")
+def half_step_rotation(seg, m, w0, hh_last, sd, cd):
+    """(sd, cd, hh): sin and cos of w0·h/2 for the sub-step h = seg/m, computed again only when h/2
+    differs from hh_last (the last one's, whose sin and cos are sd, cd)."""
+    hh = 0.5 * (seg / m)
+    if hh != hh_last:
+        return math.sin(w0 * hh), math.cos(w0 * hh), hh
+    return sd, cd, hh_last
+
+
 @numba.njit(cache=True, inline="always", fastmath=FMA)
 def rotate(sn, cs, sd, cd):
     """(sin, cos) of a carrier phase (sn, cs) advanced by the angle of sin sd, cos cd."""
@@ -543,21 +559,14 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
     """
     w0 = cf[7]
     b0 = cf[3]
-    w9 = np.empty((3, 9))
-    Bw = np.empty((4, 6, 8))
-    Y = np.empty((9, 9))
-    L = np.zeros((9, 9))
+    w9, Bw, Y, L = block_scratch()
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
     cd = 1.0
     for k in range(t_ns.shape[0]):
         nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
-        hh = 0.5 * (seg / m)
-        if hh != hh_last:
-            sd = math.sin(w0 * hh)
-            cd = math.cos(w0 * hh)
-            hh_last = hh
+        sd, cd, hh_last = half_step_rotation(seg, m, w0, hh_last, sd, cd)
         for g in range(nseg):
             propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw, Y)
         bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out,
@@ -651,10 +660,7 @@ def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, 
     Pp[L, 9, 9], Sv[L] and the mode ps, pf, all carried in place from one block to the next."""
     w0 = cf[7]
     b0 = cf[3]
-    w9 = np.empty((3, 9))
-    Bw = np.empty((4, 6, 8))
-    Y = np.empty((9, 9))
-    L_ = np.zeros((9, 9))
+    w9, Bw, Y, L_ = block_scratch()
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
@@ -665,11 +671,7 @@ def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, 
     for k in range(t_ns.shape[0]):
         dt_ns = t_ns[k] - tstate[0]
         nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
-        hh = 0.5 * (seg / m)
-        if hh != hh_last:
-            sd = math.sin(w0 * hh)
-            cd = math.cos(w0 * hh)
-            hh_last = hh
+        sd, cd, hh_last = half_step_rotation(seg, m, w0, hh_last, sd, cd)
         tau0 = (tstate[0] - carrier_t0_ns) * 1e-9
         zk = z[k]
         Rk = R[k]
