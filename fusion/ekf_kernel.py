@@ -15,8 +15,11 @@ its flag and counts); ``store_row`` writes the row.
   the exact reference of the fast one;
 - ``ekf_run``: the same filter with the propagation in block form
   (``propagate_block``, below), the one SeedEKF runs;
-- ``ekf_run_many``: ``ekf_run`` over independent filters, spread over the
-  threads by ``numba.prange``.
+- ``ekf_run_periodic``: ``ekf_run`` with the periodic steady-state gain once
+  converged (engine "numba-periodic", below).
+
+The three release the GIL (``nogil=True``): fusion.ekf.run_ekf_many filters
+independent series on several OS threads side by side.
 """
 
 from __future__ import annotations
@@ -282,7 +285,7 @@ def propagate_dense(x, P, tau0, seg, m, cf, w9, W):
     add_half_w(P, hs, cf)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
                   inv_S, out, states_out, store_states, check_spd):
     """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
@@ -459,6 +462,22 @@ def cov_block(P, B, seg, cf, Y):
     add_half_w(P, hs, cf)
 
 
+@numba.njit(cache=True, inline="always")
+def block_scratch():
+    """The block kernels' scratch, allocated once per call: w9[3, 9], Bw[4, 6, 8], Y[9, 9], L[9, 9]."""
+    return np.empty((3, 9)), np.empty((4, 6, 8)), np.empty((9, 9)), np.zeros((9, 9))
+
+
+@numba.njit(cache=True, inline="always")
+def half_step_rotation(seg, m, w0, hh_last, sd, cd):
+    """(sd, cd, hh): sin and cos of w0·h/2 for the sub-step h = seg/m, computed again only when h/2
+    differs from hh_last (the last one's, whose sin and cos are sd, cd)."""
+    hh = 0.5 * (seg / m)
+    if hh != hh_last:
+        return math.sin(w0 * hh), math.cos(w0 * hh), hh
+    return sd, cd, hh_last
+
+
 @numba.njit(cache=True, inline="always", fastmath=FMA)
 def rotate(sn, cs, sd, cd):
     """(sin, cos) of a carrier phase (sn, cs) advanced by the angle of sin sd, cos cd."""
@@ -529,7 +548,7 @@ def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y):
     cov_block(P, B, seg, cf, Y)
 
 
-@numba.njit(cache=True, fastmath=FMA)
+@numba.njit(cache=True, nogil=True, fastmath=FMA)
 def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
             inv_S, out, states_out, store_states, check_spd):
     """Filter one block of samples; x, P, tstate[0], counts carry the state in place.
@@ -540,37 +559,19 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
     """
     w0 = cf[7]
     b0 = cf[3]
-    w9 = np.empty((3, 9))
-    Bw = np.empty((4, 6, 8))
-    Y = np.empty((9, 9))
-    L = np.zeros((9, 9))
+    w9, Bw, Y, L = block_scratch()
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
     cd = 1.0
     for k in range(t_ns.shape[0]):
         nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
-        hh = 0.5 * (seg / m)
-        if hh != hh_last:
-            sd = math.sin(w0 * hh)
-            cd = math.cos(w0 * hh)
-            hh_last = hh
+        sd, cd, hh_last = half_step_rotation(seg, m, w0, hh_last, sd, cd)
         for g in range(nseg):
             propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw, Y)
         bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out,
                               store_states, check_spd)
     return bad_spd
-
-
-@numba.njit(cache=True, parallel=True)
-def ekf_run_many(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
-                 inv_S, out):
-    """Independent filters f = 0..F-1 (rows of every argument), spread over the threads."""
-    nf = z.shape[0]
-    states = np.empty((0, 9))
-    for f in numba.prange(nf):
-        ekf_run(t_ns[f], z[f], R[f], x[f], P[f], tstate[f], counts[f], cf, h_nom_ns, period_ns,
-                gap_factor, carrier_t0_ns, inv_S, out[f], states, False, False)
 
 
 # ---------------------------------------------------------------------------
@@ -650,7 +651,7 @@ def gain_change(P, Sv, Kt):
     return d
 
 
-@numba.njit(cache=True, fastmath=FMA)
+@numba.njit(cache=True, nogil=True, fastmath=FMA)
 def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_factor, carrier_t0_ns,
                      inv_S, out, states_out, store_states, check_spd, L, tol, nis_max, refresh,
                      Kt, Pm, Pp, Sv, ps, pf):
@@ -659,10 +660,7 @@ def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, 
     Pp[L, 9, 9], Sv[L] and the mode ps, pf, all carried in place from one block to the next."""
     w0 = cf[7]
     b0 = cf[3]
-    w9 = np.empty((3, 9))
-    Bw = np.empty((4, 6, 8))
-    Y = np.empty((9, 9))
-    L_ = np.zeros((9, 9))
+    w9, Bw, Y, L_ = block_scratch()
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
@@ -673,11 +671,7 @@ def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, 
     for k in range(t_ns.shape[0]):
         dt_ns = t_ns[k] - tstate[0]
         nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
-        hh = 0.5 * (seg / m)
-        if hh != hh_last:
-            sd = math.sin(w0 * hh)
-            cd = math.cos(w0 * hh)
-            hh_last = hh
+        sd, cd, hh_last = half_step_rotation(seg, m, w0, hh_last, sd, cd)
         tau0 = (tstate[0] - carrier_t0_ns) * 1e-9
         zk = z[k]
         Rk = R[k]
