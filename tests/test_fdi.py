@@ -360,6 +360,9 @@ def test_fuse_reports_each_channels_exclusions_and_the_delay_against_the_injecte
     assert code in (0, None), err
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert rep["fdi"] == fdi
+    import jsonschema
+
+    jsonschema.validate(rep, json.loads((ROOT / "docs" / "report-schema.json").read_text()))
     from matplotlib.image import imread
 
     px = np.round(imread(tmp_path / "rep" / "fdi_mask.png")[:, :, :3] * 255).astype(int)
