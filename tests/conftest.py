@@ -1,10 +1,10 @@
 """Fixtures shared by several test files, and how `make test` spreads the files over two workers.
 
-`make test` runs pytest-xdist with ``--dist loadgroup``: every test carries the
-group of its file, so a file runs on one worker (its module fixtures are built
-once) and files whose tests share a session fixture are one group (the fixture
-is built once). The groups that take longest go out first, so no long file is
-left alone at the end.
+`make test` runs pytest-xdist with ``--dist loadfile --no-loadscope-reorder``:
+a file runs on one worker (its module fixtures are built once), files whose
+tests share a session fixture are sent to the same worker (the fixture is built
+once: the scheduler below), and the groups that take longest go out first, so
+no long file is left alone at the end.
 """
 
 from __future__ import annotations
@@ -34,17 +34,34 @@ def xdist_group_of(path: str) -> str:
     return SHARED_GROUPS.get(name, name)
 
 
-@pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(config, items):
-    """Under ``--dist loadgroup``: each test in its file's group, the long groups first.
+class _FileGroups:
+    """The xdist scheduler of ``--dist loadfile``, with the files of SHARED_GROUPS as one unit each."""
 
-    Runs before xdist's own hook, which appends the group to each test's id."""
-    if not getattr(config.option, "loadgroup", False):  # set on the workers of --dist loadgroup
+    @staticmethod
+    def pytest_xdist_make_scheduler(config, log):
+        if config.getvalue("dist") != "loadfile":
+            return None
+        from xdist.scheduler import LoadFileScheduling
+
+        class FileGroupScheduling(LoadFileScheduling):
+            def _split_scope(self, nodeid: str) -> str:
+                return xdist_group_of(nodeid.split("::", 1)[0])
+
+        return FileGroupScheduling(config, log)
+
+
+def pytest_configure(config):
+    if config.pluginmanager.hasplugin("xdist"):  # its hook exists only with pytest-xdist installed
+        config.pluginmanager.register(_FileGroups(), "gyrobench-file-groups")
+
+
+def pytest_collection_modifyitems(config, items):
+    """On an xdist worker: the long groups first (a stable sort keeps the order within a file).
+
+    Every worker sorts alike, so the collections the scheduler compares stay equal."""
+    if not hasattr(config, "workerinput"):
         return
     rank = {g: i for i, g in enumerate(LONG_FIRST)}
-    for item in items:
-        item.add_marker(pytest.mark.xdist_group(xdist_group_of(str(item.path))))
-    # a stable sort: the order within a file stays
     items.sort(key=lambda item: rank.get(xdist_group_of(str(item.path)), len(rank)))
 
 
