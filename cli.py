@@ -19,8 +19,8 @@ from hil.console import duration as _duration, json_option as _json_option, out_
 from hil.console import print_json as _print_json, run, speed as _speed, topic_option as _topic_option
 from hil.console import check_junit_option as _check_junit_option, echo_lines as _echo_lines
 from hil.console import int_list as _int_list, overload_option as _overload_option, scan_options as _scan_options
-from hil.console import spec_failed as _spec_failed
-from hil.console import force_option as _force_option
+from hil.console import force_option as _force_option, spec_failed as _spec_failed, spec_options as _spec_options
+from hil.console import accel_options as _accel_options, fdi_option as _fdi_option, live_options as _live_options
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -155,9 +155,7 @@ def export_cmd(run: str, out: str, fmt, array, units, channels, devices, average
 @click.option("--to", "t_to", default=None, callback=_duration, help="End after the log start.")
 @click.option("--format", "fmt", type=click.Choice(["ndjson", "csv"]), default=None,
               help="Stream the samples to stdout: one JSON object or CSV row per sample (docs/csv-format.md).")
-@click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
-              help="Serve the blocks to Foxglove on a WebSocket (default 127.0.0.1:8765; docs/live.md).")
-@click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
+@_live_options("Serve the blocks to Foxglove on a WebSocket (default 127.0.0.1:8765; docs/live.md).")
 @click.option("--live-wait", default=None, callback=_duration,
               help="With --live: wait up to this long for a client to subscribe before streaming.")
 @_json_option("Print a JSON summary.")
@@ -189,8 +187,7 @@ def replay(run: str, speed: float, as_fast: bool, array, channels, t_from, t_to,
 @click.option("--plot", "plot_dir", default=None, type=click.Path(file_okay=False),
               help="Draw estimates against the truth (and EKF states against true states) here.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary (docs/fusion.md).")
-@click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
-              help="Fault detection and isolation of channels (docs/fdi.md).")
+@_fdi_option("Fault detection and isolation of channels (docs/fdi.md).")
 @_topic_option
 def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, stamp, as_array, fdi) -> None:
     """Fuse a log's arrays with one method; estimates and their variance go to OUT.mcap."""
@@ -205,26 +202,19 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @click.argument("run", metavar="RUN.mcap", type=click.Path())
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Report folder.")
 @_force_option("out_dir", "junit_path", inputs=("run", "spec_path"))
-@click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
-              help="SPEC.toml with limits per coefficient and channel (docs/report-schema.md); failures exit 1.")
+@_spec_options("SPEC.toml with limits per coefficient and channel (docs/report-schema.md); failures exit 1.")
 @click.option("--array", default=None, help="Array to report on (needed if the log has several).")
 @click.option("--fused", "fused_method", default=None,
               help="Method of the fused series (default: the first found in the log).")
 @click.option("--method", "coeff_method", type=click.Choice(["fit", "slope"]), default="slope", show_default=True,
               help="How coefficients are read from the Allan curve: slope = regions the curve shows (IEEE 952), fit = five-term cross-check.")
 @click.option("--draws", type=click.IntRange(1, 10_000), default=3, show_default=True, help="Random subsets per k for the improvement.")
-@click.option("--workers", type=click.IntRange(1, 256), default=None,
-              help="Threads the series are computed on (default: one per core; the numbers do not change).")
+@click.option("--workers", type=click.IntRange(1, 256), default=None, help="Threads (default: one per core; same numbers).")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
-@click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
-              help="Also write the spec's checks as JUnit XML (needs --spec; docs/ci.md).")
-@click.option("--accel-noise-density", type=float, default=None,
-              help="Kalibr imu.yaml: accelerometer_noise_density, m/s²/√Hz (the log has no accelerometer).")
-@click.option("--accel-random-walk", type=float, default=None,
-              help="Kalibr imu.yaml: accelerometer_random_walk, m/s³/√Hz (docs/ros2.md).")
+@_accel_options
 @_topic_option
 def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, workers, as_json, junit_path,
-           topics, stamp, as_array, accel_noise_density=None, accel_random_walk=None) -> None:
+           topics, stamp, as_array, accel=None) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec.
 
     RUN may be a folder of logs: one report per log in OUT/<log>/ and the fleet table OUT/fleet.*."""
@@ -242,11 +232,8 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, wo
     else:
         rep, files, failures = run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
                                           topics=topics, stamp=stamp, as_array=as_array, junit_path=junit_path,
-                                          progress=False if as_json else None, workers=workers,
-                                          accel={"accel_noise_density": accel_noise_density,
-                                                 "accel_random_walk": accel_random_walk})
-        for line in rep.get("kalibr", {}).get("messages", []):
-            click.echo(f"hil: {line}", err=True)
+                                          progress=False if as_json else None, workers=workers, accel=accel)
+        _echo_lines((f"hil: {m}" for m in rep.get("kalibr", {}).get("messages", [])), err=True)
         lines = report_lines(rep, files)
     click.echo(Path(files["json"]).read_text().rstrip()) if as_json else _echo_lines(lines)
     _spec_failed(failures, spec_path)
@@ -267,10 +254,7 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, wo
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @_force_option("out_dir", "junit_path", inputs=("scenario", "spec_path"))
 @click.option("--json", "as_json", is_flag=True, help="Print sweep.json to stdout.")
-@click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False),
-              help="SPEC.toml of MSE limits per method and N (docs/ci.md); failures exit 1.")
-@click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
-              help="Also write the spec's checks as JUnit XML (needs --spec).")
+@_spec_options("SPEC.toml of MSE limits per method and N (docs/ci.md); failures exit 1.")
 def sweep(scenario, ns, runs, duration, methods, rho, seed, workers, dask_addr, out_dir, as_json, spec_path,
           junit_path) -> None:
     """MSE against N for every fusion method, with 95 % confidence intervals."""
@@ -317,13 +301,10 @@ def emulate_serial(config: str, link: str | None, as_json: bool) -> None:
                    "(default: [emulation].clock; hardware and serial arrays are always real).")
 @click.option("--fuse", "fuse_method", default=None,
               help="Fuse online with this method (average, ivw, ekf, ratekf, raw); estimates go to the log.")
-@click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:PORT]",
-              help="Serve decimated rates, average, estimates and events to Foxglove (default 127.0.0.1:8765).")
-@click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")
+@_live_options("Serve decimated rates, average, estimates and events to Foxglove (default 127.0.0.1:8765).")
 @_overload_option
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
-@click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True,
-              help="With --fuse: fault detection and isolation, [fdi] of the config (docs/fdi.md).")
+@_fdi_option("With --fuse: fault detection and isolation, [fdi] of the config (docs/fdi.md).")
 def record(config: str, duration: float | None, out: str, ports: tuple, reconnect: bool, clock_kind: str | None,
            fuse_method: str | None, as_json: bool, live: str | None = None, live_allow_remote: bool = False,
            allow_overload: bool = False, fdi: str = "on") -> None:
@@ -393,13 +374,11 @@ def doctor(root: str | None, no_scan: bool, as_json: bool) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def warm(as_json: bool) -> None:
     """Compile every numba kernel now (do it once after install, or in a CI image)."""
-    from drivers.warm import warm_all
+    from drivers.warm import warm_all, warm_line
     from fusion.warm import kernel_files, warm as warm_fusion
 
     res = warm_all(kernel_files(), warm_fusion)
-    _print_json(res) if as_json else click.echo(
-        f"kernels {'compiled' if res['compiled'] else 'loaded from the cache'} in {res['seconds']:.1f} s "
-        f"({', '.join(res['cache_dirs'])})")
+    _print_json(res) if as_json else click.echo(warm_line(res))
 
 
 def _live_view(address: str | None, allow_remote: bool):

@@ -18,7 +18,7 @@ import hil.errormodel as _errormodel_module
 import hil.model as _model_module
 from hil.numbacache import announce, cache_dir_of
 
-__all__ = ["bench_kernel_files", "warm_all", "warm_bench", "warm_decoders", "warm_models"]
+__all__ = ["bench_kernel_files", "warm_all", "warm_line", "warm_bench", "warm_decoders", "warm_models"]
 
 
 def _file(module) -> str:
@@ -86,3 +86,9 @@ def warm_all(also_files=(), also: Callable[[], None] | None = None) -> dict:
     took = time.monotonic() - t0
     return {"version": 1, "compiled": compiled, "seconds": round(took, 3),
             "cache_dirs": sorted({str(cache_dir_of(f)) for f in files})}
+
+
+def warm_line(res: dict) -> str:
+    """What ``hil warm`` prints: compiled or loaded, how long, where the cache is."""
+    return (f"kernels {'compiled' if res['compiled'] else 'loaded from the cache'} in {res['seconds']:.1f} s "
+            f"({', '.join(res['cache_dirs'])})")

@@ -7,6 +7,8 @@ stays fast: cli.py imports it at the top.
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import math
 import sys
@@ -15,7 +17,7 @@ import warnings
 import click
 
 from hil.errors import BadInput, HilError, SpecFailed
-from hil.paths import DISK_ERRNOS, distinct_output, strict_json
+from hil.paths import DISK_ERRNOS, distinct_output, refuse_existing, strict_json
 from hil.units import parse_duration
 
 #: Range of ``replay --speed``: slower than 1/1000 or faster than 1e6 × real time is
@@ -44,16 +46,11 @@ def force_option(*outputs: str, inputs: tuple[str, ...] = ()):
     one of the ``inputs`` parameters' files is refused (even with ``--force``), then an
     existing output that holds data is refused without ``--force`` (hil.paths, exit 2).
     A command with a ``force`` parameter is given the flag too."""
-    import functools
-    import inspect
-
     def decorate(f):
         takes_force = "force" in inspect.signature(f).parameters   # e.g. to replace a bag's files
 
         @functools.wraps(f)
         def checked(*args, force: bool = False, **kwargs):
-            from hil.paths import distinct_output, refuse_existing
-
             outs = [kwargs.get(name) for name in outputs]
             for out in outs:
                 if out is not None:
@@ -107,6 +104,43 @@ def overload_option(f):
                         help="Accept an I2C bus over 100 % load (its FIFOs overflow, counted as events).")(f)
 
 
+def spec_options(spec_help: str):
+    """``--spec SPEC.toml`` (limits; failures exit 1) and ``--junit FILE.xml`` (the checks as JUnit XML)."""
+    def decorate(f):
+        f = click.option("--junit", "junit_path", default=None, type=click.Path(dir_okay=False),
+                         help="Also write the spec's checks as JUnit XML (needs --spec; docs/ci.md).")(f)
+        return click.option("--spec", "spec_path", default=None, type=click.Path(dir_okay=False), help=spec_help)(f)
+    return decorate
+
+
+def live_options(live_help: str):
+    """``--live [HOST:PORT]`` (Foxglove WebSocket, loopback by default) and ``--live-allow-remote``."""
+    def decorate(f):
+        f = click.option("--live-allow-remote", is_flag=True, help="Allow --live on a non-loopback address.")(f)
+        return click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None,
+                            metavar="[HOST:PORT]", help=live_help)(f)
+    return decorate
+
+
+def accel_options(f):
+    """``--accel-noise-density`` / ``--accel-random-walk``: the Kalibr accelerometer values, passed on as
+    ``accel`` (a dict of both) to the command."""
+    @functools.wraps(f)
+    def packed(*args, accel_noise_density=None, accel_random_walk=None, **kwargs):
+        return f(*args, accel={"accel_noise_density": accel_noise_density,
+                               "accel_random_walk": accel_random_walk}, **kwargs)
+
+    f = click.option("--accel-random-walk", type=float, default=None,
+                     help="Kalibr imu.yaml: accelerometer_random_walk, m/s³/√Hz (docs/ros2.md).")(packed)
+    return click.option("--accel-noise-density", type=float, default=None,
+                        help="Kalibr imu.yaml: accelerometer_noise_density, m/s²/√Hz (the log has no accelerometer).")(f)
+
+
+def fdi_option(fdi_help: str):
+    """``--fdi on|off`` (default on): fault detection and isolation (docs/fdi.md)."""
+    return click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True, help=fdi_help)
+
+
 def scan_options(f):
     """``--bus N`` / ``--emulate CONFIG``: the buses ``hil scan`` and ``hil init`` probe."""
     f = click.option("--emulate", "emulate", default=None, type=click.Path(dir_okay=False),
@@ -134,10 +168,10 @@ def spec_failed(failures: list[dict], spec_path) -> None:
     raise SpecFailed(f"{len(failures)} spec limit(s) failed ({spec_path})")
 
 
-def echo_lines(lines) -> None:
-    """Print each line of an iterable."""
+def echo_lines(lines, err: bool = False) -> None:
+    """Print each line of an iterable (on stderr with ``err``)."""
     for line in lines:
-        click.echo(line)
+        click.echo(line, err=err)
 
 
 def output_arg(argv) -> str | None:
@@ -200,6 +234,7 @@ def run(group: click.Group, argv: list[str] | None = None) -> int:
     return code
 
 
-__all__ = ["SPEED_RANGE", "check_junit_option", "duration", "echo_lines", "force_option", "int_list", "json_option",
-           "one_line", "out_option", "output_arg", "overload_option", "print_json", "run", "scan_options", "spec_failed",
-           "speed", "topic_option"]
+__all__ = ["SPEED_RANGE", "accel_options", "check_junit_option", "duration", "echo_lines", "fdi_option",
+           "force_option", "int_list", "json_option", "live_options", "one_line", "out_option", "output_arg",
+           "overload_option", "print_json", "run", "scan_options", "spec_failed", "spec_options", "speed",
+           "topic_option"]
