@@ -130,10 +130,10 @@ def accel_options(f):
         return f(*args, accel={"accel_noise_density": accel_noise_density,
                                "accel_random_walk": accel_random_walk}, **kwargs)
 
-    f = click.option("--accel-random-walk", type=float, default=None,
-                     help="Kalibr imu.yaml: accelerometer_random_walk, m/s³/√Hz (docs/ros2.md).")(packed)
+    cmd = click.option("--accel-random-walk", type=float, default=None,
+                       help="Kalibr imu.yaml: accelerometer_random_walk, m/s³/√Hz (docs/ros2.md).")(packed)
     return click.option("--accel-noise-density", type=float, default=None,
-                        help="Kalibr imu.yaml: accelerometer_noise_density, m/s²/√Hz (the log has no accelerometer).")(f)
+                        help="Kalibr imu.yaml: accelerometer_noise_density, m/s²/√Hz (the log has no accelerometer).")(cmd)
 
 
 def fdi_option(fdi_help: str):

@@ -336,12 +336,12 @@ def test_generated_scenario_value(bench, tmp_path, text):
 # -- a disk that fills up in the folder writers and in the middle of a log ---------------
 
 @pytest.mark.parametrize("args,folder,victim,kept", [
-    (["report", "e.mcap", "-o", "rep"], "rep", "report.json", ["coefficients.csv", "allan.csv"]),
+    (["report", "e.mcap", "-o", "rep", "--force"], "rep", "report.json", ["coefficients.csv", "allan.csv"]),
 ], ids=["report"])
 def test_a_full_disk_in_a_folder_writer_names_the_file(bench, args, folder, victim, kept):
     out = bench / folder
     out.mkdir()
-    os.symlink("/dev/full", out / victim)  # that one file lands on a full disk
+    os.symlink("/dev/full", out / victim)  # that one file lands on a full disk (--force: the folder exists)
     try:
         code, _, err = run_cli(args, bench)
         lines = err.strip().splitlines()
