@@ -658,6 +658,7 @@ def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, 
     """ekf_run with the periodic steady-state gain (above); the same arguments, then the cycle
     length L (0: never lock), tol, nis_max, refresh, the tables Kt[L, 9], Pm[L, 9, 9],
     Pp[L, 9, 9], Sv[L] and the mode ps, pf, all carried in place from one block to the next."""
+    # the locals of ekf_run, set up the same way (a numba kernel shares no set-up code with another)
     w0 = cf[7]
     b0 = cf[3]
     w9, Bw, Y, L_ = block_scratch()

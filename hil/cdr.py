@@ -413,11 +413,7 @@ def _channel_names(r: "CdrReader") -> tuple[str, ...]:
 def decode_sample_block(data) -> StoredSamples:
     """Decode a ``gyrobench_msgs/msg/SampleBlock`` (arrays are read-only views)."""
     r = CdrReader(data)
-    r.stamp()
-    r.string()
-    array = r.string()
-    channels = _channel_names(r)
-    units = r.string()
+    array, channels, units = _block_header(r)
     n, c = r.u32(), r.u32()
     if c != len(channels):
         raise CdrError(f"n_channels={c} but {len(channels)} channel names")
@@ -435,12 +431,16 @@ def sample_block_header(data) -> tuple[str, tuple[str, ...], str, int]:
     """(array, channel names, units, rows) of a ``SampleBlock`` message, read from its
     header only (the arrays that follow are not touched)."""
     r = CdrReader(data)
+    return (*_block_header(r), r.u32())
+
+
+def _block_header(r: CdrReader) -> tuple[str, tuple[str, ...], str]:
+    """Read a SampleBlock's header up to its row count: (array, channel names, units)."""
     r.stamp()
-    r.string()
+    r.string()  # frame_id
     array = r.string()
     channels = _channel_names(r)
-    units = r.string()
-    return array, channels, units, r.u32()
+    return array, channels, r.string()
 
 
 def decode_rate_block(data, recv_ns: int = 0) -> RateBlock:
