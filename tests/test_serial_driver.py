@@ -646,7 +646,13 @@ def test_backlog_from_before_the_start_is_not_logged_as_new(tmp_path):
           f"{src.bytes_before_start} bytes dropped unread; mapped - true: "
           f"{err_ms.min():.2f} .. {err_ms.max():.2f} ms; first row sampled at "
           f"{true_ns[0] / 1e6:.2f} ms")
-    assert k["rows_early"] > 0.5 * c.rate  # the buffered second, dropped as early
+    # the buffered second is dropped: as early rows, or unread (what the port held at the
+    # open; more of it the slower the host). A frame is at most one COBS byte per 254
+    # longer than this one, so the unread rows are counted from below
+    wire = len(encode_frame(0, 0, np.zeros((c.rows, c.channels), np.int16)))
+    unread_rows = src.bytes_before_start // (wire + wire // 254 + 1) * c.rows
+    assert k["rows_early"] + unread_rows > 0.5 * c.rate
+    assert k["rows_early"] > 0  # and the burst read after the open is dropped too
     # each row is stamped when it was sampled, up to the link's latency (a few ms; tens
     # on a loaded host), never the second it waited: so the first logged row was
     # sampled after the start, less that latency
