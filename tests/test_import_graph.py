@@ -382,3 +382,14 @@ def test_the_design_map_is_the_tree(project):
         if top not in may:
             bad.append(f"{path}:{e.line}: imports {e.target}; docs/DESIGN.md says it may import {', '.join(sorted(may)) or 'nothing of the project'}")
     assert not bad, "\n".join(bad)
+
+
+def test_the_cli_is_thin():
+    """cli.py holds option parsing, one call into the library and printing per
+    command (issue 14): at most 400 lines, and no command body longer than 30
+    lines — a longer one is pipeline logic that belongs in a library module."""
+    text = (ROOT / "cli.py").read_text()
+    assert len(text.splitlines()) <= 400
+    bodies = {node.name: node.end_lineno - node.body[0].lineno + 1
+              for node in ast.walk(ast.parse(text)) if isinstance(node, ast.FunctionDef)}
+    assert bodies and max(bodies.values()) <= 30, sorted(bodies.items(), key=lambda kv: kv[1])[-3:]
