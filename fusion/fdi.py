@@ -75,6 +75,9 @@ _MAD_SCALE = 1.482602218505602
 _OVERSHOOT = 1.166
 #: Block length (rows) of the long-run variance factor κ at calibration.
 _KAPPA_BLOCK = 32
+#: Rows between a consensus and the one that instruments it in the scale-difference fit (≥ the
+#: noise's correlation time: a chip's low-pass filter; docs/fdi.md §2).
+_LAG = 32
 #: Trimming radius (MAD-sigmas) of the calibration's residual spread.
 _TRIM = 6.0
 
@@ -208,7 +211,7 @@ def repeat_run(p_repeat: float, p_fa: float) -> int:
 class Thresholds:
     """Calibrated per-channel levels and the thresholds in samples and σ units."""
 
-    regression: np.ndarray  # float64[4, c] means of r, m, m², r·m (σ units) from the calibration
+    regression: np.ndarray  # float64[5, c] means of r, m_lag, m·m_lag, r·m_lag, m_lag² (σ units)
     offset_rows: np.ndarray  # int64[c] calibration rows behind them
     inv_sigma: np.ndarray  # float64[c] 1/σ of the residual
     kappa: np.ndarray  # float64[c] long-run variance factor (1 for white residuals)
@@ -246,12 +249,23 @@ def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.nd
     return y - cons, cons
 
 
-def _line(r: np.ndarray, m: np.ndarray) -> tuple[float, float]:
-    """Least-squares r ≈ a + ε·(m − mean m): (a, ε); ε = 0 when m does not vary."""
-    mc = m - m.mean()
-    vm = float(np.mean(mc * mc))
-    eps = float(np.mean(mc * (r - r.mean()))) / vm if vm > 0 else 0.0
-    return float(r.mean()), eps
+def _iv_line(r: np.ndarray, m: np.ndarray, m_lag: np.ndarray, sel: np.ndarray):
+    """r ≈ a + ε·(m − mean m_lag) over the rows ``sel`` (r, m in units of the residual's spread,
+    m_lag the consensus _LAG rows before, NaN where there was none): (a, ε, mean m_lag,
+    cov(m, m_lag), var(m_lag)), ε as the kernel takes it (:func:`fusion.fdi_kernel.scale_difference`)."""
+    from fusion.fdi_kernel import scale_difference
+
+    a = float(r[sel].mean())
+    pair = sel & np.isfinite(m_lag)
+    if pair.sum() < 8:
+        return a, 0.0, float(m[sel].mean()), 0.0, 0.0
+    rp, mp, ml = r[pair], m[pair], m_lag[pair]
+    mm = float(ml.mean())
+    lc = ml - mm
+    cm = float(np.mean((mp - mp.mean()) * lc))
+    vl = float(np.mean(lc * lc))
+    eps = scale_difference(float(np.mean((rp - rp.mean()) * lc)), cm, vl, int(pair.sum()))
+    return a, float(eps), mm, cm, vl
 
 
 def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, settings: FDISettings) -> Thresholds:
@@ -260,7 +274,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     c = y.shape[1]
     r, med = consensus_residuals(y, valid, groups)
     # running means of the kernel's regression of the residual on the consensus (σ units below)
-    a_r, a_m, a_mm, a_rm = np.zeros(c), np.zeros(c), np.zeros(c), np.zeros(c)
+    a_r, a_m, a_mm, a_rm, a_ll = np.zeros(c), np.zeros(c), np.zeros(c), np.zeros(c), np.zeros(c)
     rows = np.zeros(c, np.int64)
     sigma = np.full(c, np.nan)
     kappa_ch = np.full(c, np.nan)
@@ -273,22 +287,28 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
         rows[j] = col.size
         # offset and scale-factor difference against the consensus (a channel whose
         # scale differs by ε shows ε·Ω in its residual), fitted twice: on all rows,
-        # then on those within 6 MAD-sigmas of the first line (blind to spikes)
-        a, eps = _line(col, mcol)
-        dev = col - a - eps * (mcol - mcol.mean())
+        # then on those within 6 MAD-sigmas of the first line (blind to spikes); ε with
+        # the consensus _LAG rows before as the instrument, as the kernel goes on to learn it
+        lagged = np.full(r.shape[0], np.nan)
+        lagged[_LAG:] = med[:-_LAG, j]
+        mlag = lagged[fin]
+        s_pre = _MAD_SCALE * float(np.median(np.abs(col - np.median(col))))
+        s_pre = s_pre if s_pre > 0 else 1.0
+        a, eps, mm, cm, vl = _iv_line(col / s_pre, mcol / s_pre, mlag / s_pre, np.ones(col.size, bool))
+        dev = col - s_pre * (a + eps * (mcol / s_pre - mm))
         s0 = _MAD_SCALE * float(np.median(np.abs(dev - np.median(dev))))
         keep = np.abs(dev - np.median(dev)) <= _TRIM * s0 if s0 > 0 else np.ones(col.size, bool)
         if keep.sum() >= 8:
-            a, eps = _line(col[keep], mcol[keep])
-        dev = col - a - eps * (mcol - mcol[keep].mean())
+            a, eps, mm, cm, vl = _iv_line(col / s_pre, mcol / s_pre, mlag / s_pre, keep)
+        dev = col - s_pre * (a + eps * (mcol / s_pre - mm))
         # The residual against a median is not normal near 0 (the middle channels
         # set the median), so the MAD alone underestimates its spread; the RMS of
         # the samples within 6 MAD-sigmas is consistent and still blind to spikes.
         inner = dev[keep]
         sigma[j] = float(np.sqrt(np.mean(inner * inner))) if inner.size else 0.0
-        mm = float(mcol[keep].mean())
-        vm = float(np.var(mcol[keep]))
-        a_r[j], a_m[j], a_mm[j], a_rm[j] = a, mm, vm + mm * mm, a * mm + eps * vm
+        # the kernel's running means (of r, m_lag, m·m_lag, r·m_lag, m_lag²), here in raw units
+        a, mm, cm, vl = a * s_pre, mm * s_pre, cm * s_pre * s_pre, vl * s_pre * s_pre
+        a_r[j], a_m[j], a_mm[j], a_rm[j], a_ll[j] = a, mm, cm + mm * mm, a * mm + eps * cm, vl + mm * mm
         m = min(_KAPPA_BLOCK, col.size // 20)
         if m >= 2 and sigma[j] > 0:
             nb = col.size // m
@@ -300,7 +320,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     fallback = float(np.median(sigma[good])) if good.any() else 1.0
     sigma = np.where(good, sigma, fallback)
     inv = 1.0 / sigma
-    regression = np.stack([a_r * inv, a_m * inv, a_mm * inv * inv, a_rm * inv * inv])
+    regression = np.stack([a_r * inv, a_m * inv, a_mm * inv * inv, a_rm * inv * inv, a_ll * inv * inv])
     kappa = np.ones(c)
     excess = np.zeros(c)
     for g in groups:
@@ -394,7 +414,8 @@ class FDIMonitor:
         self.healthy = np.zeros(c, np.int64)
         self.cp = np.zeros(c)
         self.cn = np.zeros(c)
-        self.reg = np.zeros((4, c))  # running means of r, m, m², r·m (σ units)
+        self.reg = np.zeros((5, c))  # running means of r, m_lag, m·m_lag, r·m_lag, m_lag² (σ units)
+        self.lagbuf = np.full((c, _LAG), np.nan)  # the consensus of the last _LAG rows (σ units)
         self.offn = np.zeros(c, np.int64)
         self.rep = np.zeros(c, np.int64)
         self.last = np.full(c, np.nan)
@@ -433,10 +454,22 @@ class FDIMonitor:
                      1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,
                      float(self.settings.spike_k), int(self.settings.spike_count), th.spike_rows, th.noise_rows,
                      th.dead_rows, th.readmit_rows, th.ref_rows, th.arm_rows, self.row, self.excl, self.reason,
-                     self.healthy, self.cp, self.cn, self.reg, self.offn, self.rep, self.last, self.dead,
+                     self.healthy, self.cp, self.cn, self.reg, self.offn, self.lagbuf, self.rep, self.last,
+                     self.dead,
                      self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
         self.row += n
         return mask, (self._decisions(mask, before, t_ns) if changes else [])
+
+    def scale_differences(self) -> np.ndarray:
+        """Each channel's scale difference ε against the consensus as the step test uses it now
+        (0 where it is not seen beyond its standard error; docs/fdi.md §2)."""
+        from fusion.fdi_kernel import scale_difference
+
+        r = self.reg
+        return np.array([scale_difference(r[3, c] - r[0, c] * r[1, c], r[2, c] - r[1, c] * r[1, c],
+                                          r[4, c] - r[1, c] * r[1, c],
+                                          min(int(self.offn[c]), self.thresholds.ref_rows if self.thresholds else 1))
+                         for c in range(len(self.channels))])
 
     def _decisions(self, mask: np.ndarray, before: np.ndarray, t_ns: np.ndarray) -> list[Decision]:
         ex = (mask & EXCLUDED) != 0

@@ -65,6 +65,21 @@ def _leave_one_out(v, member, m, below, mid, above):
 
 
 @njit(cache=True)
+def scale_difference(cov_rl, cov_ml, var_l, n):
+    """ε = cov(r, m_lag)/cov(m, m_lag) of a unit-variance residual r on the consensus m with the
+    consensus of some rows before (m_lag) as the instrument, over n rows. 0 unless a common rate
+    dominates the consensus (cov(m, m_lag) ≥ var(m_lag)/2: without one the instrument is weak
+    and ε·Ω is below the noise anyway) and ε stands beyond 3 of its standard errors
+    √var(m_lag)/(√n·cov(m, m_lag)) (docs/fdi.md §2)."""
+    if var_l <= 0.0 or cov_ml < 0.5 * var_l:
+        return 0.0
+    eps = cov_rl / cov_ml
+    if eps * eps * n * cov_ml * cov_ml < 9.0 * var_l:
+        return 0.0
+    return eps
+
+
+@njit(cache=True)
 def row_consensus(y, k, valid, excl, gidx, g0, g1, scratch, cons):
     """Each channel's consensus in row k of the group gidx[g0:g1]: the median of the other valid
     channels in use (of all valid ones when fewer than 3 are in use); NaN without 3 of them."""
@@ -112,8 +127,8 @@ def consensus(y, valid, gidx, gstart):
 @njit(cache=True)
 def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi,
             noise_lo, nu, h, spike_k, spike_count, spike_rows, noise_rows, dead_rows, readmit_rows,
-            ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, reg, offn, rep, last, dead, ring,
-            ringpos, ws, ws2, wn, noise_flag, stats, mask):
+            ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, reg, offn, lagbuf, rep, last, dead,
+            ring, ringpos, ws, ws2, wn, noise_flag, stats, mask):
     """Monitor the rows of a block; returns the number of exclusions and re-admissions in it."""
     n = y.shape[0]
     ng = gstart.shape[0] - 1
@@ -146,18 +161,21 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                     last[c] = y[k, c]
                 if rep[c] + 1 >= stuck_run[c]:
                     alarm |= 2
+                lagpos = row % lagbuf.shape[1]
+                ml = lagbuf[c, lagpos]  # the consensus of this channel lag rows ago (σ units), or NaN
+                lagbuf[c, lagpos] = np.nan
                 if ok and have:  # (a valid sample of a row with a consensus has one)
                     # residual against the consensus, less the channel's learnt offset and
-                    # scale difference: r ≈ a_r + ε·(m − a_m), ε = cov(r, m)/var(m)
+                    # scale difference: r ≈ a_r + ε·(m − a_m). ε = cov(r, m_lag)/cov(m, m_lag)
+                    # with the consensus of lag rows before as the instrument: the consensus of
+                    # this row carries the other channels' noise, which enters r with the
+                    # opposite sign, so a regression on it would find ε ≈ −var(noise)/var(m)
+                    # on a channel of no scale difference (docs/fdi.md §2)
                     sr = (y[k, c] - cons[c]) * inv_sigma[c]
                     ms = cons[c] * inv_sigma[c]
-                    vm = reg[2, c] - reg[1, c] * reg[1, c]
-                    eps = (reg[3, c] - reg[0, c] * reg[1, c]) / vm if vm > 1e-12 else 0.0
-                    # a scale difference not seen beyond 3 standard errors (1/√(n·var m) for a
-                    # unit residual) is left out: its estimation noise times Ω would be a slow
-                    # wave on the residual that the CUSUM integrates
-                    if eps * eps * min(offn[c], ref_rows) * vm < 9.0:
-                        eps = 0.0
+                    lagbuf[c, lagpos] = ms
+                    eps = scale_difference(reg[3, c] - reg[0, c] * reg[1, c], reg[2, c] - reg[1, c] * reg[1, c],
+                                           reg[4, c] - reg[1, c] * reg[1, c], min(offn[c], ref_rows))
                     s = sr - reg[0, c] - eps * (ms - reg[1, c])
                     if abs(s) > spike_k:
                         outlier = True
@@ -174,16 +192,17 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                             cn[c] = max(0.0, cn[c] - x - nu)
                             if not excl[c]:
                                 stats[c, 8] += 1  # an in-control row of the step test
-                        if not excl[c] and cp[c] < 0.25 * h and cn[c] < 0.25 * h:
+                        if not excl[c] and cp[c] < 0.25 * h and cn[c] < 0.25 * h and ml == ml:
                             # the channel's offset and scale against the consensus: running
                             # means, then exponential ones over ref_rows (frozen while excluded
                             # or while a CUSUM sum is up: a step is not learnt as offset)
                             offn[c] += 1
                             w = 1.0 / min(offn[c], ref_rows)
                             reg[0, c] += w * (sr - reg[0, c])
-                            reg[1, c] += w * (ms - reg[1, c])
-                            reg[2, c] += w * (ms * ms - reg[2, c])
-                            reg[3, c] += w * (sr * ms - reg[3, c])
+                            reg[1, c] += w * (ml - reg[1, c])
+                            reg[2, c] += w * (ms * ml - reg[2, c])
+                            reg[3, c] += w * (sr * ml - reg[3, c])
+                            reg[4, c] += w * (ml * ml - reg[4, c])
                         ws[c] += s
                         ws2[c] += s * s
                         wn[c] += 1

@@ -178,16 +178,36 @@ def test_false_alarm_rates_at_lowered_thresholds_match_the_documented_probabilit
     # CUSUM: two sides, each with in-control run length 1/p_step samples (Siegmund); counted
     # over the rows in which the test ran on an admitted channel (the kernel counts them: the
     # offset learning starts from the calibration rows, so it arms before step_arm of
-    # processed rows). The monitor learns each channel's offset as it goes (docs/fdi.md §3.4),
-    # which raises the rate above that of a CUSUM on a residual of known mean: measured 1.10×
-    # (a plain CUSUM on N(0, 1) at this ν and h: 0.985×), the bound below.
+    # processed rows). The documented rate must lie within the measured interval.
     f, *_ = stream("seed", 3.0, seed=9, fdi=lowered(p_step=1e-3, step_min=50.0, step_arm=1.0))
     st = f.fdi.stats
     rows, k = st[:, ST_STEP_ROWS].sum(), st[:, 6].sum()
     lo, hi = poisson_ci(k)
     print(f"step: {k} alarms in {rows} armed channel-rows, documented {2e-3 * rows:.0f}, "
           f"99.9 % interval of the measured mean {lo:.0f}–{hi:.0f}: ratio {k / (2e-3 * rows):.3f}")
-    assert lo <= 1.15 * 2e-3 * rows and 2e-3 * rows <= hi
+    assert lo <= 2e-3 * rows <= hi
+
+
+def test_scale_difference_is_learnt_without_the_consensus_noise_bias():
+    """A channel's scale difference ε against the consensus (docs/fdi.md §2): regressed on the
+    consensus of the same row, the residual (which holds the other channels' noise with the
+    opposite sign) gives ε ≈ −var(noise)/var(m) ≈ −0.01 on every channel with none; with the
+    consensus 32 rows before as the instrument ε is found where it is, and nowhere else."""
+    rng = np.random.default_rng(3)
+    n, rows = 16, 60_000
+    t = np.arange(rows) / FS
+    omega = 0.1 * np.sin(2 * np.pi * 10 * t)
+    scale = np.ones(n)
+    scale[3] = 1.01
+    y = omega[:, None] * scale + 0.02 * rng.standard_normal((rows, n))
+    f = Fuser("average", [f"g{i:02d}.z" for i in range(n)], sample_rate=FS, units="rad/s", fdi=True)
+    f.process(SampleBlock.from_values("syn", f.avg.channels, np.arange(1, rows + 1) * 50_000, y))
+    eps = f.fdi.scale_differences()
+    # the standard error of ε: noise/swing over √n rows, ≈ 0.0015 here
+    se = 0.02 * math.sqrt(1.1) / (0.1 / math.sqrt(2)) / math.sqrt(rows)
+    print(f"ε learnt: g03 {eps[3]:.4f} (true 0.0100), others within ±{np.abs(np.delete(eps, 3)).max():.4f}")
+    assert abs(eps[3] - 0.01) < 4 * se
+    assert np.all(np.abs(np.delete(eps, 3)) < 4 * se)
 
 
 def test_siegmund_run_length_is_that_of_a_simulated_cusum():
