@@ -54,7 +54,7 @@ import numpy as np
 
 from drivers.config import SERIAL_FAULT_KINDS, EmulationConf, SerialFault
 from drivers.serial import SerialConfig
-from drivers.serial_protocol import SampleFormat, encode_csv_line, encode_frame
+from drivers.serial_protocol import SampleFormat, encode_csv_line, encode_frames
 from hil.emulator import EmulatedArray
 from hil.paths import close_quietly
 
@@ -259,7 +259,8 @@ class EmulatedSerialDevice:
             encode_csv_line(0, 0, counts[0].astype(np.int64))
         else:
             dtype = np.float32 if cfg.fmt is SampleFormat.FLOAT32 else np.int32
-            encode_frame(0, 0, counts[: self.R].astype(dtype), cfg.fmt)
+            encode_frames(np.zeros(1, np.int64), np.zeros(1, np.int64), counts[: self.R].astype(dtype),
+                          self.R, cfg.fmt)
 
     def start(self) -> str:
         """Open the pty and stream from a background thread; return the path."""
@@ -460,14 +461,6 @@ class EmulatedSerialDevice:
         cfg = self.config
         R = self.R
         n = seq.shape[0]
-        frames = []
-        if cfg.mode == "csv":
-            for j in range(n):
-                frames.append(encode_csv_line(int(seq[j]), int(t_us[j]), samples[j]))
-        else:
-            for j in range(n):
-                frames.append(encode_frame(int(seq[j]), int(t_us[j]), samples[j * R:(j + 1) * R],
-                                           cfg.fmt))
         delim = 10 if cfg.mode == "csv" else 0
         # faults hitting this block: each hit lands on the frame due at or after it
         due = (k * R + R - 1) / self.rate_true
@@ -484,6 +477,15 @@ class EmulatedSerialDevice:
                     self.counters["garbage"] += 1
                 else:
                     edits.setdefault(j, []).append(f)
+        if cfg.mode == "csv":
+            frames = [encode_csv_line(int(seq[j]), int(t_us[j]), samples[j]) for j in range(n)]
+        else:
+            # every frame of the block in one kernel call; split only if a fault hits it
+            data, ends = encode_frames(seq, t_us, samples, R, cfg.fmt)
+            if not garbage and not edits:
+                return data, ends, True
+            starts = np.r_[0, ends[:-1]].tolist()
+            frames = [data[a:b] for a, b in zip(starts, ends.tolist())]
         pieces = []
         ends = np.empty(n, np.int64)
         pos = 0

@@ -53,6 +53,7 @@ __all__ = [
     "FrameDecoder",
     "CsvLineDecoder",
     "encode_frame",
+    "encode_frames",
     "encode_payload",
     "parse_payload",
     "cobs_encode",
@@ -321,6 +322,70 @@ def encode_frame(seq: int, t_us: int, samples: np.ndarray,
     values within range (:class:`BadInput` otherwise).
     """
     return cobs_encode(encode_payload(seq, t_us, samples, fmt)) + b"\x00"
+
+
+@numba.njit(cache=True, nogil=True)
+def _encode_frames_kernel(body, code, seq, t_us, channels, rows, tables, out, ends):
+    """Frames ``k`` = COBS(header + ``body[k]`` + CRC-32) + 0x00, one after another in ``out``.
+
+    The same bytes as :func:`encode_frame` frame by frame (docs/serial-protocol.md
+    §3: header ``<BBBBIIHH``, row-major little-endian samples, CRC-32 of both);
+    ``ends[k]``: offset after frame k's delimiter. Returns the bytes written."""
+    n, nbody = body.shape
+    plain = np.empty(HEADER_SIZE + nbody + CRC_SIZE, np.uint8)
+    plain[0] = MAGIC
+    plain[1] = VERSION
+    plain[2] = code
+    plain[3] = 0
+    plain[12] = channels & 0xFF
+    plain[13] = (channels >> 8) & 0xFF
+    plain[14] = rows & 0xFF
+    plain[15] = (rows >> 8) & 0xFF
+    o = 0
+    m = plain.shape[0] - CRC_SIZE
+    for k in range(n):
+        s = np.int64(seq[k]) & _U32
+        t = np.int64(t_us[k]) & _U32
+        for b in range(4):
+            plain[4 + b] = (s >> (8 * b)) & 0xFF
+            plain[8 + b] = (t >> (8 * b)) & 0xFF
+        plain[HEADER_SIZE:m] = body[k]
+        crc = _crc32_kernel(plain, 0, m, tables)
+        for b in range(4):
+            plain[m + b] = (crc >> (8 * b)) & 0xFF
+        o += _cobs_encode_kernel(plain, out[o:])
+        out[o] = 0
+        o += 1
+        ends[k] = o
+    return o
+
+
+def encode_frames(seq: np.ndarray, t_us: np.ndarray, samples: np.ndarray, rows: int,
+                  fmt: SampleFormat | int | str = SampleFormat.INT16) -> tuple[bytes, np.ndarray]:
+    """Many frames of ``rows`` rows at once: (their wire bytes, end offset of each frame).
+
+    ``samples`` is ``[n * rows, channels]``: frame k holds rows ``k*rows ..``,
+    with sequence number ``seq[k]`` and device time ``t_us[k]``. The bytes equal
+    ``b"".join(encode_frame(seq[k], t_us[k], samples[k*rows:(k+1)*rows], fmt))``
+    (that plain path is the reference; this one is a kernel, for streams)."""
+    fmt = SampleFormat.parse(fmt)
+    arr = _as_samples(samples, fmt)
+    seq = np.ascontiguousarray(seq, np.int64)
+    t_us = np.ascontiguousarray(t_us, np.int64)
+    n = seq.shape[0]
+    total, channels = arr.shape
+    if rows < 1 or rows > 0xFFFF or total != n * rows or t_us.shape[0] != n:
+        raise BadInput(f"samples shape {arr.shape}: not {n} frames of {rows} rows")
+    if fmt is SampleFormat.INT24:
+        body = arr.reshape(-1).view(np.uint8).reshape(-1, 4)[:, :3].reshape(n, -1)
+    else:
+        body = arr.view(np.uint8).reshape(n, -1)
+    plain = HEADER_SIZE + body.shape[1] + CRC_SIZE
+    out = np.empty(n * (plain + plain // 254 + 2), np.uint8)
+    ends = np.empty(n, np.int64)
+    used = _encode_frames_kernel(np.ascontiguousarray(body), int(fmt), seq, t_us, channels, rows,
+                                 _CRC_TABLES, out, ends)
+    return out[:used].tobytes(), ends
 
 
 def parse_payload(payload: bytes) -> tuple[FrameHeader, np.ndarray]:

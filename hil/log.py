@@ -50,6 +50,12 @@ DEFAULT_FLUSH_S = 0.5
 #: Messages held back for log-time order beyond this many bytes are written at once
 #: (a topic that stopped must not make the writer buffer the others without bound).
 MAX_HELD_BYTES = 16 << 20
+#: zstd level of the log's chunks. Level 1, not zstd's default 3: on sample blocks
+#: (float64 values + int32 raw counts of noisy gyros) it compresses 3x faster (200 vs
+#: 64 MB/s of CPU) for a ratio only 1 % worse (2.41 vs 2.44), and a live recording
+#: of 16 ch x 20 kHz writes 4.5 MB/s of it on a host that may be busy
+#: (benchmarks/bench_record_load.py cost). Every zstd reader decodes every level.
+ZSTD_LEVEL = 1
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -129,7 +135,7 @@ class LogWriter:
                  attachments: Iterable[tuple] = (), block_ns: int = DEFAULT_BLOCK_NS,
                  min_block_rows: int = MIN_BLOCK_ROWS,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, flush_s: float = DEFAULT_FLUSH_S,
-                 autoflush: bool = True, compression: str = "zstd", level: int = 3):
+                 autoflush: bool = True, compression: str = "zstd", level: int = ZSTD_LEVEL):
         if block_ns <= 0:
             raise ValueError("block_ns must be positive")
         self.path = str(path)

@@ -9,6 +9,7 @@ C encoder printed in the doc, compiled with the system C compiler.
 from __future__ import annotations
 
 import ast
+import contextlib
 import re
 import shutil
 import struct
@@ -31,6 +32,7 @@ from drivers.serial_protocol import (
     csv_header_line,
     encode_csv_line,
     encode_frame,
+    encode_frames,
     encode_payload,
     max_frame_size,
     parse_payload,
@@ -428,6 +430,38 @@ def test_encoder_rejects_bad_samples():
         encode_frame(0, 0, np.array([[1]]), "int8")
     with pytest.raises(BadInput):
         FrameDecoder(0, "int16")
+
+
+@pytest.mark.parametrize("fmt", list(SampleFormat))
+def test_bulk_encoder_equals_the_frame_by_frame_path(fmt):
+    """encode_frames (one kernel call for a block) gives the bytes of encode_frame per frame,
+    whose CRC is zlib's and header struct's: every format, extreme values, wrapping seq/t_us,
+    zero bytes in the body (COBS) and a body over 254 bytes (COBS's long blocks)."""
+    rng = np.random.default_rng(int(fmt))
+    n, rows, channels = 9, 20, 16
+    if fmt is SampleFormat.FLOAT32:
+        s = rng.normal(size=(n * rows, channels)).astype(np.float32)
+    else:
+        lo, hi = {SampleFormat.INT16: (-(1 << 15), (1 << 15) - 1),
+                  SampleFormat.INT24: (-(1 << 23), (1 << 23) - 1),
+                  SampleFormat.INT32: (-(1 << 31), (1 << 31) - 1)}[fmt]
+        s = rng.integers(lo, hi, size=(n * rows, channels), endpoint=True)
+        s[0], s[1], s[2] = 0, lo, hi
+    seq = (np.arange(n) + (1 << 32) - 4) & 0xFFFFFFFF
+    t_us = (np.arange(n) * 1000 + (1 << 32) - 2500) & 0xFFFFFFFF
+    data, ends = encode_frames(seq, t_us, s, rows, fmt)
+    ref = [encode_frame(int(seq[k]), int(t_us[k]), s[k * rows:(k + 1) * rows], fmt) for k in range(n)]
+    assert data == b"".join(ref)
+    assert ends.tolist() == np.cumsum([len(f) for f in ref]).tolist()
+    batch = FrameDecoder(channels, fmt).feed(b"\x00" + data)
+    assert batch.n_frames == n and batch.seq.tolist() == seq.tolist()
+    with pytest.raises(BadInput, match="frames of"):
+        encode_frames(seq, t_us, s[:-1], rows, fmt)
+    with pytest.raises(BadInput, match="out of range|integers") if fmt is not SampleFormat.FLOAT32 \
+            else contextlib.nullcontext():
+        bad = s.astype(np.float64)
+        bad[5, 3] = 0.5
+        encode_frames(seq, t_us, bad, rows, fmt)
 
 
 def test_parse_payload_reference_path():
