@@ -18,6 +18,7 @@ u32 element count, then the elements. docs/log-format.md shows the schemas.
 
 from __future__ import annotations
 
+import functools
 import struct
 from dataclasses import dataclass
 from typing import Iterable
@@ -233,14 +234,25 @@ class CdrWriter:
         return 4 + self.o
 
 
-def sample_parts(array, channels, units, t_ns, values, raw, status, seq) -> CdrWriter:
+@functools.lru_cache(maxsize=1024)
+def _sample_names(array: str, channels: tuple, units: str) -> tuple[bytes, int]:
+    """The strings of a SampleBlock after its stamp, the same for every message of a topic:
+    (their bytes, the aligned offset after them)."""
     out = CdrWriter()
-    n, c = values.shape
-    out.stamp(int(t_ns[0]) if n else 0)
+    out.stamp(0)
     out.string(array)
     out.string(array)
     out.strings(channels)
     out.string(units)
+    return b"".join(out.parts[2:]), out.o
+
+
+def sample_parts(array, channels, units, t_ns, values, raw, status, seq) -> CdrWriter:
+    out = CdrWriter()
+    n, c = values.shape
+    out.stamp(int(t_ns[0]) if n else 0)
+    names, out.o = _sample_names(array, tuple(channels), units)
+    out.parts.append(names)
     out.u32(n)
     out.u32(c)
     out.array(np.ascontiguousarray(t_ns, "<i8"))
