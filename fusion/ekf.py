@@ -86,7 +86,7 @@ from fusion.ekf_common import (DEFAULT_SUBSTEP_RATE, FLAG_GAP, FLAG_NO_UPDATE, E
 
 __all__ = ["DEFAULT_SUBSTEP_RATE", "ENGINES", "FLAG_GAP", "FLAG_NO_UPDATE", "EKFOutput", "EKFSettings", "EKFState",
            "SeedEKF", "check_times", "from_u", "initial_state", "make_ekf", "q6_for_rate_psd", "run_ekf",
-           "run_ekf_many", "transform_matrix"]
+           "run_ekf_many", "transform_matrix", "MANY_BLOCK"]
 
 
 class SeedEKF(EKFTiming):
@@ -139,8 +139,6 @@ class SeedEKF(EKFTiming):
 
     def process(self, t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float) -> EKFOutput:
         """Filter measurements z[n] (averaged demodulator output) with variances R (scalar or [n])."""
-        from fusion import ekf_kernel
-
         t_ns = np.ascontiguousarray(t_ns, dtype=np.int64)
         z = np.ascontiguousarray(z, dtype=np.float64)
         n = t_ns.shape[0]
@@ -149,11 +147,21 @@ class SeedEKF(EKFTiming):
         R = np.ascontiguousarray(np.broadcast_to(np.asarray(R, np.float64), (n,)))
         if n == 0:
             return empty_output(self.store_states)
+        out = np.empty((n, 6))
+        states = np.empty((n if self.store_states else 0, 9))
+        self.filter_rows(t_ns, z, R, out, states)
+        return output_from_rows(t_ns, out, states if self.store_states else None)
+
+    def filter_rows(self, t_ns: np.ndarray, z: np.ndarray, R: np.ndarray, out: np.ndarray,
+                    states: np.ndarray) -> None:
+        """The kernel step of :meth:`process` on contiguous int64 t_ns[n], float64 z[n], R[n] (n ≥ 1):
+        fills out[n, 6] with the rows of ``output_from_rows`` (x̂8/S, P88/S², x̂6, P66, NIS, flag)
+        and, if ``store_states``, states[n, 9] (else states is float64[0, 9])."""
+        from fusion import ekf_kernel
+
         self.start(int(t_ns[0]))
         st = self.state
         check_times(t_ns, st.t_ns)
-        out = np.empty((n, 6))
-        states = np.empty((n if self.store_states else 0, 9))
         tstate = np.array([st.t_ns], np.int64)
         before = st.counts.copy()
         if self.periodic:
@@ -169,7 +177,6 @@ class SeedEKF(EKFTiming):
         st.t_ns = int(tstate[0])
         self.bad_spd += int(bad)
         log_counts("EKF", before, st.counts)
-        return output_from_rows(t_ns, out, states if self.store_states else None)
 
     @property
     def counts(self) -> dict[str, int]:
@@ -217,20 +224,32 @@ def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate:
     return f.process(t_ns, z, R)
 
 
+#: Samples a thread of run_ekf_many filters at once before it takes the next piece of work.
+MANY_BLOCK = 2048
+
+
 def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
                  settings: EKFSettings | None = None, *, threads: int | None = None, engine: str = "numba",
-                 **overrides) -> list[EKFOutput]:
+                 block: int = MANY_BLOCK, **overrides) -> list[EKFOutput]:
     """Filter F independent series at once, spread over ``threads`` cores.
 
     t_ns: int64[n] shared by every series, or [F, n]; z: float64[F, n]; R: scalar,
     [F] or [F, n]. Each series gets its own filter of ``engine`` (a numba engine
     of :data:`ENGINES`) started as :func:`run_ekf` starts one (the drive's steady
     state one period before its first sample); the results are the same bits as F
-    calls of :func:`run_ekf`. The kernels release the GIL, so ``threads`` OS threads
-    (default: the number of cores) each filter every threads-th series, side by side.
+    calls of :func:`run_ekf`.
+
+    The kernels release the GIL and work on copies of the filter state made by
+    their own thread (fusion/ekf_kernel.py, ``own_state``). With ``threads`` > 1
+    (default: the number of cores) that many OS threads share one queue of work:
+    a thread takes a filter, runs its next ``block`` samples and puts it back, so
+    a thread slowed by other jobs on the machine takes fewer pieces and both end
+    together (a filter's pieces run in order, never two at once). One thread runs
+    each series in one call.
     """
     import os
-    from concurrent.futures import ThreadPoolExecutor
+    import queue
+    import threading
 
     z = np.ascontiguousarray(np.atleast_2d(np.asarray(z, np.float64)))
     nf, n = z.shape
@@ -242,23 +261,55 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
     R = np.ascontiguousarray(np.broadcast_to(R[:, None] if R.ndim == 1 else R, (nf, n)))
     if engine not in ENGINES[:3]:
         raise BadInput(f"run_ekf_many: engine {engine!r}: expected one of {', '.join(map(repr, ENGINES[:3]))}")
+    if int(block) < 1:
+        raise BadInput(f"run_ekf_many: block: expected a whole number of samples ≥ 1, got {block!r}")
     filters = [make_ekf(sample_rate, settings, engine=engine, **overrides) for _ in range(nf)]
     if n == 0:
         return [empty_output(False) for _ in range(nf)]
     for f, t in zip(filters, t_ns):  # bad timestamps are refused before any thread starts
         f.start(int(t[0]))
         check_times(t, f.state.t_ns)
-    res: list[EKFOutput | None] = [None] * nf
+    rows = [np.empty((n, 6)) for _ in range(nf)]
+    no_states = np.empty((0, 9))
     nt = max(1, min(int(threads) if threads else (os.cpu_count() or 1), nf))
-
-    def work(first: int) -> None:
-        for k in range(first, nf, nt):
-            res[k] = filters[k].process(t_ns[k], z[k], R[k])
-
     if nt == 1:
-        work(0)
+        for k in range(nf):
+            filters[k].filter_rows(t_ns[k], z[k], R[k], rows[k], no_states)
     else:
-        with ThreadPoolExecutor(nt) as pool:
-            for fut in [pool.submit(work, i) for i in range(nt)]:
-                fut.result()
-    return res
+        step = int(block)
+        work: queue.SimpleQueue = queue.SimpleQueue()
+        for k in range(nf):
+            work.put((k, 0))
+        left = [nf]  # filters not yet at their end
+        lock = threading.Lock()
+        errors: list[BaseException] = []
+
+        def worker() -> None:
+            while True:
+                item = work.get()
+                if item is None:
+                    return
+                k, a = item
+                b = min(a + step, n)
+                try:
+                    filters[k].filter_rows(t_ns[k, a:b], z[k, a:b], R[k, a:b], rows[k][a:b], no_states)
+                except BaseException as e:  # noqa: BLE001 - re-raised in the calling thread
+                    errors.append(e)
+                    b = n
+                if b < n:
+                    work.put((k, b))
+                    continue
+                with lock:
+                    left[0] -= 1
+                    if left[0] == 0:
+                        for _ in range(nt):
+                            work.put(None)
+
+        pool = [threading.Thread(target=worker, name=f"ekf-{i}", daemon=True) for i in range(nt)]
+        for th in pool:
+            th.start()
+        for th in pool:
+            th.join()
+        if errors:
+            raise errors[0]
+    return [output_from_rows(t_ns[k], rows[k], None) for k in range(nf)]

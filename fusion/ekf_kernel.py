@@ -213,6 +213,28 @@ def measure(x, P, zk, Rk, w9, counts):
 
 
 @numba.njit(cache=True, inline="always")
+def own_state(x, P, tstate, counts):
+    """Copies of the carried state made by the calling thread, for the loop to work on.
+
+    The loop writes x, P, the state's time and the counts at every sample. The caller's
+    arrays are small and allocated side by side with other filters' (by the thread that
+    made the filters); two threads writing neighbours on one cache line would pass that
+    line back and forth at every sample. A copy allocated here comes from this thread's
+    own heap; :func:`give_back` stores it at the end of the block (same bits).
+    """
+    return x.copy(), P.copy(), tstate.copy(), counts.copy()
+
+
+@numba.njit(cache=True, inline="always")
+def give_back(x, P, tstate, counts, xo, Po, to, co):
+    """Store the thread's copies (:func:`own_state`) into the caller's state arrays."""
+    x[:] = xo
+    P[:, :] = Po
+    tstate[0] = to[0]
+    counts[:] = co
+
+
+@numba.njit(cache=True, inline="always")
 def propagate_dense(x, P, tau0, seg, m, cf, w9, W):
     """x, P over one segment of m RK4 sub-steps from the carrier time tau0: the full 9×9
     tangent recursion M of the RK4 map, then P <- M P Mᵀ + (seg/2)(M W Mᵀ + W).
@@ -297,6 +319,8 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
     w9 = np.empty((4, 9))
     W = np.empty((5, 9, 9))
     L = np.zeros((9, 9))
+    x_in, P_in, tstate_in, counts_in = x, P, tstate, counts
+    x, P, tstate, counts = own_state(x_in, P_in, tstate_in, counts_in)
     bad_spd = 0
     for k in range(t_ns.shape[0]):
         nseg, flag, seg, m = interval(t_ns[k], tstate, period_ns, gap_factor, h_nom_ns, counts)
@@ -304,6 +328,7 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
             propagate_dense(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, w9, W)
         bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out,
                               store_states, check_spd)
+    give_back(x_in, P_in, tstate_in, counts_in, x, P, tstate, counts)
     return bad_spd
 
 
@@ -560,6 +585,8 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
     w0 = cf[7]
     b0 = cf[3]
     w9, Bw, Y, L = block_scratch()
+    x_in, P_in, tstate_in, counts_in = x, P, tstate, counts
+    x, P, tstate, counts = own_state(x_in, P_in, tstate_in, counts_in)
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
@@ -571,6 +598,7 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
             propagate_block(x, P, (tstate[0] - carrier_t0_ns) * 1e-9 + g * seg, seg, m, cf, sd, cd, w9, Bw, Y)
         bad_spd += finish_row(k, t_ns, z, R, x, P, tstate, counts, flag, w9, L, inv_S, b0, out, states_out,
                               store_states, check_spd)
+    give_back(x_in, P_in, tstate_in, counts_in, x, P, tstate, counts)
     return bad_spd
 
 
@@ -662,6 +690,10 @@ def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, 
     w0 = cf[7]
     b0 = cf[3]
     w9, Bw, Y, L_ = block_scratch()
+    x_in, P_in, tstate_in, counts_in = x, P, tstate, counts
+    x, P, tstate, counts = own_state(x_in, P_in, tstate_in, counts_in)
+    tables_in = (Kt, Pm, Pp, Sv, ps, pf)  # written at every sample too: this thread's copies (own_state)
+    Kt, Pm, Pp, Sv, ps, pf = Kt.copy(), Pm.copy(), Pp.copy(), Sv.copy(), ps.copy(), pf.copy()
     bad_spd = 0
     hh_last = -1.0
     sd = 0.0
@@ -733,4 +765,11 @@ def ekf_run_periodic(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, 
             ps[0] = ph + 1 if ph + 1 < L else 0
         else:
             ps[0] = 1 if L > 1 else 0  # the cycle restarts at this sample
+    give_back(x_in, P_in, tstate_in, counts_in, x, P, tstate, counts)
+    tables_in[0][:, :] = Kt
+    tables_in[1][:, :, :] = Pm
+    tables_in[2][:, :, :] = Pp
+    tables_in[3][:] = Sv
+    tables_in[4][:] = ps
+    tables_in[5][:] = pf
     return bad_spd

@@ -180,7 +180,8 @@ def test_fast_kernel_matches_the_dense_kernel():
 
 
 def test_many_filters_over_threads_equal_one_by_one():
-    """run_ekf_many (numba prange over independent filters) gives the bits of run_ekf per series."""
+    """run_ekf_many (OS threads taking pieces of the series from one queue) gives the bits of
+    run_ekf per series: whole series per piece, and pieces of 500 samples that move between threads."""
     t_ns, _ = _noisy_seed(3000)
     rng = np.random.default_rng(9)
     _, z0, _ = truth(1.0)
@@ -189,14 +190,24 @@ def test_many_filters_over_threads_equal_one_by_one():
     z[2, 100] = np.nan
     R = SIGMA**2 / np.array([1.0, 4.0, 16.0, 1.0, 64.0])
     many = run_ekf_many(t_ns, z, R, FS, threads=2)
+    pieces = run_ekf_many(t_ns, z, R, FS, threads=2, block=500)
+    serial = run_ekf_many(t_ns, z, R, FS, threads=1)
     single = [run_ekf(t_ns, z[k], R[k], FS) for k in range(5)]
-    for a, b in zip(many, single):
-        for k in ("omega_x8", "var_x8", "omega_x6", "var_x6", "nis", "flags"):
-            assert np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True), k
+    for res in (many, pieces, serial):
+        for a, b in zip(res, single):
+            assert np.array_equal(a.t_ns, b.t_ns)
+            for k in ("omega_x8", "var_x8", "omega_x6", "var_x6", "nis", "flags"):
+                assert np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True), k
     assert many[2].flags[100] == 1
     assert not np.array_equal(many[0].omega_x6, many[3].omega_x6)
     with pytest.raises(BadInput, match="t_ns of shape"):
         run_ekf_many(t_ns[:10], z, R, FS)
+    with pytest.raises(BadInput, match="block"):
+        run_ekf_many(t_ns, z, R, FS, block=0)
+    bad = np.array(t_ns)
+    bad[1500] = bad[1499]  # refused before any thread starts, naming the sample
+    with pytest.raises(BadInput, match="sample 1500"):
+        run_ekf_many(bad, z, R, FS, threads=2)
 
 
 def test_block_by_block_is_bit_identical():

@@ -153,11 +153,14 @@ def test_periodic_filters_over_threads_equal_one_by_one():
         n_gyros)[:, None]
     R = SIGMA**2 / n_gyros
     many = run_ekf_many(t_ns, z, R, FS, threads=2, engine="numba-periodic")
+    # pieces of 97 samples: the gain table and the lock cross the pieces in mid-cycle, on either thread
+    pieces = run_ekf_many(t_ns, z, R, FS, threads=2, engine="numba-periodic", block=97)
     for k in range(3):
         f = SeedEKF(FS, periodic=True)
         one = f.process(t_ns, z[k], R[k])
         assert f.periodic_counts["table_samples"] > 1000
-        for name in ("omega_x8", "var_x8", "omega_x6", "var_x6", "nis", "flags"):
-            assert np.array_equal(getattr(many[k], name), getattr(one, name), equal_nan=True), name
+        for res in (many, pieces):
+            for name in ("omega_x8", "var_x8", "omega_x6", "var_x6", "nis", "flags"):
+                assert np.array_equal(getattr(res[k], name), getattr(one, name), equal_nan=True), name
     with pytest.raises(BadInput, match="engine 'filterpy'"):
         run_ekf_many(t_ns, z, R, FS, engine="filterpy")
