@@ -410,10 +410,95 @@ def _channel_names(r: "CdrReader") -> tuple[str, ...]:
     return names
 
 
+#: Recently seen SampleBlock headers (the bytes from after the stamp up to the row count:
+#: frame id, array, channel names, units): (bytes, array, channels, units). The messages of
+#: a topic repeat them, so one memcmp replaces the string parsing of each message.
+_SAMPLE_HEADERS: list[tuple[bytes, str, tuple[str, ...], str]] = []
+_ARRAY_FIELDS = (("t_ns", "<i8", 8), ("values", "<f8", 8), ("raw", "<i4", 4), ("status", "u1", 1),
+                 ("seq", "<i8", 8))
+_TWO_U32 = struct.Struct("<II")
+
+
+def _known_header(data):
+    """``(array, channels, units, offset after the header)`` when a little-endian message's
+    header is one seen before, else None."""
+    if len(data) < 16 or data[1] != 1:
+        return None
+    for raw, array, channels, units in _SAMPLE_HEADERS:
+        end = 12 + len(raw)
+        if data[12:end] == raw:
+            return array, channels, units, end
+    return None
+
+
+def _remember_header(data, end: int, array: str, channels: tuple[str, ...], units: str) -> None:
+    if data[1] == 1:
+        _SAMPLE_HEADERS.insert(0, (bytes(data[12:end]), array, channels, units))
+        del _SAMPLE_HEADERS[8:]
+
+
+#: Where the arrays of a SampleBlock lie after a known header, by (header end, rows,
+#: channels): a struct reading the five element counts at once, the counts it must
+#: read, and each array's (offset, dtype, count); the offsets follow from CDR's alignment.
+_LAYOUTS: dict[tuple[int, int, int], tuple] = {}
+
+
+def _array_layout(o: int, n: int, c: int) -> tuple:
+    fmt, at, first, arrays = "<", None, 0, []
+    counts = (n, n * c, n * c, n * c, n)
+    for (_, dtype, size), count in zip(_ARRAY_FIELDS, counts):
+        o += -(o - 4) % 4
+        if at is None:
+            at = first = o
+        fmt += f"{o - at}xI"
+        at = o + 4
+        o += 4
+        if count:
+            o += -(o - 4) % size
+        arrays.append((o, dtype, count))
+        o += count * size
+    if len(_LAYOUTS) > 64:
+        _LAYOUTS.clear()
+    return struct.Struct(fmt), first, counts, arrays, o
+
+
+def _fast_sample_block(data) -> StoredSamples | None:
+    """The SampleBlock of a little-endian message whose header is a known one, its five
+    arrays located by arithmetic (their element counts checked in one unpack); None when
+    anything differs from the exact layout (the reader below then decodes it field by
+    field, with its errors)."""
+    known = _known_header(data)
+    if known is None:
+        return None
+    array, channels, units, o = known
+    o += -(o - 4) % 4
+    if o + 8 > len(data):
+        return None
+    n, c = _TWO_U32.unpack_from(data, o)
+    key = (o, n, c)
+    lay = _LAYOUTS.get(key)
+    if lay is None:
+        if c != len(channels):
+            return None
+        lay = _LAYOUTS[key] = _array_layout(o + 8, n, c)
+    counts, first, expect, arrays, end = lay
+    if len(data) < end or counts.unpack_from(data, first) != expect:
+        return None
+    t_ns, values, raw, status, seq = (np.frombuffer(data, dtype, count, at) if count else
+                                      np.zeros(0, np.dtype(dtype).newbyteorder("="))
+                                      for at, dtype, count in arrays)
+    return StoredSamples(array, channels, units, t_ns, values.reshape(n, c), raw.reshape(n, c),
+                         status.reshape(n, c), seq)
+
+
 def decode_sample_block(data) -> StoredSamples:
     """Decode a ``gyrobench_msgs/msg/SampleBlock`` (arrays are read-only views)."""
+    fast = _fast_sample_block(data)
+    if fast is not None:
+        return fast
     r = CdrReader(data)
     array, channels, units = _block_header(r)
+    _remember_header(data, r.o, array, channels, units)
     n, c = r.u32(), r.u32()
     if c != len(channels):
         raise CdrError(f"n_channels={c} but {len(channels)} channel names")
@@ -430,8 +515,15 @@ def decode_sample_block(data) -> StoredSamples:
 def sample_block_header(data) -> tuple[str, tuple[str, ...], str, int]:
     """(array, channel names, units, rows) of a ``SampleBlock`` message, read from its
     header only (the arrays that follow are not touched)."""
+    known = _known_header(data)
+    if known is not None:
+        o = known[3] + (-(known[3] - 4) % 4)
+        if o + 4 <= len(data):
+            return (*known[:3], _U32.unpack_from(data, o)[0])
     r = CdrReader(data)
-    return (*_block_header(r), r.u32())
+    head = _block_header(r)
+    _remember_header(data, r.o, *head)
+    return (*head, r.u32())
 
 
 def _block_header(r: CdrReader) -> tuple[str, tuple[str, ...], str]:

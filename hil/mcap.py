@@ -65,6 +65,10 @@ MAX_CHUNK_BYTES = 1 << 30
 #: checked and their records are parsed while decompressing piece by piece.
 STREAM_CHUNK_BYTES = 64 << 20
 _STREAM_PIECE = 1 << 20
+#: Bytes of neighbouring chunks read with one file read (:meth:`McapFile.read_chunks`), and the
+#: most bytes between two chunks (their message indexes) read over rather than seeked past.
+READ_BYTES = 1 << 20
+_READ_GAP = 64 << 10
 #: Records a chunk may hold (MCAP spec, Chunk: Schema, Channel, Message).
 CHUNK_OPS = (Op.SCHEMA, Op.CHANNEL, Op.MESSAGE)
 #: Bytes of a Footer record (opcode, length, summary start, summary offset start, CRC).
@@ -79,6 +83,8 @@ _U64 = struct.Struct("<Q")
 _REC = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
 _MSG_HDR = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, CRC, compression length
+_CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")  # start, end, chunk offset, chunk length, map length
 
 
 class McapError(BadInput):
@@ -266,6 +272,13 @@ def chunk_head(start: int, end: int, usize: int, ucrc: int, compression: str, cs
 
 def parse_chunk_head(b: Fields) -> tuple[int, int, int, int, str, int]:
     """``(start, end, uncompressed_size, uncompressed_crc, compression, payload_size)``."""
+    o = b.o
+    if b.end - o >= 32:   # the fixed fields and the compression's length in one unpack
+        t0, t1, usize, ucrc, n = _CHUNK_HEAD.unpack_from(b.d, o)
+        if n <= 16 and o + 40 + n <= b.end:
+            b.o = o + 40 + n
+            comp = bytes(b.d[o + 32:o + 32 + n]).decode("utf-8", "replace")
+            return t0, t1, usize, ucrc, comp, _U64.unpack_from(b.d, o + 32 + n)[0]
     t0, t1, usize, ucrc = b.u64(), b.u64(), b.u64(), b.u32()
     return t0, t1, usize, ucrc, b.string(), b.u64()
 
@@ -289,6 +302,17 @@ def chunk_index_record(start: int, end: int, offset: int, length: int, index_off
 
 
 def parse_chunk_index(b: Fields) -> ChunkInfo:
+    o, d = b.o, b.d
+    if b.end - o >= 36:   # one unpack per field group; anything unusual goes the checked way below
+        t0, t1, coff, clen, m = _CHUNK_INDEX_HEAD.unpack_from(d, o)
+        p = o + 36 + m
+        if m % 10 == 0 and p + 12 <= b.end:
+            n = _U32.unpack_from(d, p + 8)[0]
+            q = p + 12 + n
+            if q + 16 <= b.end:
+                ids = tuple(_U16.unpack_from(d, o + 36 + 10 * k)[0] for k in range(m // 10))
+                b.o = q + 16
+                return ChunkInfo(coff, clen, t0, t1, ids, _U64.unpack_from(d, q + 8)[0])
     t0, t1, coff, clen = b.u64(), b.u64(), b.u64(), b.u64()
     ids = [cid for cid, _ in b.pairs(Fields.u16, Fields.u64)]
     b.u64()
@@ -985,7 +1009,7 @@ class McapFile:
                 if size not in (-1, usize):
                     raise McapError(self.path, offset, f"zstd frame size {size} != chunk size {usize}")
                 if trust_size or size == -1:
-                    data = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+                    data = self._zstd().decompress(payload, max_output_size=usize)
                 else:   # the payload must be exactly one frame: no bytes of the next record
                     dobj = zstandard.ZstdDecompressor().decompressobj()
                     data = dobj.decompress(payload)
@@ -1008,6 +1032,72 @@ class McapFile:
         if self.verify_crc and ucrc and crc32(data) != ucrc:
             raise McapError(self.path, offset, "chunk CRC mismatch (damaged chunk)")
         return data, t0, t1
+
+    def _zstd(self) -> "zstandard.ZstdDecompressor":
+        """One decompressor for the file's chunks (making one costs more than a small chunk)."""
+        d = getattr(self, "_dctx", None)
+        if d is None:
+            d = self._dctx = zstandard.ZstdDecompressor()
+        return d
+
+    def read_chunks(self, chunks, read_bytes: int = READ_BYTES):
+        """``(chunk, data)`` for each :class:`ChunkInfo` of ``chunks``, in the order given:
+        ``data`` is the chunk's decompressed records, CRC checked (as :meth:`chunk_data`), or
+        None for a chunk larger than :data:`STREAM_CHUNK_BYTES` (read that one with
+        :meth:`chunk_at`, which never holds it whole). Chunks that follow each other in the
+        file are read with one file read of up to ``read_bytes``, the message indexes between
+        them included, so a log of many small chunks costs few system calls."""
+        i, k = 0, len(chunks)
+        while i < k:
+            first = chunks[i]
+            if first.uncompressed_size > STREAM_CHUNK_BYTES:
+                yield first, None
+                i += 1
+                continue
+            end = first.offset + first.length
+            j = i + 1
+            while j < k:
+                c = chunks[j]
+                if c.offset < end or c.offset - end > _READ_GAP or c.uncompressed_size > STREAM_CHUNK_BYTES \
+                        or c.offset + c.length - first.offset > read_bytes:
+                    break
+                end = c.offset + c.length
+                j += 1
+            self.f.seek(first.offset)
+            buf = memoryview(self.f.read(end - first.offset))
+            if len(buf) != end - first.offset:
+                raise McapError(self.path, first.offset + len(buf), "file ends inside a chunk")
+            for c in chunks[i:j]:
+                at = c.offset - first.offset
+                op, n = _REC.unpack_from(buf, at)
+                if op != Op.CHUNK:
+                    raise McapError(self.path, c.offset, f"expected opcode 0x{Op.CHUNK:02x}, found 0x{op:02x}")
+                if 9 + n != c.length:
+                    raise McapError(self.path, c.offset, f"record claims {9 + n} bytes, the index says {c.length}")
+                yield c, self.decode_chunk(Fields(buf, at + 9, at + 9 + n, first.offset, self.path), c.offset)[0]
+            i = j
+
+    def chunk_messages(self, data, offset: int, other=None):
+        """``(channel_id, sequence, log_time, publish_time, payload)`` of each Message record in
+        decompressed chunk ``data`` (``payload``: a memoryview into it); ``other(op, Fields)``
+        is called for its Schema and Channel records (skipped when None)."""
+        o = 0
+        end = len(data)
+        mv = memoryview(data)
+        rec, msg = _REC.unpack_from, _MSG.unpack_from
+        while o < end:
+            if end - o < 9:
+                raise McapError(self.path, offset, f"chunk record at +{o} truncated")
+            op, n = rec(data, o)
+            if op == Op.MESSAGE and 22 <= n <= end - o - 9:
+                yield (*msg(data, o + 9), mv[o + 31:o + 9 + n])
+            else:
+                self._check_chunk_record(op, n, end - o, o, offset)
+                if op == Op.MESSAGE:
+                    raise McapError(self.path, offset, f"chunk record at +{o}: message record shorter than 22 bytes")
+                if other is not None:
+                    other(op, Fields(mv, o + 9, o + 9 + n, 0, self.path))
+            o += 9 + n
 
     def chunk_records(self, data: bytes, offset: int):
         """Yield ``(opcode, Fields)`` for the records inside decompressed chunk data."""

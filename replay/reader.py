@@ -191,31 +191,32 @@ class LogReader:
 
     def _indexed(self, topics, lo, hi):
         wanted = self._wanted(topics)
-        chunks = sorted(self.container.summary.chunks, key=lambda c: (c.start_time, c.offset))
+        chunks = [c for c in sorted(self.container.summary.chunks, key=lambda c: (c.start_time, c.offset))
+                  if not (wanted is not None and c.channels and not wanted.intersection(c.channels))
+                  and not (hi is not None and c.start_time >= hi) and not (lo is not None and c.end_time < lo)]
         heap: list = []
-        for c in chunks:
-            if wanted is not None and c.channels and not wanted.intersection(c.channels):
-                continue
-            if hi is not None and c.start_time >= hi:
-                continue
-            if lo is not None and c.end_time < lo:
-                continue
+        lo_ = -1 if lo is None else lo
+        hi_ = 1 << 64 if hi is None else hi
+        channels, names = self._channels, {cid: self.schema_name(ch) for cid, ch in self._channels.items()}
+        push, pop = heapq.heappush, heapq.heappop
+        f = self.container
+        for c, data in f.read_chunks(chunks):
             while heap and heap[0][0] < c.start_time:
-                yield heapq.heappop(heap)[3]
+                yield pop(heap)[3]
+            if data is None:   # a chunk too large to hold: its records as it decompresses
+                records = (parse_message(b) for op, b in f.chunk_at(c.offset, c.length) if op == Op.MESSAGE)
+            else:
+                records = f.chunk_messages(data, c.offset)
             i = 0
-            for op, b in self.container.chunk_at(c.offset, c.length):
-                if op != Op.MESSAGE:
+            for cid, seq, lt, pt, payload in records:
+                if (wanted is not None and cid not in wanted) or lt < lo_ or lt >= hi_:
                     continue
-                cid, seq, lt, pt, payload = parse_message(b)
-                if (wanted is not None and cid not in wanted) or (lo is not None and lt < lo) \
-                        or (hi is not None and lt >= hi):
-                    continue
-                m = self._mk(cid, seq, lt, pt, payload)
-                if m is not None:
-                    heapq.heappush(heap, (lt, c.offset, i, m))
+                ch = channels.get(cid)
+                if ch is not None:
+                    push(heap, (lt, c.offset, i, RawMessage(ch, names[cid], lt, pt, seq, payload)))
                     i += 1
         while heap:
-            yield heapq.heappop(heap)[3]
+            yield pop(heap)[3]
 
     def _linear(self, topics, lo, hi):
         topics = None if topics is None else set(topics)

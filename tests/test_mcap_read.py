@@ -1,0 +1,145 @@
+"""The fast read path: many small chunks read in few file reads, the summary's chunk
+index parsed in one unpack per field group, SampleBlock payloads decoded by layout.
+
+References are independent of our reader: mcap-python's summary and message
+iteration, mcap_ros2's decoder generated from the schema text in the log.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2._dynamic import generate_dynamic
+
+import hil.cdr as C
+from hil.block import SampleBlock
+from hil.log import LogWriter
+from hil.mcap import McapFile
+from replay.reader import LogReader
+
+
+def _write_100hz(path, rows: int, channels: int = 3, seed: int = 0) -> np.ndarray:
+    """A 100 Hz array through LogWriter with its default chunking (about 2 messages a chunk)."""
+    rng = np.random.default_rng(seed)
+    names = tuple(f"g{i:02d}.z" for i in range(channels))
+    v = rng.normal(size=(rows, channels))
+    raw = rng.integers(-32768, 32767, size=(rows, channels)).astype(np.int32)
+    st = rng.integers(0, 32, size=(rows, channels)).astype(np.uint8)
+    with LogWriter(path, autoflush=False) as w:
+        for a in range(0, rows, 777):
+            m = min(777, rows - a)
+            seq = np.arange(a, a + m, dtype=np.int64)
+            w.write_block(SampleBlock("arr", names, (seq + 1) * 10_000_000, v[a:a + m], raw[a:a + m],
+                                      st[a:a + m], seq))
+    return v, raw, st
+
+
+def _reference(path):
+    """Rows of /gyro/arr decoded by mcap-python + mcap_ros2 (message by message, file order)."""
+    out = {k: [] for k in ("t_ns", "values", "raw", "status", "seq")}
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        dec = None
+        for schema, channel, m in r.iter_messages(topics=["/gyro/arr"], log_time_order=True):
+            dec = dec or generate_dynamic(schema.name, schema.data.decode())[schema.name]
+            msg = dec(m.data)
+            n, c = msg.n_samples, msg.n_channels
+            out["t_ns"].append(np.asarray(msg.t_ns, np.int64))
+            out["values"].append(np.asarray(msg.values, np.float64).reshape(n, c))
+            out["raw"].append(np.asarray(msg.raw, np.int32).reshape(n, c))
+            out["status"].append(np.frombuffer(bytes(msg.status), np.uint8).reshape(n, c)
+                                 if isinstance(msg.status, (bytes, bytearray)) else
+                                 np.asarray(msg.status, np.uint8).reshape(n, c))
+            out["seq"].append(np.asarray(msg.seq, np.int64))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def test_many_small_chunks_read_bit_exact_in_few_reads(tmp_path):
+    p = tmp_path / "small.mcap"
+    v, raw, st = _write_100hz(p, 6000)
+    with open(p, "rb") as f:
+        summary = make_reader(f).get_summary()
+    n_chunks = len(summary.chunk_indexes)
+    assert n_chunks > 50     # 60 s of a 100 Hz array, flushed every 0.5 s of log time
+
+    reads = []
+    with LogReader(p) as r:
+        f = r.container.f
+        real = f.read
+
+        def counted(*a):
+            b = real(*a)
+            reads.append(len(b))
+            return b
+
+        f.read = counted
+        blocks = list(r.blocks("arr"))
+    ref = _reference(p)
+    t = np.concatenate([b.t_ns for b in blocks])
+    assert np.array_equal(t, ref["t_ns"]) and np.array_equal(t, (np.arange(6000) + 1) * 10_000_000)
+    got = {k: np.concatenate([getattr(b, k) for b in blocks]) for k in ("values", "raw", "status", "seq")}
+    for k in got:
+        assert np.array_equal(got[k], ref[k]), k
+    assert got["values"].tobytes() == v.tobytes()
+    assert np.array_equal(got["raw"], raw) and np.array_equal(got["status"], st)
+    # the chunks come in reads of up to 1 MiB, not two reads (head, body) per chunk
+    assert len(reads) <= 3, (len(reads), n_chunks)
+    assert sum(reads) < p.stat().st_size
+
+
+def test_chunk_index_parse_matches_mcap_python(tmp_path):
+    p = tmp_path / "idx.mcap"
+    _write_100hz(p, 3000, channels=5)
+    with open(p, "rb") as f:
+        ref = make_reader(f).get_summary().chunk_indexes
+    with McapFile(p) as m:
+        ours = m.summary.chunks
+    assert len(ours) == len(ref) > 10
+    for a, b in zip(ours, ref):
+        assert (a.offset, a.length, a.start_time, a.end_time, a.uncompressed_size) == \
+            (b.chunk_start_offset, b.chunk_length, b.message_start_time, b.message_end_time,
+             b.uncompressed_size)
+        assert set(a.channels) == set(b.message_index_offsets)
+
+
+@pytest.mark.parametrize("array", ["a", "ab", "abc", "abcd", "arr_77x"])
+@pytest.mark.parametrize("channels", [1, 2, 5])
+def test_sample_block_decoded_by_layout_equals_mcap_ros2(array, channels):
+    """The second and later messages of a header take the layout path; every padding case
+    (array name length, channel count, 0 to 3 rows) decodes as mcap_ros2 decodes it."""
+    dec = generate_dynamic(C.SAMPLE_BLOCK_TYPE, C.SCHEMAS[C.SAMPLE_BLOCK_TYPE])[C.SAMPLE_BLOCK_TYPE]
+    names = tuple(f"c{i}" * (i + 1) for i in range(channels))
+    rng = np.random.default_rng(channels)
+    for rep in range(2):                   # first: field by field (learns the header); then by layout
+        for n in (0, 1, 2, 3):
+            v = rng.normal(size=(n, channels))
+            raw = rng.integers(-9, 9, size=(n, channels)).astype(np.int32)
+            st = rng.integers(0, 255, size=(n, channels)).astype(np.uint8)
+            seq = np.arange(n, dtype=np.int64) + 7
+            data = C.encode_sample_block(SampleBlock(array, names, seq * 3 + 1, v, raw, st, seq))
+            got = C.decode_sample_block(memoryview(data))
+            ref = dec(data)
+            assert got.array == ref.array == array and got.channels == tuple(ref.channels) == names
+            assert got.units == ref.units
+            assert got.values.tobytes() == np.asarray(ref.values, np.float64).tobytes()
+            assert np.array_equal(got.raw.ravel(), np.asarray(ref.raw, np.int32))
+            assert bytes(got.status.ravel()) == bytes(ref.status)
+            assert np.array_equal(got.t_ns, np.asarray(ref.t_ns)) and np.array_equal(got.seq, seq)
+            assert got.values.shape == (n, channels)
+            assert C.sample_block_header(data) == (array, names, "rad/s", n)
+
+
+def test_a_damaged_count_after_a_known_header_is_still_an_error():
+    names = ("x", "y")
+    seq = np.arange(4, dtype=np.int64)
+    good = C.encode_sample_block(SampleBlock("arr", names, seq, np.ones((4, 2)), np.zeros((4, 2), np.int32),
+                                             np.zeros((4, 2), np.uint8), seq))
+    C.decode_sample_block(good)            # the header is known from here on
+    v_count = good.index(np.uint32(8).tobytes(), 60)   # the values' element count (4 x 2)
+    bad = bytearray(good)
+    bad[v_count:v_count + 4] = np.uint32(9).tobytes()
+    with pytest.raises(C.CdrError):
+        C.decode_sample_block(bytes(bad))
+    with pytest.raises(C.CdrError):
+        C.decode_sample_block(good[:-5])    # the seq array runs past the end
