@@ -23,7 +23,7 @@ and writing files are passed in (the CLI composes them with replay).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,11 +34,49 @@ JSON_VERSION = 1
 #: Coefficient keys of a report and a spec (NoiseCoefficients.in_units names).
 COEFF_KEYS = ("Q_urad", "N_deg_per_sqrt_h", "N_rad_per_s_sqrt_hz", "B_deg_per_h", "K_deg_per_h_sqrt_h",
               "K_rad_per_s2_sqrt_hz", "R_deg_per_h2")
-#: Points kept per series for the time-series plot.
+#: Points kept per series for the time-series plot: a minimum and a maximum for
+#: each of PLOT_POINTS / 2 columns (more than the plot's ~900 pixel columns).
 PLOT_POINTS = 4000
 #: Largest averaging factor (samples) whose Allan sums are kept in memory; longer
 #: τ are read back from a temporary file of the running phase (docs/allan.md, cost model).
 RING_M = 1 << 14
+
+
+class MinMaxTrace:
+    """A time series decimated while it streams: the minimum and maximum of each of
+    ``columns`` runs of consecutive rows, so every excursion stays visible in the plot
+    and the memory is fixed by ``columns`` (``total_rows``: the most rows expected).
+
+        tr = MinMaxTrace(total_rows=1_000_000)
+        tr.add(t_ns, v)              # repeatedly, in time order
+        t, v = tr.points()           # 2 points per column: (t, min), (t, max)
+    """
+
+    def __init__(self, total_rows: int, columns: int = PLOT_POINTS // 2) -> None:
+        self.width = max(1, -(-int(total_rows) // int(columns)))
+        n = -(-int(total_rows) // self.width)
+        self.t = np.zeros(n, np.int64)
+        self.lo = np.full(n, np.inf)
+        self.hi = np.full(n, -np.inf)
+        self.filled = np.zeros(n, np.bool_)
+        self.rows = 0
+
+    def add(self, t_ns: np.ndarray, v: np.ndarray) -> None:
+        if v.size == 0:
+            return
+        col = np.minimum((self.rows + np.arange(v.size)) // self.width, self.t.size - 1)
+        starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])
+        c = col[starts]
+        new = ~self.filled[c]
+        self.t[c[new]] = t_ns[starts[new]]
+        self.filled[c] = True
+        self.lo[c] = np.minimum(self.lo[c], np.minimum.reduceat(v, starts))
+        self.hi[c] = np.maximum(self.hi[c], np.maximum.reduceat(v, starts))
+        self.rows += v.size
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        f = self.filled
+        return np.repeat(self.t[f], 2), np.column_stack([self.lo[f], self.hi[f]]).ravel()
 
 
 @dataclass
@@ -49,8 +87,7 @@ class _Series:
     sq_sum: float = 0.0
     count: int = 0
     total: float = 0.0
-    plot_t: list = field(default_factory=list)
-    plot_v: list = field(default_factory=list)
+    trace: MinMaxTrace | None = None
 
     def add(self, e: np.ndarray) -> None:
         if e.size == 0:
@@ -115,11 +152,13 @@ class ReportBuilder:
         # channels' block sums: the subsets keep none of their own.
         self.subsets = [_Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m, False))
                         for k, idx in self.plan]
+        # the time-series plot: the first eight channels, the average and the fused output
+        for s in self.series[:min(8, len(self.channels))] + self.series[-1:] + ([self.fused] if self.fused else []):
+            s.trace = MinMaxTrace(self.total_rows)
         self.rows = 0
         self.rows_without_reference = 0
         self.t_first: int | None = None
         self.t_last: int | None = None
-        self._decim = max(1, self.total_rows // PLOT_POINTS)
 
     def update(self, values: np.ndarray, t_ns: np.ndarray, reference: np.ndarray | None = None,
                fused: np.ndarray | None = None) -> None:
@@ -171,16 +210,10 @@ class ReportBuilder:
             ok = np.isfinite(fused)
             f_err = (fused - ref)[ok]
             self.fused.add(f_err)
-            self.fused.plot_t.append(t_ns[ok][:: self._decim])
-            self.fused.plot_v.append(f_err[:: self._decim])
-        # Decimated copies for the time-series plot (every d-th row of the record),
-        # for the first eight channels and the average.
-        pick = slice((-self.rows) % self._decim, None, self._decim)
-        t_pick = t_ns[pick]
-        for i in list(range(min(8, len(self.channels)))) + [len(self.channels)]:
-            s = self.series[i]
-            s.plot_t.append(t_pick)
-            s.plot_v.append(err[pick, i] if i < len(self.channels) else err[pick].mean(axis=1))
+            self.fused.trace.add(t_ns[ok], f_err)
+        for i, s in enumerate(self.series):
+            if s.trace is not None:
+                s.trace.add(t_ns, err[:, i] if i < len(self.channels) else err.mean(axis=1))
         self.rows += values.shape[0]
         self.t_last = int(t_ns[-1])
 
@@ -220,8 +253,7 @@ class ReportBuilder:
             "coefficients": {"fit": _coeff_dict(fit), "slope": _coeff_dict(slope)},
             "mse": mse if self.has_reference else mse - mean**2,
             "mean": mean,
-            "_plot": (np.concatenate(s.plot_t) if s.plot_t else np.empty(0, np.int64),
-                      np.concatenate(s.plot_v) if s.plot_v else np.empty(0)),
+            "_plot": s.trace.points() if s.trace is not None else (np.empty(0, np.int64), np.empty(0)),
         }
 
     def _subset_alphas(self) -> list:
