@@ -323,6 +323,13 @@ class ChipSpec(Part):
         lsb = self.range_for(range_dps).rad_per_lsb if range_dps is not None else 0.0
         return Shaping(rate_hz=rate, bandwidth_hz=bw, order=self.lpf_order, decimation=dec, lsb=lsb)
 
+    def filter_code(self, read_reg) -> int | None:
+        """The code that sets the output low-pass in the registers (``read_reg(reg)``):
+        the LPF field, or the ODR field where the ODR code fixes the filter (BMI088);
+        the argument ``output_shaping`` takes as ``lpf``."""
+        bits = self.lpf_bits if self.lpf_bits is not None else self.odr_bits
+        return None if bits is None else bits.get(read_reg(bits.reg))
+
     def decode(self, read_reg) -> tuple[Range | None, float | None, Lpf | None]:
         """(range, ODR in Hz or None when off, lpf) from a register reader."""
         rng = self.range_from_code(self.range_bits.get(read_reg(self.range_bits.reg)))

@@ -55,7 +55,7 @@ _BUS = {"device", "clock_khz"}
 _DEFAULTS = {"part", "bus", "range_dps", "odr_hz", "dlpf"}
 _MUX = {"name", "part", "bus", "address"}
 _GYRO = {"name", "part", "bus", "address", "mux", "channel", "range_dps", "odr_hz", "dlpf"}
-_EMULATION = {"scenario", "stimulus", "errors", "model", "spread", "analysis", "seed", "clock",
+_EMULATION = {"scenario", "stimulus", "errors", "model", "spread", "analysis", "shaping", "seed", "clock",
               "nack_errno", "transaction_ns", "faults", "clock_ppm", "clock_start_us", "seq_start"}
 #: I2C bus clocks, kHz: Standard-mode, Fast-mode, Fast-mode Plus (NXP UM10204 Rev. 7, §3.1, table 10)
 BUS_CLOCKS_KHZ = (100, 400, 1000)
@@ -570,8 +570,9 @@ def _emulation(raw: dict, w: str, base_dir: Path | None) -> EmulationConf:
     sec = Section(raw, w, _EMULATION)
     tables, tables_dir = scenario_tables(raw, w, base_dir)
     # the I2C chips' array shape is set when the model is built (one group per ODR);
-    # channel faults of a scenario refer to its own channels and are not used there
-    i2c = {k: v for k, v in tables.items() if k not in ("faults", "array")}
+    # channel faults of a scenario refer to its own channels and are not used there;
+    # [shaping] is a serial array's (an I2C part shapes by its own filter tables)
+    i2c = {k: v for k, v in tables.items() if k not in ("faults", "array", "shaping")}
     sc = raw.get("scenario")
     i2c["array"] = {"name": sc if isinstance(sc, str) else "inline"}
     scenario = Scenario.from_dict(i2c, w, tables_dir, text="")

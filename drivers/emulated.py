@@ -246,12 +246,17 @@ class EmulatedGyro(_Device):
                registers) in :attr:`log` for tests: chip sample indices,
                times, true rates and counts.
     chunk:     samples generated per batch.
+    shaping:   shape the output as the part does (:meth:`ChipSpec.output_shaping`
+               at the configured ODR and low-pass code): the source is sampled at
+               the rate the part's filter runs at, filtered by the modelled
+               low-pass, decimated to the ODR, then quantised to the range's LSB.
+               Off: the source is sampled at the ODR and only quantised.
     """
 
     def __init__(self, part: str | ChipSpec, address: int | None = None, *,
                  mux: tuple[int, int] | None = None, source=None, faults: Faults | None = None,
                  phase_ns: int = 0, record: bool = False, chunk: int = 1024,
-                 name: str | None = None):
+                 name: str | None = None, shaping: bool = False):
         self.spec = part if isinstance(part, ChipSpec) else _chips.part(part)
         address = self.spec.addresses[0] if address is None else address
         if address not in self.spec.addresses:
@@ -262,6 +267,7 @@ class EmulatedGyro(_Device):
         self.phase_ns = int(phase_ns)
         self.record = record
         self.chunk = int(chunk)
+        self.shaping = bool(shaping)
         self.log: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (index, rates, counts)
         f = self.spec.fifo
         self._fifo = f
@@ -281,6 +287,8 @@ class EmulatedGyro(_Device):
         self._t_adv = -1
         self._odr = None
         self._lsb = None
+        self._code = None
+        self._shaper = None
         self._t0 = t + self.phase_ns  # sample n at _t0 + floor(n·1e9/odr)
         self._n_seen = 0  # chip samples processed so far
         self._g0 = 0  # first chip sample held in the buffers
@@ -309,7 +317,8 @@ class EmulatedGyro(_Device):
         powered = self._powered()
         new_odr = odr if powered else None
         new_lsb = rng.lsb_per_dps if rng is not None else None
-        if new_odr != self._odr or new_lsb != self._lsb:
+        new_code = spec.filter_code(lambda r: self.regs[r]) if self.shaping else None
+        if new_odr != self._odr or new_lsb != self._lsb or new_code != self._code:
             self._advance(t)
             self._t_adv = -1
             # restart the sample clock at the change; drop buffered future samples
@@ -330,10 +339,39 @@ class EmulatedGyro(_Device):
             self._flat = self._frames.reshape(-1)
             self._odr = new_odr
             self._lsb = new_lsb
+            self._code = new_code
+            self._shaper = self._output_chain()
             if self._segs:  # keep FIFO content consistent with the dropped buffers
                 self._segs = []
                 self._head = 0
         self._update_fifo_state(t)
+
+    def _output_chain(self):
+        """A fresh :class:`hil.shaping.Shaper` of three axes at the configured setting
+        (None when shaping is off, the gyro is off, or the setting has neither a
+        filter nor a decimation)."""
+        if not self.shaping or self._odr is None:
+            return None
+        from hil.shaping import Shaper
+
+        sh = self.spec.output_shaping(self._odr, self._code)
+        if sh.bandwidth_hz is None and sh.decimation == 1:
+            return None
+        return Shaper(sh, 3)
+
+    def _source_rates(self, t0: int, m: int) -> np.ndarray:
+        """``m`` output samples from the source, through the output chain if there is one.
+
+        Output sample n is the filter's output at its input sample n·d (d the
+        decimation): the source is asked for m·d samples at the filter's rate from
+        the instant of the first output sample. The filter state carries over
+        from one batch to the next."""
+        sh = self._shaper
+        if sh is None:
+            return np.asarray(self.source.rates(t0, m, self._odr), dtype=np.float64).reshape(m, 3)
+        d = sh.shaping.decimation
+        fine = np.asarray(self.source.rates(t0, m * d, sh.shaping.rate_hz), dtype=np.float64)
+        return sh.process(fine.reshape(m * d, 3))
 
     def _powered(self) -> bool:
         """Gyro sampling: the spec's ``run_when`` fields hold."""
@@ -394,8 +432,7 @@ class EmulatedGyro(_Device):
         m = max(n_end - g_end, self.chunk)
         idx = np.arange(g_end, g_end + m, dtype=np.int64)
         t = self._time_of(idx)
-        rates = np.asarray(self.source.rates(int(t[0]), m, self._odr), dtype=np.float64).reshape(m, 3)
-        rates = self._apply_faults(t, rates)
+        rates = self._apply_faults(t, self._source_rates(int(t[0]), m))
         counts = np.clip(np.rint(rates * (self._lsb / _chips.DEG)), -32768, 32767).astype(np.int16)
         self._counts = np.concatenate([kept_c, counts])
         self._rates = np.concatenate([kept_r, rates])

@@ -19,7 +19,7 @@ from hil.scenario import builtin_names, load_scenario
 __all__ = ["SCENARIO_TABLES", "merge_tables", "scenario_tables"]
 
 #: ``[emulation]`` tables with the meaning they have in a scenario file (hil/scenario.py)
-SCENARIO_TABLES = ("stimulus", "errors", "model", "spread", "analysis")
+SCENARIO_TABLES = ("stimulus", "errors", "model", "spread", "analysis", "shaping")
 #: stimulus axes: an axis is replaced whole (a sine does not keep a step's keys)
 _WHOLE = ("x", "y", "z")
 

@@ -11,7 +11,7 @@ t = (k + 1)/rate; its timestamp in ns is rounded from that.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from fractions import Fraction
 
 import numpy as np
@@ -22,6 +22,7 @@ from hil.errors import BadInput
 from hil.model import GyroParams, TruthModel, param_matrix, scale_factor
 from hil.protocols import Source
 from hil.scenario import Scenario
+from hil.shaping import HeldOutput
 from hil.stimulus import AXES
 
 #: Gyros up to which an emulated array writes one ``device`` metadata record each.
@@ -79,10 +80,15 @@ class EmulatedArray:
         self._truth_col = self._truth_col.reshape(-1)
         first = np.array([int(np.flatnonzero(self._truth_col == u)[0]) for u in range(uniq.shape[0])])
         plist = self.params if isinstance(self.params, list) else None
-        self.model = TruthModel([plist[i] for i in first] if plist else self.params, sc.sample_rate,
+        # [shaping]: the part samples its input at the filter's rate, filters, decimates
+        # and holds (hil.shaping.HeldOutput); truth and errors are made at that rate
+        self._held = None if sc.shaping is None else HeldOutput(sc.shaping, sc.sample_rate, C)
+        made_at = sc.sample_rate if self._held is None else sc.shaping.rate_hz
+        self.model = TruthModel([plist[i] for i in first] if plist else self.params, made_at,
                                 channels=None if plist else first.size, axis=self.axis[first],
                                 internal_rate=sc.internal_rate)
-        self.errors = ErrorProcess(sc.errors, C, sc.sample_rate, seed=error_ss, axis=self.axis)
+        self.errors = ErrorProcess(sc.errors if self._held is None else replace(sc.errors, lsb=0.0), C,
+                                   made_at, seed=error_ss, axis=self.axis)
         # Per-channel scale factor (manufacturing spread changes S).
         plist = self.params if isinstance(self.params, list) else [self.params]
         s = np.array([scale_factor(p, sc.sample_rate, sc.internal_rate) for p in plist])
@@ -145,13 +151,19 @@ class EmulatedArray:
     def read(self, n: int, *, states: bool = False, recv_ns: int = 0) -> tuple[SampleBlock, Truth]:
         """The next ``n`` samples of every channel, and the truth at the same instants."""
         seq = np.arange(self.seq, self.seq + n, dtype=np.int64)
-        out = self.model.advance(n, self.scenario.stimulus, states=states)
+        r = 1 if self._held is None else self._held.ratio
+        out = self.model.advance(n * r, self.scenario.stimulus, states=states)
         z, xs = out if states else (out, None)
+        if xs is not None and r > 1:
+            xs = xs[r - 1::r]   # the states at the sample instants
         z = z[:, self._truth_col]
         if xs is not None:
             xs = xs[:, :, self._truth_col]
         base = z if self.units == "z" else z / self.S
-        values = self.errors.apply(base)
+        if self._held is None:
+            values = self.errors.apply(base)
+        else:
+            values = self._held.process(self.errors.apply(base))
         t = (seq + 1) / self.sample_rate
         if self._faults:
             self._apply_faults(values, t)

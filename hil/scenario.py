@@ -15,6 +15,12 @@ be copied and edited):
                  amplitude = output units (spike height, step, added noise σ;
                  for "drift" output units per second)}
     [fdi]        fault detection settings (fusion.fdi.FDISettings fields)
+    [shaping]    output chain of a digital part (hil.shaping.HeldOutput): the
+                 error-laden rate is made at ``rate`` Hz (an integer multiple of
+                 sample_rate), low-passed (Butterworth of ``order`` at
+                 ``bandwidth`` Hz), decimated to ``odr`` Hz, quantised to
+                 [errors].lsb and held: the host reads each ODR update
+                 sample_rate/odr times (sample-and-hold)
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from hil.config import Section, check_memory, load_toml, tomllib
 from hil.errormodel import ErrorModel
 from hil.errors import BadInput
 from hil.model import DEFAULT_INTERNAL_RATE, GyroParams
+from hil.shaping import HeldOutput, Shaping
 from hil.stimulus import AXES, Stimulus
 from hil.units import MAX_DURATION
 
@@ -40,7 +47,8 @@ MAX_INTERNAL_RATE = 1.0e8
 _CHANNEL_BYTES = 400
 _SAMPLE_BYTES = 8 * 6
 
-_TOP = {"array", "stimulus", "errors", "model", "spread", "analysis", "faults", "fdi"}
+_TOP = {"array", "stimulus", "errors", "model", "spread", "analysis", "faults", "fdi", "shaping"}
+_SHAPING = {"rate", "bandwidth", "order", "odr"}
 _FAULT_KINDS = ("stuck", "spikes", "bias-step", "drift", "noisy")
 
 
@@ -87,6 +95,7 @@ class Scenario:
     settle: float = 0.0
     faults: tuple[ChannelFault, ...] = ()
     fdi: tuple[tuple[str, float], ...] = ()  # [fdi] settings (fusion.fdi.FDISettings fields, checked there)
+    shaping: Shaping | None = None  # [shaping]: output chain (filter, ODR, LSB, hold); None = none
     source: str = ""
     text: str = ""  # the TOML the scenario came from (logged as an attachment)
 
@@ -127,6 +136,7 @@ class Scenario:
             settle=_settle(analysis),
             faults=tuple(ChannelFault.from_dict(f, f"{where}.faults[{i}]") for i, f in enumerate(faults)),
             fdi=tuple(top.table("fdi").data.items()),
+            shaping=_shaping(top, where, arr),
             source=where,
             text=text,
         )
@@ -143,6 +153,25 @@ class Scenario:
         n = self.gyros if gyros is None else int(gyros)
         check_memory(self.memory_bytes(n, rows),
                      what or f"{self.source or self.name}: {n} gyros × {len(self.axes)} axes, {rows} samples a block")
+
+
+def _shaping(top: Section, where: str, arr: Section) -> Shaping | None:
+    """The [shaping] table as a Shaping at the filter's rate (None when absent)."""
+    if "shaping" not in top.data:
+        return None
+    sec = top.table("shaping", _SHAPING)
+    sample_rate = _rate(arr, "sample_rate", 20_000.0, MAX_SAMPLE_RATE)
+    rate = _rate(sec, "rate", sample_rate, MAX_SAMPLE_RATE)
+    odr = _rate(sec, "odr", sample_rate, MAX_SAMPLE_RATE)
+    bw = sec.number("bandwidth", 0.0, positive=True) if "bandwidth" in sec.data else None
+    dec = rate / odr
+    if not (dec >= 1 and abs(dec - round(dec)) < 1e-9):
+        raise BadInput(f"{where}.shaping.odr: {odr:g} Hz must divide the filter's rate {rate:g} Hz")
+    lsb = ErrorModel.from_config(top.data.get("errors", {}), f"{where}.errors").lsb
+    sh = Shaping(rate_hz=rate, bandwidth_hz=bw, order=sec.number("order", 1, integer=True, minimum=1),
+                 decimation=int(round(dec)), lsb=lsb)
+    HeldOutput(sh, sample_rate, 1, where=f"{where}.shaping")     # checks the rates fit together
+    return sh
 
 
 def _settle(sec: Section) -> float:

@@ -172,3 +172,54 @@ def hold_repeat(values: np.ndarray, factor: int) -> np.ndarray:
     if not (isinstance(factor, int) and factor >= 1):
         raise BadInput(f"sample-and-hold factor: expected an integer >= 1, got {factor!r}")
     return np.repeat(np.asarray(values), factor, axis=0)
+
+
+class HeldOutput:
+    """A part's output chain as a host polling at ``host_rate_hz`` reads it: the
+    low-pass at ``shaping.rate_hz``, decimation to the ODR, quantisation, and the
+    output registers holding each ODR update until the next (sample-and-hold).
+
+    The filter's rate must be an integer multiple ``ratio`` of the host rate, and
+    the host rate an integer multiple ``hold`` of the ODR. Input sample i is at
+    (i + 1)/rate_hz; ODR update j is the filter's output at input sample j·d;
+    host sample k (at (k + 1)/host_rate_hz, input sample (k + 1)·ratio − 1)
+    reads the last update at or before it: j = ⌊((k + 1)·ratio − 1)/d⌋.
+    ``process`` takes the input of ``n·ratio`` samples for the next ``n`` host
+    samples; the result does not depend on how the host samples are batched.
+    """
+
+    def __init__(self, shaping: Shaping, host_rate_hz: float, channels: int,
+                 where: str = "shaping") -> None:
+        shaping.validate(where)
+        ratio = shaping.rate_hz / host_rate_hz
+        hold = host_rate_hz / shaping.odr_hz
+        if not (ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
+            raise BadInput(f"{where}: the filter's rate ({shaping.rate_hz:g} Hz) must be an integer "
+                           f"multiple of the sample rate ({host_rate_hz:g} Hz)")
+        if not (hold >= 1 and abs(hold - round(hold)) < 1e-9):
+            raise BadInput(f"{where}: the sample rate ({host_rate_hz:g} Hz) must be an integer "
+                           f"multiple of the output data rate ({shaping.odr_hz:g} Hz)")
+        self.shaping = shaping
+        self.ratio = int(round(ratio))
+        self.hold = int(round(hold))
+        self.channels = int(channels)
+        self._shaper = Shaper(shaping, channels)
+        self._k = 0                        # host samples read so far
+        self._j = 0                        # ODR updates made so far
+        self._last = np.zeros(self.channels)   # the latest update (held)
+
+    def process(self, x: np.ndarray) -> np.ndarray:
+        """Host samples float64[n, C] from the next n·ratio input samples [n·ratio, C]."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[0] % self.ratio:
+            raise BadInput(f"held output: expected [n·{self.ratio}, {self.channels}] input samples, "
+                           f"got shape {x.shape}")
+        n = x.shape[0] // self.ratio
+        upd = np.vstack([self._last[None, :], self._shaper.process(x)])
+        k = np.arange(self._k, self._k + n, dtype=np.int64)
+        j = ((k + 1) * self.ratio - 1) // self.shaping.decimation
+        out = upd[j - (self._j - 1)]
+        self._j += upd.shape[0] - 1
+        self._k += n
+        self._last = upd[-1].copy()
+        return out
