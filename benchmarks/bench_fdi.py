@@ -17,11 +17,14 @@ On a busy machine the wall times move; the ratio of one process is what counts.
 
 from __future__ import annotations
 
+import statistics
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
 
 from fusion.api import Fuser  # noqa: E402
 from hil.emulator import EmulatedArray  # noqa: E402
@@ -56,6 +59,37 @@ def run(emu, bl, method: str, fdi) -> tuple[float, float]:
     return t1 - t0, t1 - t_ready
 
 
+def split(emu, bl, repeats: int) -> dict[str, float]:
+    """Median wall times (ms) of the monitors' parts: calibration, and per block the
+    per-row consensus, the whole kernel and the average alone."""
+    f = Fuser("average", emu.channels, sample_rate=FS, units="z", fdi=True)
+    for b in bl[:4]:
+        f.process(b)  # released and calibrated
+    mon, avg = f.fdi, f.avg
+    from fusion.fdi_kernel import consensus
+
+    held = [avg.prepare(b.values, b.status) for b in bl[:4]]
+    y0, v0 = np.concatenate([h[0] for h in held]), np.concatenate([h[1] for h in held])
+    w = avg.var_window
+    out = {k: [] for k in ("calibrate", "consensus", "kernel", "average")}
+    prepared = [(avg.prepare(b.values, b.status), b) for b in bl[4:]]
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        mon.calibrate(y0[:w], v0[:w])
+        out["calibrate"].append(time.perf_counter() - t0)
+        for key in ("consensus", "kernel", "average"):
+            t0 = time.perf_counter()
+            for (y, v), b in prepared:
+                if key == "consensus":
+                    consensus(y, v, mon.gidx, mon.gstart)
+                elif key == "kernel":
+                    mon.process(y, v, np.zeros_like(v), b.t_ns)
+                else:
+                    avg.average(y, v)
+            out[key].append((time.perf_counter() - t0) / len(prepared))
+    return {k: statistics.median(v) * 1e3 for k, v in out.items()}
+
+
 def main() -> None:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 2.0
     repeats = int(sys.argv[2]) if len(sys.argv) > 2 else 3
@@ -64,17 +98,21 @@ def main() -> None:
     for method in ("ekf", "average"):
         for fdi in (None, True):
             run(warm_emu, warm, method, fdi)  # load the kernels
-    print(f"{N} channels × {seconds:g} s at {FS / 1e3:g} kHz, blocks of {BLOCK} rows, best of {repeats}")
+    print(f"{N} channels × {seconds:g} s at {FS / 1e3:g} kHz, blocks of {BLOCK} rows, median of {repeats}")
     for method in ("ekf", "average"):
         whole, steady = {}, {}
         for fdi in (None, True):
             times = [run(emu, bl, method, fdi) for _ in range(repeats)]
-            whole[fdi] = min(t[0] for t in times)
-            steady[fdi] = min(t[1] for t in times)
+            whole[fdi] = statistics.median(t[0] for t in times)
+            steady[fdi] = statistics.median(t[1] for t in times)
         print(f"  {method:8s} without FDI {whole[None]:7.3f} s ({seconds / whole[None]:5.2f}× real time), "
               f"with {whole[True]:7.3f} s: FDI adds {(whole[True] / whole[None] - 1) * 100:5.1f} %; "
               f"after the first rows (calibration done) {steady[None]:6.3f} s against {steady[True]:6.3f} s: "
               f"adds {(steady[True] / steady[None] - 1) * 100:5.1f} %")
+    p = split(emu, bl, repeats)
+    print(f"  monitors: calibration {p['calibrate']:.1f} ms once; per block of {BLOCK} rows the kernel "
+          f"{p['kernel']:.2f} ms, of which the per-row median {p['consensus']:.2f} ms, the tests "
+          f"{p['kernel'] - p['consensus']:.2f} ms; the average alone {p['average']:.2f} ms")
 
 
 if __name__ == "__main__":

@@ -249,78 +249,19 @@ def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.nd
     return y - cons, cons
 
 
-def _iv_line(r: np.ndarray, m: np.ndarray, m_lag: np.ndarray, sel: np.ndarray):
-    """r ≈ a + ε·(m − mean m_lag) over the rows ``sel`` (r, m in units of the residual's spread,
-    m_lag the consensus _LAG rows before, NaN where there was none): (a, ε, mean m_lag,
-    cov(m, m_lag), var(m_lag)), ε as the kernel takes it (:func:`fusion.fdi_kernel.scale_difference`)."""
-    from fusion.fdi_kernel import scale_difference
-
-    a = float(r[sel].mean())
-    pair = sel & np.isfinite(m_lag)
-    if pair.sum() < 8:
-        return a, 0.0, float(m[sel].mean()), 0.0, 0.0
-    rp, mp, ml = r[pair], m[pair], m_lag[pair]
-    mm = float(ml.mean())
-    lc = ml - mm
-    cm = float(np.mean((mp - mp.mean()) * lc))
-    vl = float(np.mean(lc * lc))
-    eps = scale_difference(float(np.mean((rp - rp.mean()) * lc)), cm, vl, int(pair.sum()))
-    return a, float(eps), mm, cm, vl
-
-
 def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, settings: FDISettings) -> Thresholds:
     """Thresholds from the calibration rows (robust statistics: a spike or a bad channel in the
     window does not raise the others' levels)."""
     c = y.shape[1]
     r, med = consensus_residuals(y, valid, groups)
-    # running means of the kernel's regression of the residual on the consensus (σ units below)
-    a_r, a_m, a_mm, a_rm, a_ll = np.zeros(c), np.zeros(c), np.zeros(c), np.zeros(c), np.zeros(c)
-    rows = np.zeros(c, np.int64)
-    sigma = np.full(c, np.nan)
-    kappa_ch = np.full(c, np.nan)
-    excess_ch = np.full(c, np.nan)
-    for j in range(c):
-        fin = np.isfinite(r[:, j])
-        col, mcol = r[fin, j], med[fin, j]
-        if col.size < 8:
-            continue
-        rows[j] = col.size
-        # offset and scale-factor difference against the consensus (a channel whose
-        # scale differs by ε shows ε·Ω in its residual), fitted twice: on all rows,
-        # then on those within 6 MAD-sigmas of the first line (blind to spikes); ε with
-        # the consensus _LAG rows before as the instrument, as the kernel goes on to learn it
-        lagged = np.full(r.shape[0], np.nan)
-        lagged[_LAG:] = med[:-_LAG, j]
-        mlag = lagged[fin]
-        s_pre = _MAD_SCALE * float(np.median(np.abs(col - np.median(col))))
-        s_pre = s_pre if s_pre > 0 else 1.0
-        a, eps, mm, cm, vl = _iv_line(col / s_pre, mcol / s_pre, mlag / s_pre, np.ones(col.size, bool))
-        dev = col - s_pre * (a + eps * (mcol / s_pre - mm))
-        s0 = _MAD_SCALE * float(np.median(np.abs(dev - np.median(dev))))
-        keep = np.abs(dev - np.median(dev)) <= _TRIM * s0 if s0 > 0 else np.ones(col.size, bool)
-        if keep.sum() >= 8:
-            a, eps, mm, cm, vl = _iv_line(col / s_pre, mcol / s_pre, mlag / s_pre, keep)
-        dev = col - s_pre * (a + eps * (mcol / s_pre - mm))
-        # The residual against a median is not normal near 0 (the middle channels
-        # set the median), so the MAD alone underestimates its spread; the RMS of
-        # the samples within 6 MAD-sigmas is consistent and still blind to spikes.
-        inner = dev[keep]
-        sigma[j] = float(np.sqrt(np.mean(inner * inner))) if inner.size else 0.0
-        # the kernel's running means (of r, m_lag, m·m_lag, r·m_lag, m_lag²), here in raw units
-        a, mm, cm, vl = a * s_pre, mm * s_pre, cm * s_pre * s_pre, vl * s_pre * s_pre
-        a_r[j], a_m[j], a_mm[j], a_rm[j], a_ll[j] = a, mm, cm + mm * mm, a * mm + eps * cm, vl + mm * mm
-        m = min(_KAPPA_BLOCK, col.size // 20)
-        if m >= 2 and sigma[j] > 0:
-            nb = col.size // m
-            means = np.clip(dev[: nb * m], -_TRIM * s0, _TRIM * s0).reshape(nb, m).mean(axis=1)
-            kappa_ch[j] = m * float(np.mean(means ** 2)) / sigma[j] ** 2
-            z = inner / sigma[j]
-            excess_ch[j] = float(np.mean(z ** 4)) - 3.0
+    from fusion.fdi_kernel import channel_levels
+
+    rows, sigma, moments, kappa_ch, excess_ch = channel_levels(r, med, _LAG, _MAD_SCALE, _TRIM, _KAPPA_BLOCK)
     good = np.isfinite(sigma) & (sigma > 0)
     fallback = float(np.median(sigma[good])) if good.any() else 1.0
     sigma = np.where(good, sigma, fallback)
     inv = 1.0 / sigma
-    regression = np.stack([a_r * inv, a_m * inv, a_mm * inv * inv, a_rm * inv * inv, a_ll * inv * inv])
+    regression = moments * np.stack([inv, inv, inv * inv, inv * inv, inv * inv])
     kappa = np.ones(c)
     excess = np.zeros(c)
     for g in groups:

@@ -80,6 +80,122 @@ def scale_difference(cov_rl, cov_ml, var_l, n):
 
 
 @njit(cache=True)
+def _iv_line(r, m, m_lag, sel):
+    """r ≈ a + ε·(m − mean m_lag) over the rows ``sel`` (r, m in units of the residual's spread,
+    m_lag the consensus some rows before, NaN where there was none): (a, ε, mean m_lag,
+    cov(m, m_lag), var(m_lag)), ε as the monitor takes it (:func:`scale_difference`)."""
+    n = r.shape[0]
+    sa = 0.0
+    ns = 0
+    sm = 0.0
+    sr = 0.0
+    sl = 0.0
+    npair = 0
+    for i in range(n):
+        if sel[i]:
+            sa += r[i]
+            ns += 1
+            if m_lag[i] == m_lag[i]:
+                sr += r[i]
+                sm += m[i]
+                sl += m_lag[i]
+                npair += 1
+    a = sa / ns
+    if npair < 8:
+        mm = 0.0
+        for i in range(n):
+            if sel[i]:
+                mm += m[i]
+        return a, 0.0, mm / ns, 0.0, 0.0
+    mr, mp, mm = sr / npair, sm / npair, sl / npair
+    cm = 0.0
+    vl = 0.0
+    crl = 0.0
+    for i in range(n):
+        if sel[i] and m_lag[i] == m_lag[i]:
+            lc = m_lag[i] - mm
+            cm += (m[i] - mp) * lc
+            vl += lc * lc
+            crl += (r[i] - mr) * lc
+    cm /= npair
+    vl /= npair
+    crl /= npair
+    return a, scale_difference(crl, cm, vl, npair), mm, cm, vl
+
+
+@njit(cache=True)
+def _mad(x):
+    """Median absolute deviation from the median, and the median."""
+    med = np.median(x)
+    return np.median(np.abs(x - med)), med
+
+
+@njit(cache=True)
+def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
+    """Per channel, from its residuals r and consensus med over the calibration rows (NaN where
+    invalid): the rows behind it, σ (the RMS of the residual within ``trim`` MAD-sigmas of its
+    line, blind to spikes), the running means the monitor starts from (r, m_lag, m·m_lag,
+    r·m_lag, m_lag², raw units), the long-run variance factor and excess kurtosis (NaN where
+    there are too few rows). The line (offset and scale difference against the consensus, with
+    the consensus ``lag`` rows before as the instrument) is fitted on all rows, then on those
+    within ``trim`` MAD-sigmas of the first."""
+    n, c = r.shape
+    rows = np.zeros(c, np.int64)
+    sigma = np.full(c, np.nan)
+    moments = np.zeros((5, c))
+    kappa = np.full(c, np.nan)
+    excess = np.full(c, np.nan)
+    for j in range(c):
+        fin = np.isfinite(r[:, j])
+        col = r[:, j][fin]
+        mcol = med[:, j][fin]
+        if col.size < 8:
+            continue
+        rows[j] = col.size
+        lagged = np.full(n, np.nan)
+        lagged[lag:] = med[:n - lag, j]
+        mlag = lagged[fin]
+        d, _ = _mad(col)
+        s_pre = mad_scale * d
+        if not s_pre > 0:
+            s_pre = 1.0
+        rn, mn, ln = col / s_pre, mcol / s_pre, mlag / s_pre
+        a, eps, mm, cm, vl = _iv_line(rn, mn, ln, np.ones(col.size, np.bool_))
+        dev = col - s_pre * (a + eps * (mn - mm))
+        d, md = _mad(dev)
+        s0 = mad_scale * d
+        keep = np.abs(dev - md) <= trim * s0 if s0 > 0 else np.ones(col.size, np.bool_)
+        if keep.sum() >= 8:
+            a, eps, mm, cm, vl = _iv_line(rn, mn, ln, keep)
+        dev = col - s_pre * (a + eps * (mn - mm))
+        # The residual against a median is not normal near 0 (the middle channels set the
+        # median), so the MAD alone underestimates its spread; the RMS of the samples within
+        # trim MAD-sigmas is consistent and still blind to spikes.
+        inner = dev[keep]
+        sigma[j] = np.sqrt(np.mean(inner * inner)) if inner.size else 0.0
+        a, mm, cm, vl = a * s_pre, mm * s_pre, cm * s_pre * s_pre, vl * s_pre * s_pre
+        moments[0, j] = a
+        moments[1, j] = mm
+        moments[2, j] = cm + mm * mm
+        moments[3, j] = a * mm + eps * cm
+        moments[4, j] = vl + mm * mm
+        b = min(kappa_block, col.size // 20)
+        if b >= 2 and sigma[j] > 0:
+            nb = col.size // b
+            acc = 0.0
+            for q in range(nb):
+                t = 0.0
+                for i in range(q * b, (q + 1) * b):
+                    t += min(max(dev[i], -trim * s0), trim * s0)
+                t /= b
+                acc += t * t
+            kappa[j] = b * (acc / nb) / (sigma[j] * sigma[j])
+            z = inner / sigma[j]
+            excess[j] = np.mean(z ** 4) - 3.0
+    return rows, sigma, moments, kappa, excess
+
+
+@njit(cache=True)
 def row_consensus(y, k, valid, excl, gidx, g0, g1, scratch, cons):
     """Each channel's consensus in row k of the group gidx[g0:g1]: the median of the other valid
     channels in use (of all valid ones when fewer than 3 are in use); NaN without 3 of them."""
