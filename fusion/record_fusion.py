@@ -28,10 +28,10 @@ class RecordFusion:
             raise BadInput(f"--fuse: unknown fusion method {self.method!r} (methods: {', '.join(METHODS)})")
 
     def kernel_files(self) -> list[str]:
-        return kernel_files((self.method,))
+        return kernel_files((self.method,), fdi=self.fdi == "on")
 
     def warm(self) -> None:
-        warm((self.method,), allan=False)
+        warm((self.method,), allan=False, fdi=self.fdi == "on")
 
     def sink(self, bench) -> FusionSink:
         """The recorder sink; ``bench`` is the loaded bench config (its text holds ``[fdi]``)."""

@@ -9,20 +9,24 @@ from hil.errors import HilError
 __all__ = ["kernel_files", "warm"]
 
 
-def kernel_files(methods=None) -> list[str]:
-    """Source files of the kernels that fusing with ``methods`` (all when None) runs."""
+def kernel_files(methods=None, *, fdi: bool = True) -> list[str]:
+    """Source files of the kernels that fusing with ``methods`` (all when None) runs, with the
+    channel monitors' (fusion/fdi.py) when ``fdi``."""
     here = Path(__file__).parent
     names = {"ekf": ["ekf_kernel.py"], "ratekf": ["ratekf_kernel.py"]}
     wanted = methods if methods is not None else ("ekf", "ratekf", "allan")
     files = [str(here / f) for m in wanted for f in names.get(m, [])]
     if methods is None:
         files.append(str(here / "allan.py"))
+    if fdi:
+        files.append(str(here / "fdi_kernel.py"))
     return files
 
 
-def warm(methods=None, *, allan: bool = True) -> None:
-    """Fuse a few hundred emulated rows with each method (z and rate data) and run
-    the Allan deviations once, so later calls load compiled code."""
+def warm(methods=None, *, allan: bool = True, fdi: bool = True) -> None:
+    """Fuse a few hundred emulated rows with each method (z and rate data), with the channel
+    monitors once when ``fdi``, and run the Allan deviations once, so later calls load
+    compiled code."""
     import numpy as np
 
     from fusion.api import METHODS, fuse
@@ -37,6 +41,8 @@ def warm(methods=None, *, allan: bool = True) -> None:
                 fuse(block, m)
             except HilError:  # a method that does not take these units
                 pass
+    if fdi:
+        fuse(z, "average", fdi=True)
     if allan:
         from fusion.allan import StreamingAllan, adev, mdev, oadev
 
