@@ -143,7 +143,7 @@ class EmulatedSerialDevice:
     def __init__(self, config: SerialConfig, emulation: EmulationConf | None = None, *,
                  link: str | os.PathLike | None = None, seed: int | None = None,
                  faults: tuple[SerialFault, ...] | None = None, keep_samples: bool = False,
-                 tx_buffer: int = 4 << 20, block_s: float = 0.005) -> None:
+                 tx_buffer: int = 4 << 20, block_s: float = 0.02) -> None:
         emulation = emulation or EmulationConf.from_dict({})
         self.config = config
         self.emulation = emulation
