@@ -55,14 +55,40 @@ def pytest_configure(config):
         config.pluginmanager.register(_FileGroups(), "gyrobench-file-groups")
 
 
-def pytest_collection_modifyitems(config, items):
-    """On an xdist worker: the long groups first (a stable sort keeps the order within a file).
+#: ``GYROBENCH_TEST_ORDER=reverse``: the test files in reverse order (the tests inside a
+#: file keep theirs), to show that no file depends on one run before it.
+ORDER_ENV = "GYROBENCH_TEST_ORDER"
 
-    Every worker sorts alike, so the collections the scheduler compares stay equal."""
-    if not hasattr(config, "workerinput"):
+
+def file_order(paths: list[str], *, workers: bool, reverse: bool) -> dict[str, int]:
+    """The rank of each test file in the run: collection (alphabetical) order, reversed
+    with ``reverse``; on xdist workers the long groups go first, in LONG_FIRST order or
+    its reverse (so no long file is left alone at the end either way)."""
+    files = list(dict.fromkeys(paths))
+    if reverse:
+        files.reverse()
+    order = {f: i for i, f in enumerate(files)}
+    if not workers:
+        return order
+    long = list(LONG_FIRST)[::-1] if reverse else list(LONG_FIRST)
+    rank = {g: i for i, g in enumerate(long)}
+    return {f: (rank.get(xdist_group_of(f), len(rank)), order[f]) for f in files}
+
+
+def pytest_collection_modifyitems(config, items):
+    """The files' order (:func:`file_order`; a stable sort keeps the order within a file).
+
+    Every xdist worker sorts alike, so the collections the scheduler compares stay equal."""
+    import os
+
+    mode = os.environ.get(ORDER_ENV, "").strip().lower()
+    if mode not in ("", "reverse"):
+        raise pytest.UsageError(f"{ORDER_ENV}={mode!r}: the one order it takes is 'reverse'")
+    workers = hasattr(config, "workerinput")
+    if not workers and not mode:
         return
-    rank = {g: i for i, g in enumerate(LONG_FIRST)}
-    items.sort(key=lambda item: rank.get(xdist_group_of(str(item.path)), len(rank)))
+    rank = file_order([str(item.path) for item in items], workers=workers, reverse=bool(mode))
+    items.sort(key=lambda item: rank[str(item.path)])
 
 
 @pytest.fixture(scope="session")
