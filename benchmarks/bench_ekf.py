@@ -12,8 +12,12 @@ model, data (seed scenario, N = 1) and sub-steps, timed in this one process:
 Every time is the median of 3 runs. The periodic-gain engine ("numba-periodic")
 on the real-time series beside the exact one, with its MSE. Then 6 independent
 20 kHz streams (3 axes × 2 arrays) through ``fusion.ekf.run_ekf_many`` on 1
-thread and on 2, alternating: the scaling.
-The machine's load average is printed beside the numbers. Run:
+thread and on 2, alternating, for the exact and the periodic engine: the
+scaling. Beside each, what the machine gives two threads at that moment: two
+runs of pure arithmetic (no memory traffic, no Python) of the same length, one
+after the other and side by side; on a machine shared with other jobs that is
+the ceiling of any scaling, and the EKF's share of it says what the filter
+itself loses. The machine's load average is printed beside the numbers. Run:
 
     .venv/bin/python benchmarks/bench_ekf.py [--seconds 2] [--ref-samples 1000] [--streams 6]
 """
@@ -24,8 +28,10 @@ import argparse
 import math
 import os
 import sys
+import threading
 import time
 
+import numba
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
@@ -57,6 +63,57 @@ def median_times(fn, runs: int = RUNS) -> tuple[float, float]:
         cpu.append(time.thread_time() - c0)
         wall.append(time.perf_counter() - t0)
     return float(np.median(wall)), float(np.median(cpu))
+
+
+@numba.njit(cache=True, nogil=True)
+def spin(n: int) -> float:
+    """n steps of a dependent chain of square roots: arithmetic only, no memory traffic."""
+    x = 1.0
+    for i in range(n):
+        x = math.sqrt(x + i)
+    return x
+
+
+def spin_threads(n: int, threads: int) -> None:
+    """Two spins of n steps: one after the other (threads = 1) or side by side on two threads."""
+    if threads == 1:
+        spin(n)
+        spin(n)
+        return
+    pool = [threading.Thread(target=spin, args=(n,)) for _ in range(2)]
+    for th in pool:
+        th.start()
+    for th in pool:
+        th.join()
+
+
+def spin_calibration() -> float:
+    """Spin steps per second on one core (median of RUNS)."""
+    spin(10)
+    n = 2_000_000
+    return n / median_time(lambda: spin(n))
+
+
+def scaling(*fns) -> list[dict]:
+    """Each fn(1) and fn(2), RUNS rounds, all alternating within a round (a change of the
+    machine's load hits them alike). Per fn: the median wall times, their ratio, the ratio of
+    each pair, and the median ratio of the process's CPU time on 2 threads to 1 thread (1.00:
+    the second thread adds no work; more: each thread runs slower beside the other)."""
+    rec = [dict(ones=[], twos=[], c1=[], c2=[]) for _ in fns]
+    for _ in range(RUNS):
+        for fn, r in zip(fns, rec):
+            for th, wall, cpu in ((1, r["ones"], r["c1"]), (2, r["twos"], r["c2"])):
+                t0, p0 = time.perf_counter(), time.process_time()
+                fn(th)
+                cpu.append(time.process_time() - p0)
+                wall.append(time.perf_counter() - t0)
+    res = []
+    for r in rec:
+        one, two = float(np.median(r["ones"])), float(np.median(r["twos"]))
+        res.append(dict(one=one, two=two, ratio=one / two,
+                        pairs=" ".join(f"{x / y:.2f}" for x, y in zip(r["ones"], r["twos"])),
+                        cpu=float(np.median(np.array(r["c2"]) / np.array(r["c1"])))))
+    return res
 
 
 class PlainEKF:
@@ -167,17 +224,21 @@ def main() -> None:
 
     k = a.streams
     zs = np.stack([z1 * (1 + 0.1 * i) + SIGMA * rng.standard_normal(z1.size) for i in range(k)])
-    run_ekf_many(t1[:10], zs[:, :10], R, FS, threads=2)  # compile / load the cache
-    # 1 and 2 threads alternate, so that a change of the machine's load hits both alike
-    ones, twos = [], []
-    for _ in range(RUNS):
-        ones.append(median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=1), runs=1))
-        twos.append(median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=2), runs=1))
-    t_one, t_two = float(np.median(ones)), float(np.median(twos))
-    ratios = " ".join(f"{a_ / b_:.2f}" for a_, b_ in zip(ones, twos))
-    print(f"{k} independent 20 kHz streams of 1 s (median of {RUNS}, 1 and 2 threads alternating): "
-          f"1 thread {t_one:.3f} s, 2 threads {t_two:.3f} s  ->  scaling {t_one / t_two:.2f}x on 2 cores "
-          f"(pairs: {ratios}; {k / t_two:.1f}x real time for the {k} streams together)")
+    cal = spin_calibration()
+    for engine in ("numba", "numba-periodic"):
+        run_ekf_many(t1[:10], zs[:, :10], R, FS, threads=2, engine=engine)  # compile / load the cache
+        t_serial = median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=1, engine=engine), runs=1)
+        # the machine's own two-core figure at the same moments: pure arithmetic of the same duration
+        spins = int(cal * t_serial / 2)
+        sc, sm = scaling(lambda th: run_ekf_many(t1, zs, R, FS, threads=th, engine=engine),
+                         lambda th: spin_threads(spins, th))
+        print(f"{k} independent 20 kHz streams of 1 s, engine {engine} (median of {RUNS}, 1 and 2 threads "
+              f"alternating): 1 thread {sc['one']:.3f} s, 2 threads {sc['two']:.3f} s  ->  scaling "
+              f"{sc['ratio']:.2f}x on 2 cores (pairs: {sc['pairs']}; {k / sc['two']:.1f}x real time for the {k} "
+              f"streams together); CPU time of the process, 2 threads / 1 thread: {sc['cpu']:.2f}")
+        print(f"    the machine at the same moments: two threads of pure arithmetic of that length scale "
+              f"{sm['ratio']:.2f}x (pairs: {sm['pairs']}; CPU 2 / 1: {sm['cpu']:.2f}); the EKF gets "
+              f"{sc['ratio'] / sm['ratio']:.0%} of that")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     if not math.isfinite(t_fast):
         sys.exit(1)

@@ -510,6 +510,37 @@ def rotate(sn, cs, sd, cd):
 
 
 @numba.njit(cache=True, inline="always", fastmath=FMA)
+def substep_carrier(sn, cs, sd, cd):
+    """(s0, sm, s1, sn, cs): the carrier sin(w0 t) at the start, the middle and the end of a
+    sub-step whose start phase has sin sn, cos cs, and (sin, cos) at its end; sd, cd rotate
+    the phase by half a sub-step (:func:`rotate`)."""
+    s0 = sn
+    sn, cs = rotate(sn, cs, sd, cd)
+    sm = sn
+    sn, cs = rotate(sn, cs, sd, cd)
+    return s0, sm, sn, sn, cs
+
+
+@numba.njit(cache=True, inline="always", fastmath=FMA)
+def x_stage(x, xs, xa, dx, first, c):
+    """After an RK4 stage's slope dx = f(xs): the accumulator xa (k1, then += 2·k2, += 2·k3)
+    and the next stage's state xs = x + c·dx."""
+    for i in range(9):
+        if first:
+            xa[i] = dx[i]
+        else:
+            xa[i] += 2.0 * dx[i]
+        xs[i] = x[i] + c * dx[i]
+
+
+@numba.njit(cache=True, inline="always", fastmath=FMA)
+def x_finish(x, xa, dx, h6):
+    """The RK4 sub-step's result: x += h/6·(k1 + 2 k2 + 2 k3 + k4), dx = k4."""
+    for i in range(9):
+        x[i] += h6 * (xa[i] + dx[i])
+
+
+@numba.njit(cache=True, inline="always", fastmath=FMA)
 def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y):
     """x, P over one segment of m RK4 sub-steps from the carrier time tau0, in block form:
     the tangent recursion on B fused with the RK4 stages of x, then
@@ -540,35 +571,23 @@ def propagate_block(x, P, tau0, seg, m, cf, sd, cd, w9, Bw, Y):
     B[5, 7] = 1.0
     for j in range(m):
         m56 = j * h
-        s0 = sn
-        # carrier at the mid and the end of the sub-step (rotation by w0·h/2)
-        sn, cs = rotate(sn, cs, sd, cd)
-        sm = sn
-        sn, cs = rotate(sn, cs, sd, cd)
-        s1 = sn
+        s0, sm, s1, sn, cs = substep_carrier(sn, cs, sd, cd)
         # stage 1 (at x)
         fx(x, s0, cf, dx)
         stage(B, B, Nb, Sb, 0, m56, x, s0, cf, h6, hh)
-        for i in range(9):
-            xa[i] = dx[i]
-            xs[i] = x[i] + hh * dx[i]
+        x_stage(x, xs, xa, dx, True, hh)
         # stage 2
         fx(xs, sm, cf, dx)
         stage(Sb, B, Nb, Sc, 1, m56 + hh, xs, sm, cf, h3, hh)
-        for i in range(9):
-            xa[i] += 2.0 * dx[i]
-            xs[i] = x[i] + hh * dx[i]
+        x_stage(x, xs, xa, dx, False, hh)
         # stage 3
         fx(xs, sm, cf, dx)
         stage(Sc, B, Nb, Sb, 1, m56 + hh, xs, sm, cf, h3, h)
-        for i in range(9):
-            xa[i] += 2.0 * dx[i]
-            xs[i] = x[i] + h * dx[i]
+        x_stage(x, xs, xa, dx, False, h)
         # stage 4
         fx(xs, s1, cf, dx)
         stage(Sb, B, Nb, B, 2, m56 + h, xs, s1, cf, h6, 0.0)
-        for i in range(9):
-            x[i] += h6 * (xa[i] + dx[i])
+        x_finish(x, xa, dx, h6)
     # P <- M (P + hs W) Mᵀ + hs W,  W = G Q Gᵀ
     cov_block(P, B, seg, cf, Y)
 
@@ -631,7 +650,8 @@ def ekf_run(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap_facto
 @numba.njit(cache=True, inline="always", fastmath=FMA)
 def propagate_state(x, tau0, seg, m, cf, sd, cd, w9):
     """x over one segment of m RK4 sub-steps from the carrier time tau0 (no covariance): the
-    stages and carrier values of propagate_block. w9: float64[3, 9] scratch."""
+    x-stages (x_stage, x_finish) and carrier values (substep_carrier) of propagate_block, without
+    the tangent recursion. w9: float64[3, 9] scratch."""
     w0 = cf[7]
     xs, xa, dx = w9[0], w9[1], w9[2]
     h = seg / m
@@ -641,26 +661,15 @@ def propagate_state(x, tau0, seg, m, cf, sd, cd, w9):
     sn = math.sin(ph)
     cs = math.cos(ph)
     for j in range(m):
-        s0 = sn
-        sn, cs = rotate(sn, cs, sd, cd)
-        sm = sn
-        sn, cs = rotate(sn, cs, sd, cd)
-        s1 = sn
+        s0, sm, s1, sn, cs = substep_carrier(sn, cs, sd, cd)
         fx(x, s0, cf, dx)
-        for i in range(9):
-            xa[i] = dx[i]
-            xs[i] = x[i] + hh * dx[i]
+        x_stage(x, xs, xa, dx, True, hh)
         fx(xs, sm, cf, dx)
-        for i in range(9):
-            xa[i] += 2.0 * dx[i]
-            xs[i] = x[i] + hh * dx[i]
+        x_stage(x, xs, xa, dx, False, hh)
         fx(xs, sm, cf, dx)
-        for i in range(9):
-            xa[i] += 2.0 * dx[i]
-            xs[i] = x[i] + h * dx[i]
+        x_stage(x, xs, xa, dx, False, h)
         fx(xs, s1, cf, dx)
-        for i in range(9):
-            x[i] += h6 * (xa[i] + dx[i])
+        x_finish(x, xa, dx, h6)
 
 
 @numba.njit(cache=True, inline="always")
