@@ -96,9 +96,10 @@ def spin_calibration() -> float:
 
 def scaling(*fns) -> list[dict]:
     """Each fn(1) and fn(2), RUNS rounds, all alternating within a round (a change of the
-    machine's load hits them alike). Per fn: the median wall times, their ratio, the ratio of
-    each pair, and the median ratio of the process's CPU time on 2 threads to 1 thread (1.00:
-    the second thread adds no work; more: each thread runs slower beside the other)."""
+    machine's load hits them alike). Per fn: the median wall times, the ratio of each pair
+    (1 thread / 2 threads, run one after the other) and their median (the scaling), and the
+    median ratio of the process's CPU time on 2 threads to 1 thread (1.00: the second thread
+    adds no work; more: each thread runs slower beside the other)."""
     rec = [dict(ones=[], twos=[], c1=[], c2=[]) for _ in fns]
     for _ in range(RUNS):
         for fn, r in zip(fns, rec):
@@ -110,7 +111,7 @@ def scaling(*fns) -> list[dict]:
     res = []
     for r in rec:
         one, two = float(np.median(r["ones"])), float(np.median(r["twos"]))
-        res.append(dict(one=one, two=two, ratio=one / two,
+        res.append(dict(one=one, two=two, ratio=float(np.median(np.array(r["ones"]) / np.array(r["twos"]))),
                         pairs=" ".join(f"{x / y:.2f}" for x, y in zip(r["ones"], r["twos"])),
                         cpu=float(np.median(np.array(r["c2"]) / np.array(r["c1"])))))
     return res
@@ -232,9 +233,9 @@ def main() -> None:
         spins = int(cal * t_serial / 2)
         sc, sm = scaling(lambda th: run_ekf_many(t1, zs, R, FS, threads=th, engine=engine),
                          lambda th: spin_threads(spins, th))
-        print(f"{k} independent 20 kHz streams of 1 s, engine {engine} (median of {RUNS}, 1 and 2 threads "
+        print(f"{k} independent 20 kHz streams of 1 s, engine {engine} (medians of {RUNS}, 1 and 2 threads "
               f"alternating): 1 thread {sc['one']:.3f} s, 2 threads {sc['two']:.3f} s  ->  scaling "
-              f"{sc['ratio']:.2f}x on 2 cores (pairs: {sc['pairs']}; {k / sc['two']:.1f}x real time for the {k} "
+              f"{sc['ratio']:.2f}x on 2 cores, the median of the pairs ({sc['pairs']}; {k / sc['two']:.1f}x real time for the {k} "
               f"streams together); CPU time of the process, 2 threads / 1 thread: {sc['cpu']:.2f}")
         print(f"    the machine at the same moments: two threads of pure arithmetic of that length scale "
               f"{sm['ratio']:.2f}x (pairs: {sm['pairs']}; CPU 2 / 1: {sm['cpu']:.2f}); the EKF gets "
