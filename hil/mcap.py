@@ -741,6 +741,10 @@ def _sorted_pairs(a: np.ndarray) -> bool:
 # ---------------------------------------------------------------------------
 
 _VALID_OPS = set(Op)
+#: Summaries parsed lately, with the exact bytes they were parsed from: a command that
+#: opens one log several times (a first look, then the read) parses its chunk index once.
+_SUMMARIES: list[tuple[tuple, bytes, Summary]] = []
+_SUMMARIES_KEPT = 2
 
 
 class McapFile:
@@ -867,6 +871,16 @@ class McapFile:
         body = self.f.read(foff - s_start)
         if crc and crc32(raw[:25], crc32(body)) != crc:
             raise McapError(self.path, s_start, "summary CRC mismatch")
+        key = (self.size, self.data_start, s_start, raw)
+        for k, b, known in _SUMMARIES:
+            if k == key and b == body:   # the same summary bytes of a file of the same size
+                return known
+        s = self._parse_summary(body, s_start)
+        _SUMMARIES.insert(0, (key, body, s))
+        del _SUMMARIES[_SUMMARIES_KEPT:]
+        return s
+
+    def _parse_summary(self, body: bytes, s_start: int) -> Summary:
         s = Summary()
         o = 0
         while o < len(body):

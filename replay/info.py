@@ -19,9 +19,7 @@ import numpy as np
 
 from hil.block import Status
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE,
-                     decode_estimate_block, decode_event, decode_rate_block, decode_sample_block,
-                     CdrError, sample_block_header)
-from hil.errors import BadInput
+                     decode_estimate_block, decode_event, decode_rate_block, decode_sample_block)
 from hil.log import EVENTS_TOPIC, metadata_kind, sample_topic
 from replay.reader import LogReader
 
@@ -243,28 +241,26 @@ def log_outline(path, topics=(), *, stamp: str = "header", as_array: str | None 
             if m.schema_name != SAMPLE_BLOCK_TYPE:
                 continue
             a = arrays.get(m.channel.topic)
-            if a is None or a["rate_hz"] is None:
-                # full decode until the sample period is known (as _ArrayStats finds it)
-                s = r.decode(decode_sample_block, m)
-                if s.t_ns.size == 0:
-                    continue
-                if a is None:
-                    a = arrays[m.channel.topic] = {
-                        "name": s.array, "topic": m.channel.topic, "units": s.units, "rows": 0,
-                        "rate_hz": None, "channels": [{"name": c} for c in s.channels]}
-                t = s.t_ns if m.channel.topic not in last_t else np.concatenate(([last_t[m.channel.topic]], s.t_ns))
-                dt = np.diff(t)
-                pos = dt[dt > 0]
-                if pos.size:
-                    a["rate_hz"] = 1e9 / float(np.median(pos))
-                last_t[m.channel.topic] = int(s.t_ns[-1])
-                a["rows"] += int(s.t_ns.size)
-            else:
-                try:
-                    a["rows"] += sample_block_header(m.data)[3]
-                except CdrError as e:
-                    raise BadInput(f"{r.path}: message on {m.channel.topic} at log time {m.log_time} ns "
-                                   f"does not decode as {m.schema_name}: {e}") from None
+            if a is not None and a["rate_hz"] is not None:
+                if all(b["rate_hz"] is not None for b in arrays.values()) and len(arrays) == len(topic_array):
+                    break
+                continue
+            # full decode until the sample period is known (as _ArrayStats finds it)
+            s = r.decode(decode_sample_block, m)
+            if s.t_ns.size == 0:
+                continue
+            if a is None:
+                a = arrays[m.channel.topic] = {
+                    "name": s.array, "topic": m.channel.topic, "units": s.units, "rows": 0,
+                    "rate_hz": None, "channels": [{"name": c} for c in s.channels]}
+            t = s.t_ns if m.channel.topic not in last_t else np.concatenate(([last_t[m.channel.topic]], s.t_ns))
+            dt = np.diff(t)
+            pos = dt[dt > 0]
+            if pos.size:
+                a["rate_hz"] = 1e9 / float(np.median(pos))
+            last_t[m.channel.topic] = int(s.t_ns[-1])
+        for topic, a in arrays.items():   # the rows from each block's header, in one pass per array
+            a["rows"] = r.sample_rows(topic_array[topic])
         truth = None
         first = next(iter(r.truth()), None)
         if first is not None:

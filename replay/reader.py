@@ -26,7 +26,7 @@ import numpy as np
 from hil.block import EstimateBlock, SampleBlock, concat
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE, CdrError,
                      RateBlock, StoredSamples, decode_estimate_block, decode_event, decode_rate_block,
-                     decode_sample_block)
+                     decode_sample_block, sample_block_header)
 from hil.errors import BadInput
 from hil.events import Event
 from hil.log import EVENTS_TOPIC, TRUTH_TOPIC, metadata_kind, sample_topic
@@ -182,6 +182,39 @@ class LogReader:
                 yield from self._linear(topics, lo, t1)
         except McapError as e:
             raise BadInput(f"{e}; `hil recover` can salvage the rest of the file") from None
+
+    def sample_rows(self, array: str) -> int:
+        """Rows of ``array``'s sample blocks in the whole log, from each block's header.
+        A finalized file's chunks are read in file order with no merge (a count needs no
+        log-time order) and each message's row count is read in place."""
+        topic = sample_topic(array)
+        cids = {cid for cid, c in self._channels.items()
+                if c.topic == topic and self.schema_name(c) == SAMPLE_BLOCK_TYPE}
+        s = self.container.summary
+        if not (self.finalized and (s.chunks or not s.statistics or not s.statistics["message_count"])):
+            return sum(self.header(m)[3] for m in self.messages([topic]) if m.schema_name == SAMPLE_BLOCK_TYPE)
+        f = self.container
+        rows = 0
+        chunks = sorted((c for c in s.chunks if not c.channels or cids.intersection(c.channels)),
+                        key=lambda c: c.offset)
+        try:
+            for c, data in f.read_chunks(chunks):
+                records = f.chunk_messages(data, c.offset) if data is not None else \
+                    (parse_message(b) for op, b in f.chunk_at(c.offset, c.length) if op == Op.MESSAGE)
+                for cid, seq, lt, pt, payload in records:
+                    if cid in cids:
+                        try:
+                            rows += sample_block_header(payload)[3]
+                        except CdrError as e:
+                            raise BadInput(f"{self.path}: message on {topic} at log time {lt} ns does not "
+                                           f"decode as {SAMPLE_BLOCK_TYPE}: {e}") from None
+        except McapError as e:
+            raise BadInput(f"{e}; `hil recover` can salvage the rest of the file") from None
+        return rows
+
+    def header(self, m: RawMessage) -> tuple[str, tuple[str, ...], str, int]:
+        """(array, channels, units, rows) of a SampleBlock message, from its header only."""
+        return self.decode(sample_block_header, m)
 
     def _mk(self, cid, seq, lt, pt, data) -> RawMessage | None:
         ch = self._channels.get(cid)

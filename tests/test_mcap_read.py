@@ -143,3 +143,39 @@ def test_a_damaged_count_after_a_known_header_is_still_an_error():
         C.decode_sample_block(bytes(bad))
     with pytest.raises(C.CdrError):
         C.decode_sample_block(good[:-5])    # the seq array runs past the end
+
+
+def test_row_count_from_headers_finalized_and_not(tmp_path):
+    p = tmp_path / "rows.mcap"
+    _write_100hz(p, 4321)
+    with LogReader(p) as r:
+        assert r.sample_rows("arr") == len(_reference(p)["t_ns"]) == 4321
+    cut = tmp_path / "cut.mcap"          # no footer: counted in file order
+    cut.write_bytes(p.read_bytes()[:p.stat().st_size // 2])
+    with LogReader(cut) as r:
+        assert not r.finalized
+        assert r.sample_rows("arr") == sum(b.n for b in r.blocks("arr")) > 0
+
+
+def test_a_summary_changed_in_place_is_parsed_again(tmp_path):
+    """Summaries are parsed once per content: the same file with other summary bytes (same
+    size, changed in place) is not read from the earlier parse."""
+    import struct
+
+    p = tmp_path / "s.mcap"
+    _write_100hz(p, 2000)
+    data = bytearray(p.read_bytes())
+    foot = len(data) - 8 - 29
+    struct.pack_into("<I", data, foot + 25, 0)                 # no summary CRC: only the bytes tell
+    p.write_bytes(bytes(data))
+    with McapFile(p) as m:
+        assert m.finalized
+        first = m.summary.chunks[0]
+    s_start = struct.unpack_from("<Q", data, foot + 9)[0]
+    i = data.index(bytes([0x08]), s_start)           # the first Chunk Index record of the summary
+    while struct.unpack_from("<Q", data, i + 9 + 16)[0] != first.offset:
+        i = data.index(bytes([0x08]), i + 1)
+    struct.pack_into("<Q", data, i + 9 + 16, len(data) + 5)   # its chunk offset now points past the end
+    p.write_bytes(bytes(data))
+    with McapFile(p) as m:
+        assert not m.finalized and "past the end" in m.not_finalized_reason
