@@ -122,11 +122,13 @@ class ReportBuilder:
 
     def __init__(self, array: str, channels, rate: float, total_rows: int, *, has_reference: bool,
                  settle_ns: int = 0, draws: int = 3, seed: int = 0, fused_name: str | None = None,
-                 pool=None) -> None:
+                 pool=None, workers: int = 1) -> None:
         from fusion.allan import StreamingAllan
 
-        #: an executor (``map``) the series' updates run on, or None: one after the other
+        #: an executor (``map``) the series' updates run on, or None: one after the other;
+        #: ``workers``: how many groups of series are handed to it per block
         self.pool = pool
+        self.workers = max(1, int(workers))
 
         self.array = array
         self.channels = tuple(channels)
@@ -204,7 +206,13 @@ class ReportBuilder:
             for job in jobs:
                 add(job)
         else:
-            list(self.pool.map(add, jobs))
+            # one task per worker and block (series dealt out in turn): a task per
+            # series would cost more in hand-overs than a 4 Ki-row update takes
+            def add_all(group):
+                for job in group:
+                    add(job)
+
+            list(self.pool.map(add_all, [jobs[w::self.workers] for w in range(self.workers)]))
         if self.fused is not None and fused is not None:
             # The fused series starts when the filter gives estimates (NaN before).
             ok = np.isfinite(fused)
@@ -263,15 +271,21 @@ class ReportBuilder:
 
         ms = [s.allan.taus_m() for s in self.subsets]
         ident = [[None] * len(m) for m in ms]
-        for m in sorted({int(x) for mm in ms for x in mm}):
+
+        def one_tau(m):
             zs = [s.allan.block_sums(m) for s in self.series[:len(self.channels)]]
             if zs[0] is None:
-                continue
+                return
             z = np.stack(zs)
             for i, ((_k, idx), mm) in enumerate(zip(self.plan, ms)):
                 pos = np.flatnonzero(mm == m)
                 if pos.size:
                     ident[i][int(pos[0])] = identify_noise(z[idx].mean(axis=0))
+
+        # each τ fills its own cells: on the pool they run side by side (at most one
+        # stack of block sums per worker in memory), with the same result
+        taus = sorted({int(x) for mm in ms for x in mm})
+        list(map(one_tau, taus) if self.pool is None else self.pool.map(one_tau, taus))
         return [carry_alphas(a) for a in ident]
 
     def close(self) -> None:
@@ -719,6 +733,52 @@ CHUNK_ROWS = 1 << 16
 CHUNK_CELLS = 1 << 18
 
 
+def read_ahead(items, depth: int = 2):
+    """The items of an iterator, produced by a thread up to ``depth`` ahead of the
+    consumer, so reading and decoding the log overlap with the computation (the
+    decoder and the kernels release the GIL). An exception of the producer is raised
+    in the consumer at its place in the sequence; leaving early stops the producer."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+    done = object()
+
+    def produce():
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        q.put((item, None), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put((done, None))
+        except BaseException as e:  # handed to the consumer, raised there
+            q.put((done, e))
+
+    th = threading.Thread(target=produce, name="report-read", daemon=True)
+    th.start()
+    try:
+        while True:
+            item, err = q.get()
+            if item is done:
+                if err is not None:
+                    raise err
+                return
+            yield item
+    finally:
+        stop.set()
+        while th.is_alive():
+            try:
+                q.get(timeout=0.1)
+            except queue.Empty:
+                pass
+
+
 def _rechunk(stream, chunk_rows: int = CHUNK_ROWS):
     """Join consecutive (block, truth, fused) items into pieces of ≥ chunk_rows rows."""
     from hil.block import concat
@@ -770,10 +830,11 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
         builders[axis] = ReportBuilder(array, [channels[i] for i in idx], rate, total_rows,
                                        has_reference=has_reference, settle_ns=settle_ns, draws=draws, seed=seed,
                                        fused_name=f"{fused_method}" if fused_method and axis in fused_axes else None,
-                                       pool=pool)
+                                       pool=pool, workers=workers)
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
     try:
-        for block, truth, fused in _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels))))):
+        pieces = _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels)))))
+        for block, truth, fused in (read_ahead(pieces) if pool is not None else pieces):
             v = block.values * k
             for axis, idx in groups.items():
                 ref = None
