@@ -44,3 +44,53 @@ def test_read_ahead_stays_at_most_depth_ahead_and_stops_when_left():
     it.close()
     assert not any(t.name == "report-read" and t.is_alive() for t in threading.enumerate())
     assert len(made) <= 5
+
+
+class _Terminal:
+    """A stderr that says it is a terminal (the progress line draws only on one)."""
+
+    def __init__(self):
+        self.text = ""
+
+    def isatty(self):
+        return True
+
+    def write(self, s):
+        self.text += s
+        return len(s)
+
+    def flush(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory):
+    from hil.scenario import load_scenario
+    from hil.simulate import simulate
+
+    p = tmp_path_factory.mktemp("progress") / "run.mcap"
+    simulate(load_scenario("static"), 300.0, p, gyros=3, seed=2, progress=False)
+    return p
+
+
+@pytest.mark.parametrize("as_json", [False, True])
+def test_report_draws_a_progress_line_on_a_terminal_and_none_under_json(small_log, tmp_path, monkeypatch,
+                                                                        capsys, as_json):
+    import json
+    import sys
+
+    import cli
+
+    term = _Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    args = ["report", str(small_log), "-o", str(tmp_path / "rep")] + (["--json"] if as_json else [])
+    cli.cli.main(args=args, standalone_mode=False)
+    out = capsys.readouterr().out
+    if as_json:
+        assert "report " not in term.text and "%" not in term.text
+        assert json.loads(out)["samples"] == 30_000
+    else:
+        # the line is redrawn in place (\r) and ends at 100 % of the rows
+        last = term.text.split("\r")[-1]
+        assert last.startswith("report ") and "100.0%" in last and " samples/s" in last
+        assert "\n" in last
