@@ -223,8 +223,10 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
     at least MIN_STEPS such steps whose end-to-end slope is resolved to
     ±SLOPE_RESOLUTION; of several, the one with the most information (Σ edf).
 
-    - Q, N, K, R: a line of the nominal slope fitted (weights edf) over the
-      region, read at τ = √3, 1, 3, √2 s.
+    - Q, N, R: a line of the nominal slope fitted (weights edf) over the
+      region, read at τ = √3, 1, √2 s (N with the 1/τ² decay of shaping, _gls).
+    - K: the +½ line at τ = 3 s with the floor's share taken out (k_readoff),
+      from the minimum on.
     - B: σ_min / 0.6643 at the minimum of the curve, when the minimum is interior
       and a step next to it is flat (slope 0 within z·se + tol).
 
@@ -297,11 +299,13 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
             interval["B"] = (a, b)            # the floor's points; the interval is set below
             tau_range["B"] = (float(taus[a]), float(taus[b]))
             tau_b = float(taus[i])
-    if "K" not in regions and math.isfinite(tau_b):
-        # A rise from the floor that has not yet reached a clean +½ run: K is seen
-        # when the curve rises from the minimum to the longest τ beyond its
-        # interval (fitted below as the floor plus the +½ line).
-        a, b = int(np.searchsorted(taus, tau_b)), taus.size - 1
+    if "K" not in regions and 0 < i < taus.size - 1:
+        # A rise from the minimum that has not yet reached a clean +½ run: K is seen
+        # when the curve rises from the minimum to its highest point after it
+        # beyond the interval of that slope (read below with the floor's share
+        # taken out); the last, low-edf points of a record may fall again.
+        a = i
+        b = a + int(np.argmax(dev[a:]))
         if b - a >= MIN_STEPS:
             s_end, se_end = _end_slope(log_t, log_s, v, a, b)
             if s_end - zscale * se_end > 0:
@@ -313,12 +317,22 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
         a, b = regions[name]
         sl = slice(a, b + 1)
         cols = _CORRECTED.get(name, ())
-        if name == "K" and math.isfinite(tau_b) and tau_b < taus[a]:
-            # K with the floor it rises from, fitted from the minimum on: the points
-            # near the minimum carry the most edf and hold B's share of σ².
-            a = int(np.searchsorted(taus, tau_b))
-            sl = slice(a, b + 1)
-            cols = ("K", "B")
+        if name == "K":
+            # the floor's share taken out of the +½ line (k_readoff); from the
+            # minimum on when the curve rises from a floor
+            floor2, n2 = 0.0, values.get("N", math.nan) ** 2
+            if math.isfinite(tau_b):
+                a = min(a, int(np.searchsorted(taus, tau_b)))
+                # the floor is σ_min² less N's share at τ_min (docs/allan.md)
+                floor2 = max(float(dev[i]) ** 2 - (n2 / tau_b if math.isfinite(n2) else 0.0), 0.0)
+            got = k_readoff(taus[a:b + 1], dev[a:b + 1], edf[a:b + 1], floor2, z)
+            if got is not None:
+                values[name], interval[name], used = got
+                tau_range[name] = (float(used[0]), float(used[-1]))
+            else:
+                values[name], notes[name] = math.nan, (f"τ {taus[a]:.3g}–{taus[b]:.3g} s: the curve does "
+                                                       "not rise above the bias-instability floor")
+            continue
         if cols and b - a + 1 > len(cols):
             # The term with its leading neighbour (docs/allan.md): N with the 1/τ²
             # decay of output shaping, so a filter or sample-and-hold at the start
@@ -340,6 +354,37 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
         interval["B"] = minimum_interval(taus[a:b + 1], v[a:b + 1], float(dev[i]), values, z)
     return NoiseCoefficients(method="slope", tau_B=tau_b, interval=interval, tau_range=tau_range,
                              notes=notes, **values)
+
+
+#: Share of σ̂² the rise above the floor must have at a τ for it to read K there.
+K_SHARE = 0.5
+
+
+def k_readoff(taus, dev, edf, floor2: float = 0.0, z: float = 1.0):
+    """K on the +½ line at τ = 3 s, with the floor's share taken out (IEEE Std 952
+    Annex C.5; docs/allan.md, "Reading K").
+
+    Over the region's points, σ_K²(τ) = σ̂²(τ) − floor2 (floor2 the floor's σ², 0
+    without a floor); points where the rise is less than K_SHARE of σ̂² are left
+    out (near the floor the difference is mostly the floor's noise), and each point
+    gives ln K_i = ½ ln(3 σ_K²/τ). ln K is their mean weighted by 1/Var ln K_i,
+    Var ln K_i = g_i² · ψ′(edf_i/2)/4 with g_i = σ̂²/σ_K² (the χ² spread of σ̂²
+    magnified by the subtraction). The interval is ±z standard errors of that mean
+    under the nested covariance Cov = min(Var_i, Var_j) (as _level). Returns
+    (K, (lo, hi), τ of the points used) or None when no point rises above the floor."""
+    taus = np.asarray(taus, dtype=np.float64)
+    s2 = np.asarray(dev, dtype=np.float64) ** 2
+    rise = s2 - floor2
+    ok = rise >= K_SHARE * s2
+    if not ok.any():
+        return None
+    t, s2, rise = taus[ok], s2[ok], rise[ok]
+    var = (s2 / rise) ** 2 * _log_var(np.asarray(edf, dtype=np.float64)[ok])
+    w = 1.0 / var
+    ln_k = 0.5 * np.log(3.0 * rise / t)
+    level = float(np.sum(w * ln_k) / w.sum())
+    se = math.sqrt(float(w @ np.minimum(var[:, None], var[None, :]) @ w)) / float(w.sum())
+    return math.exp(level), (math.exp(level - z * se), math.exp(level + z * se)), t
 
 
 def _resolved_flat(log_t, log_s, v, a, b, z, tol) -> bool:

@@ -90,6 +90,20 @@ class Shaping:
     def odr_hz(self) -> float:
         return self.rate_hz / self.decimation
 
+    def output_arw(self, arw: float) -> float:
+        """White-noise density of the output for an input density ``arw``: the
+        low-pass H decimated by D without anti-aliasing folds its stop band onto
+        0 Hz, N·√(Σ_k |H(e^{j2πk/D})|²), plus the LSB's white noise lsb²/12 per
+        output sample (docs/allan.md, "Aliasing")."""
+        gain2 = 1.0
+        if self.bandwidth_hz is not None:
+            from scipy.signal import sosfreqz
+
+            w = 2.0 * np.pi * np.arange(self.decimation) / self.decimation
+            _, h = sosfreqz(butterworth_sos(self.order, self.bandwidth_hz, self.rate_hz), worN=w)
+            gain2 = float(np.sum(np.abs(h) ** 2))
+        return math.sqrt(arw * arw * gain2 + self.lsb ** 2 / 12.0 / self.odr_hz)
+
     def validate(self, where: str = "shaping") -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise BadInput(f"{where}.rate_hz: must be a positive number of Hz, got {self.rate_hz!r}")
@@ -223,3 +237,33 @@ class HeldOutput:
         self._k += n
         self._last = upd[-1].copy()
         return out
+
+
+def shaped_static(shaping: Shaping, seconds: float, channels: int, *, arw: float,
+                  bias_instability: float = 0.0, rrw: float = 0.0, hold: int = 1,
+                  seed: int = 0, slow_rate_hz: float = 100.0,
+                  bi_tau: tuple[float, float] = (1.0, 1e4)) -> tuple[np.ndarray, float]:
+    """A static record of ``channels`` channels as a part with this output chain
+    gives it, made directly (no truth model): white rate noise of density ``arw``
+    at the filter's rate through the low-pass and the decimation; bias instability
+    and rate random walk (hil.errormodel, one Gauss–Markov process per decade over
+    ``bi_tau``) made at ``slow_rate_hz`` and read at the ODR by sample-and-hold
+    (their correlation times are far beyond the ODR's period); the sum quantised
+    to the LSB, then each value read ``hold`` times. Returns (values [n, C] at
+    odr·hold, that rate)."""
+    from hil.errormodel import ErrorModel, ErrorProcess
+
+    rows = int(round(seconds * shaping.odr_hz))
+    rng = np.random.default_rng(seed)
+    white = rng.standard_normal((rows * shaping.decimation, channels), dtype=np.float32)
+    white = white.astype(np.float64) * (arw * math.sqrt(shaping.rate_hz))
+    unquantised = Shaping(shaping.rate_hz, shaping.bandwidth_hz, shaping.order, shaping.decimation)
+    y = Shaper(unquantised, channels).process(white)
+    if bias_instability > 0 or rrw > 0:
+        model = ErrorModel(bias_instability=bias_instability, rrw=rrw, bi_tau=bi_tau, bi_per_decade=1)
+        slow = ErrorProcess(model, channels, slow_rate_hz, seed=seed + 1).noise(
+            int(math.ceil(seconds * slow_rate_hz)))
+        k = np.minimum((np.arange(rows) * (slow_rate_hz / shaping.odr_hz)).astype(np.int64),
+                       slow.shape[0] - 1)
+        y += slow[k]
+    return hold_repeat(quantise(y, shaping.lsb), hold), shaping.odr_hz * hold

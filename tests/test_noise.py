@@ -136,7 +136,7 @@ def test_unit_converters():
 
 from drivers import chips                        # noqa: E402
 from hil.errormodel import ErrorModel, ErrorProcess  # noqa: E402
-from hil.shaping import Shaper, hold_repeat      # noqa: E402
+from hil.shaping import Shaper, Shaping, hold_repeat  # noqa: E402
 
 SH_RATE = 100.0
 SH_ROWS = 1 << 17
@@ -232,8 +232,6 @@ def test_b_and_k_through_shaping(slow_chain):
 def test_two_fold_sample_and_hold_is_not_read_as_noise():
     """A host polling twice per output update: the first octaves are not −½ (the
     curve is held flat, then falls steeper), so they must not set N."""
-    from hil.shaping import Shaping
-
     sh = Shaping(rate_hz=50.0)       # a 50 Hz ODR polled at 100 Hz
     y = shaped(sh, hold=2)
     _, _, slope, _ = noise.local_slopes(allan.oadev(y[:, 0], 2 * sh.odr_hz))
@@ -299,3 +297,148 @@ def test_readoffs_agree_with_allantools_and_an_ieee952_readoff(slow_chain):
         b_ref = float(dev.min()) / math.sqrt(2 * math.log(2) / math.pi)
         assert math.isfinite(ours.B) and rel(ours.B, b_ref) < 0.02, (ours.B, b_ref)
         assert ours.tau_B == pytest.approx(float(taus[np.argmin(dev)]))
+
+
+# --------------------------------------------------------------------------- N, B and K through shaping
+# Static arrays of 8 channels and REC_S seconds with all three terms, shaped as each
+# part's output chain at its reset (or driver-default) code and one other, the
+# realistic-static scenario, and a 2× sample-and-hold: the default method recovers
+# the configured N (the chain's output N, output_arw), B and K.
+# Made directly by hil.shaping.shaped_static (white noise through the chain; the
+# slow terms made at 100 Hz and held at the ODR; quantised to the LSB).
+
+REC_S = float(1 << 20) / 100.0       # 2.9 h
+REC_CH = 8
+REC_N = noise.from_deg_per_sqrt_hour(0.6)
+REC_B = noise.from_deg_per_hour(40.0)
+REC_K = noise.from_deg_per_hour_sqrt_hour(250.0)
+
+
+def rec_array(sh, hold=1):
+    """The shaped static array at sh.odr_hz·hold for REC_S seconds."""
+    from hil.shaping import shaped_static
+
+    return shaped_static(sh, REC_S, REC_CH, arw=REC_N, bias_instability=REC_B, rrw=REC_K,
+                         hold=hold, seed=int(sh.rate_hz))
+
+
+def rec_medians(y, rate):
+    """Medians over the channels where a term is identified. No term is ever 0; one
+    not identified has its reason in notes. N is identified on every channel; B and
+    K, read off the last octaves of a 2.9 h record, on 7 or 8 of 8 (docs/allan.md's
+    side-by-side table counts them per row)."""
+    cs = [noise.slope_coefficients(allan.oadev(y[:, c], rate)) for c in range(y.shape[1])]
+    for k in "NBK":
+        vals = [getattr(c, k) for c in cs]
+        assert all(v > 0 or (math.isnan(v) and c.notes.get(k)) for v, c in zip(vals, cs)), (k, vals)
+        seen = sum(math.isfinite(v) for v in vals)
+        assert seen == len(cs) if k == "N" else seen >= len(cs) - 1, (k, [c.notes.get(k) for c in cs])
+    return {k: float(np.nanmedian([getattr(c, k) for c in cs])) for k in "NBK"}
+
+
+def assert_recovered(m, n_true):
+    got = (m["N"] / n_true, m["B"] / REC_B, m["K"] / REC_K)
+    print(f"N {got[0]:.3f} B {got[1]:.3f} K {got[2]:.3f} (median / configured)")
+    assert abs(got[0] - 1) < 0.10 and abs(got[1] - 1) < 0.25 and abs(got[2] - 1) < 0.30, got
+
+
+#: Settings whose low-pass is slow for its ODR (bandwidth ≤ ODR/4 at the ODR): at
+#: these N, B and K the −½ region is squeezed between the roll-off and the floor
+#: (local slope no steeper than −0.43 over two octaves), so N is not identified on
+#: some or all channels (docs/allan.md's side-by-side table: 5/8, 0/8, 0/8).
+SLOW_FILTERS = {("LSM6DSO", 52.0, 2), ("BMI088-gyro", 100.0, 0x05), ("L3GD20H", 100.0, None)}
+#: The default suite runs one setting that filters at its ODR (the cheapest to
+#: make); all ten are a soak run (-m soak): the MPU-6050's filter runs at 1 kHz,
+#: 10^7 input samples per channel, ~15 s of CPU each on a quiet core.
+DEFAULT_REC = ("BMI088-gyro", 100.0, 0x07)
+REC_SETTINGS = [pytest.param(p, o, c, id=f"{p.part}-{o:g}-{c}", marks=(
+    () if (p.part, o, c) == DEFAULT_REC else (pytest.mark.soak,)) + (
+    (pytest.mark.xfail(strict=True, reason="−½ region squeezed by a slow low-pass"),)
+    if (p.part, o, c) in SLOW_FILTERS else ())) for p, o, c in SETTINGS]
+
+
+@pytest.mark.parametrize("part,odr,code", REC_SETTINGS)
+def test_region_readoff_recovers_n_b_k_through_each_chip_filter(part, odr, code):
+    sh = part.output_shaping(odr, code, range_dps=250 if part is not chips.L3GD20H else 245)
+    y, rate = rec_array(sh)
+    n_out = math.sqrt(output_arw(Shaping(sh.rate_hz, sh.bandwidth_hz, sh.order, sh.decimation)) ** 2
+                      / SH_N ** 2 * REC_N ** 2 + sh.lsb ** 2 / 12.0 / sh.odr_hz)
+    assert_recovered(rec_medians(y, rate), n_out)
+
+
+def test_region_readoff_recovers_n_b_k_through_a_two_fold_hold():
+    y, rate = rec_array(Shaping(rate_hz=50.0), hold=2)
+    assert rate == 100.0
+    assert_recovered(rec_medians(y, rate), REC_N)
+
+
+def test_region_readoff_recovers_n_b_k_on_realistic_static():
+    from hil.emulator import EmulatedArray
+    from hil.scenario import load_scenario
+
+    sc = load_scenario("realistic-static")
+    e = sc.errors
+    assert (e.arw, e.bias_instability, e.rrw) == pytest.approx((REC_N, REC_B, REC_K), rel=1e-4)
+    y = EmulatedArray(sc, gyros=REC_CH, seed=3).read(int(REC_S * sc.sample_rate))[0].values
+    # its output chain's N: white noise through the 20 Hz low-pass at 200 Hz, every 4th kept
+    n_out = output_arw(Shaping(sc.shaping.rate_hz, sc.shaping.bandwidth_hz, sc.shaping.order,
+                               sc.shaping.decimation)) / SH_N * REC_N
+    n_out = math.sqrt(n_out ** 2 + sc.shaping.lsb ** 2 / 12.0 / sc.shaping.odr_hz)
+    assert_recovered(rec_medians(y, sc.sample_rate), n_out)
+
+
+def ieee952_k_readoff(taus, dev, n_phase, n_si, tau_end):
+    """K by the read-off of docs/allan.md ("Reading K"), written here on allantools'
+    OADEV: the floor σ_min² less N²/τ_min; from the minimum to ``tau_end``, the points
+    whose rise above the floor is at least half of σ²; ln K the mean of
+    ½ ln(3 (σ² − floor)/τ) weighted by 1/(g² ψ′(edf/2)/4), g = σ²/(σ² − floor), with
+    allantools' Greenhall edf for random-walk FM (α = −2) at each τ."""
+    import allantools
+    from scipy.special import polygamma
+
+    i = int(np.argmin(dev))
+    floor2 = max(dev[i] ** 2 - n_si ** 2 / taus[i], 0.0)
+    sel = [j for j in range(i, len(taus)) if taus[j] <= tau_end * (1 + 1e-9)
+           and dev[j] ** 2 - floor2 >= 0.5 * dev[j] ** 2]
+    t, s2 = taus[sel], dev[sel] ** 2
+    m = np.rint(t / taus[0]).astype(int)
+    edf = np.array([allantools.edf_greenhall(alpha=-2, d=2, m=int(k), N=n_phase, overlapping=True)
+                    for k in m])
+    g = s2 / (s2 - floor2)
+    w = 1.0 / (g ** 2 * polygamma(1, edf / 2.0) / 4.0)
+    return math.exp(np.sum(w * 0.5 * np.log(3.0 * (s2 - floor2) / t)) / w.sum()), t
+
+
+def test_k_agrees_with_an_ieee952_readoff_on_allantools(slow_chain):
+    """Independent reference for K: the read-off of docs/allan.md written here on
+    allantools' curve, over the τ-range the product reports, agrees within 2 %."""
+    import allantools
+
+    sh, ys = slow_chain
+    for c in range(4):
+        ours = noise.slope_coefficients(allan.oadev(ys[:, c], sh.odr_hz))
+        taus, dev = allantools.oadev(ys[:, c], rate=sh.odr_hz, data_type="freq", taus="octave")[:2]
+        k_ref, used = ieee952_k_readoff(taus, dev, ys.shape[0] + 1, ours.N, ours.tau_range["K"][1])
+        assert ours.tau_range["K"] == pytest.approx((used[0], used[-1]))
+        assert rel(ours.K, k_ref) < 0.02, (c, ours.K / k_ref)
+        lo, hi = ours.interval["K"]
+        assert lo < ours.K < hi
+
+
+def test_side_by_side_table_is_current():
+    """docs/allan.md's side-by-side table was made by benchmarks/noise_table.py from
+    the code and data as they are now (its marker holds their digest; the script's
+    --check recomputes the whole table)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "noise_table.py"
+    spec = importlib.util.spec_from_file_location("noise_table", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    block = mod.current_block(mod.DOC.read_text())
+    assert f"sha256={mod.digest()} " in block.splitlines()[0], \
+        "docs/allan.md's table is stale: run python benchmarks/noise_table.py --write"
+    rows = [r for r in block.splitlines()
+            if r.startswith("| ") and not r.startswith(("| part", "| ---"))]
+    assert len(rows) == len(mod.SETTINGS) + 2

@@ -120,3 +120,54 @@ def test_shaping_off_samples_the_source_at_the_odr():
     got = np.frombuffer(bytes(raw), dtype=">i2")
     want = np.rint(src.rates(dev._t0, 1, 100.0)[0] * 131.0 / DEG)
     np.testing.assert_array_equal(got, want)
+
+
+def test_serial_array_anti_alias_filter_from_the_emulation_table():
+    """[emulation.shaping] with odr = the serial array's rate: the oversampling ADC's
+    decimation filter. The output's per-sample noise is the white input's through
+    the filter (impulse-response energy from scipy), and the I2C chips' scenario
+    does not take the table."""
+    from scipy.signal import sosfilt
+
+    from drivers.config import EmulationConf
+    from drivers.serial import SerialConfig
+    from hil.emulator import EmulatedArray
+
+    conf = EmulationConf.from_dict({"scenario": "static",
+                                    "shaping": {"rate": 4000.0, "bandwidth": 100.0, "order": 4}})
+    assert conf.scenario.shaping is None
+    sc = conf.scenario_for(SerialConfig(name="a", port="p", channels=4, rate=1000.0, units="rad/s"))
+    assert (sc.shaping.rate_hz, sc.shaping.bandwidth_hz, sc.shaping.order, sc.shaping.decimation) == \
+        (4000.0, 100.0, 4, 4)
+    y = EmulatedArray(sc, gyros=4, seed=1).read(40_000)[0].values
+    imp = np.zeros(20_000)
+    imp[0] = 1.0
+    energy = float(np.sum(sosfilt(butter(4, 100.0, fs=4000.0, output="sos"), imp) ** 2))
+    want = sc.errors.arw * math.sqrt(4000.0 * energy)
+    got = np.std(y - y.mean(axis=0), axis=0)
+    assert np.all(np.abs(got / want - 1) < 0.05), got / want
+    # without the table: white noise of N·√rate per sample at 1 kHz, 2.2× more
+    plain = EmulationConf.from_dict({"scenario": "static"}).scenario_for(
+        SerialConfig(name="a", port="p", channels=4, rate=1000.0, units="rad/s"))
+    y0 = EmulatedArray(plain, gyros=4, seed=1).read(40_000)[0].values
+    assert np.all(np.std(y0 - y0.mean(axis=0), axis=0) > 2 * want)
+
+
+def test_held_output_batches_and_bad_rates():
+    from hil.errors import BadInput
+    from hil.shaping import HeldOutput
+
+    sh = Shaping(rate_hz=200.0, bandwidth_hz=20.0, order=2, decimation=4)
+    x = np.random.default_rng(2).standard_normal((2000, 2))
+    whole = HeldOutput(sh, 100.0, 2).process(x)
+    h = HeldOutput(sh, 100.0, 2)
+    parts = np.vstack([h.process(x[a:b]) for a, b in ((0, 2), (2, 702), (702, 2000))])
+    np.testing.assert_array_equal(parts, whole)
+    ref = scipy_chain(x, 2, 20.0, 200.0, 4)           # the 50 Hz updates
+    k = np.arange(1000)
+    np.testing.assert_allclose(whole, ref[((k + 1) * 2 - 1) // 4], atol=1e-12)
+    assert np.all(whole[0::2] == whole[1::2])         # each update read twice
+    with pytest.raises(BadInput, match="integer multiple of the output data rate"):
+        HeldOutput(Shaping(rate_hz=300.0, decimation=4), 100.0, 1)
+    with pytest.raises(BadInput, match="integer multiple of the sample rate"):
+        HeldOutput(Shaping(rate_hz=150.0), 100.0, 1)
