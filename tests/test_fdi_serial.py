@@ -31,10 +31,14 @@ def config(**changes) -> SerialConfig:
 
 
 @pytest.fixture(autouse=True, scope="module")
-def compiled_decoders():
-    """The host starts while the device already streams: compile its decoders first."""
+def compiled_kernels():
+    """The host starts while the device already streams: compile its decoders and the fusion
+    and monitor kernels first, as `hil record --fuse` does before it opens the port."""
+    from fusion.warm import warm
+
     config().warm_up()
     config(mode="csv", format="int32", rows=1).warm_up()
+    warm(("average",), allan=False)
 
 
 def record(cfg: SerialConfig, faults, seconds: float, seed: int, **emulation):
