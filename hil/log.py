@@ -436,6 +436,10 @@ class LogWriter:
         while held and (held[0][0] < limit or self._held_bytes > MAX_HELD_BYTES):
             log_time, _, cid, publish, parts, size, wall, seq = heapq.heappop(held)
             self._held_bytes -= size
+            # a message that comes after later ones were written (a topic that starts late, such
+            # as estimates held back for the noise estimate) is logged at the latest log time:
+            # its samples keep their times in the message, and log time never goes back
+            log_time = max(log_time, self._last_log_time)
             c0 = m.chunk_start_time
             if c0 is not None and log_time - c0 >= self.flush_ns:
                 m.flush_chunk()

@@ -338,7 +338,9 @@ class LogReader:
                   and (method is None or c.metadata.get("method") == method)]
         if not topics:
             return
-        for m in self.messages(topics, t0, t1, self._margin(topics)):
+        # estimates the fusion held back are logged when made, after their rows' times:
+        # a window's end does not bound their log time
+        for m in self.messages(topics, t0, None, self._margin(topics)):
             b = self.decode(decode_estimate_block, m)
             b = EstimateBlock(b.array, b.method, b.axes, b.t_ns, b.value, b.var, m.publish_time)
             yield from _window((b,), t0, t1)
