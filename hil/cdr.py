@@ -419,15 +419,16 @@ _ARRAY_FIELDS = (("t_ns", "<i8", 8), ("values", "<f8", 8), ("raw", "<i4", 4), ("
 _TWO_U32 = struct.Struct("<II")
 
 
-def _known_header(data):
-    """``(array, channels, units, offset after the header)`` when a little-endian message's
-    header is one seen before, else None."""
-    if len(data) < 16 or data[1] != 1:
+def _known_header(data, start: int = 0, end: int | None = None):
+    """``(array, channels, units, offset after the header)`` when the little-endian message
+    ``data[start:end]`` has a header seen before, else None (offsets relative to ``start``)."""
+    end = len(data) if end is None else end
+    if end - start < 16 or data[start + 1] != 1:
         return None
     for raw, array, channels, units in _SAMPLE_HEADERS:
-        end = 12 + len(raw)
-        if data[12:end] == raw:
-            return array, channels, units, end
+        stop = start + 12 + len(raw)
+        if stop <= end and data[start + 12:stop] == raw:
+            return array, channels, units, 12 + len(raw)
     return None
 
 
@@ -462,28 +463,40 @@ def _array_layout(o: int, n: int, c: int) -> tuple:
     return struct.Struct(fmt), first, counts, arrays, o
 
 
-def _fast_sample_block(data) -> StoredSamples | None:
-    """The SampleBlock of a little-endian message whose header is a known one, its five
-    arrays located by arithmetic (their element counts checked in one unpack); None when
-    anything differs from the exact layout (the reader below then decodes it field by
-    field, with its errors)."""
-    known = _known_header(data)
+def sample_layout(data, start: int = 0, end: int | None = None):
+    """Where the arrays of the SampleBlock message ``data[start:end]`` lie, when it is
+    little-endian with a header seen before and its five element counts are exactly
+    those of its rows and channels: ``(array, channels, units, n, c, arrays)`` with
+    ``arrays`` the (offset from ``start``, dtype, count) of t_ns, values, raw, status
+    and seq; else None (:func:`decode_sample_block` then reads it field by field, with
+    its errors)."""
+    end = len(data) if end is None else end
+    known = _known_header(data, start, end)
     if known is None:
         return None
     array, channels, units, o = known
     o += -(o - 4) % 4
-    if o + 8 > len(data):
+    if start + o + 8 > end:
         return None
-    n, c = _TWO_U32.unpack_from(data, o)
+    n, c = _TWO_U32.unpack_from(data, start + o)
     key = (o, n, c)
     lay = _LAYOUTS.get(key)
     if lay is None:
         if c != len(channels):
             return None
         lay = _LAYOUTS[key] = _array_layout(o + 8, n, c)
-    counts, first, expect, arrays, end = lay
-    if len(data) < end or counts.unpack_from(data, first) != expect:
+    counts, first, expect, arrays, stop = lay
+    if end - start < stop or counts.unpack_from(data, start + first) != expect:
         return None
+    return array, channels, units, n, c, arrays
+
+
+def _fast_sample_block(data) -> StoredSamples | None:
+    """The SampleBlock of a message :func:`sample_layout` locates, as views; else None."""
+    lay = sample_layout(data)
+    if lay is None:
+        return None
+    array, channels, units, n, c, arrays = lay
     t_ns, values, raw, status, seq = (np.frombuffer(data, dtype, count, at) if count else
                                       np.zeros(0, np.dtype(dtype).newbyteorder("="))
                                       for at, dtype, count in arrays)

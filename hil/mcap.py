@@ -1095,22 +1095,29 @@ class McapFile:
         """``(channel_id, sequence, log_time, publish_time, payload)`` of each Message record in
         decompressed chunk ``data`` (``payload``: a memoryview into it); ``other(op, Fields)``
         is called for its Schema and Channel records (skipped when None)."""
-        o = 0
-        end = len(data)
         mv = memoryview(data)
+        for cid, seq, lt, pt, start, end in self.message_spans(data, offset, other):
+            yield cid, seq, lt, pt, mv[start:end]
+
+    def message_spans(self, data, offset: int, other=None, base: int = 0):
+        """As :meth:`chunk_messages`, with the payload as its ``(start, end)`` in ``data``;
+        the chunk's records start at ``data[base]``."""
+        o = base
+        end = len(data)
         rec, msg = _REC.unpack_from, _MSG.unpack_from
         while o < end:
             if end - o < 9:
-                raise McapError(self.path, offset, f"chunk record at +{o} truncated")
+                raise McapError(self.path, offset, f"chunk record at +{o - base} truncated")
             op, n = rec(data, o)
             if op == Op.MESSAGE and 22 <= n <= end - o - 9:
-                yield (*msg(data, o + 9), mv[o + 31:o + 9 + n])
+                yield (*msg(data, o + 9), o + 31, o + 9 + n)
             else:
-                self._check_chunk_record(op, n, end - o, o, offset)
+                self._check_chunk_record(op, n, end - o, o - base, offset)
                 if op == Op.MESSAGE:
-                    raise McapError(self.path, offset, f"chunk record at +{o}: message record shorter than 22 bytes")
+                    raise McapError(self.path, offset,
+                                    f"chunk record at +{o - base}: message record shorter than 22 bytes")
                 if other is not None:
-                    other(op, Fields(mv, o + 9, o + 9 + n, 0, self.path))
+                    other(op, Fields(memoryview(data), o + 9, o + 9 + n, 0, self.path))
             o += 9 + n
 
     def chunk_records(self, data: bytes, offset: int):

@@ -71,7 +71,8 @@ def aligned(reader, array: str, *, truth: bool = True, method: str | None = None
     """(block, truth[n, 3] in x/y/z order or None, estimates[n, axes] or None) per sample block.
 
     Truth rows are interpolated to the sample times (NaN outside the truth's
-    span); estimate rows match by equal time (NaN where there is none)."""
+    span); estimate rows match by equal time (NaN where there is none). The sample
+    blocks are the reader's ``row_blocks`` (many messages' rows joined)."""
     tr = None
     if truth:
         first = next(iter(reader.truth()), None)
@@ -97,7 +98,7 @@ def aligned(reader, array: str, *, truth: bool = True, method: str | None = None
                     yield b.t_ns, b.value
 
             est = _Follower(chain(), len(first.axes))
-    for block in reader.blocks(array):
+    for block in reader.row_blocks(array):
         yield (block,
                tr.rows_at(block.t_ns) if tr is not None else None,
                est.rows_at(block.t_ns) if est is not None else None)

@@ -26,13 +26,17 @@ import numpy as np
 from hil.block import EstimateBlock, SampleBlock, concat
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE, CdrError,
                      RateBlock, StoredSamples, decode_estimate_block, decode_event, decode_rate_block,
-                     decode_sample_block, sample_block_header)
+                     decode_sample_block, sample_block_header, sample_layout)
 from hil.errors import BadInput
 from hil.events import Event
 from hil.log import EVENTS_TOPIC, TRUTH_TOPIC, metadata_kind, sample_topic
 from hil.mcap import Channel, McapError, McapFile, Op, parse_channel, parse_message, parse_schema
 
 _DEFAULT_MARGIN_NS = 1_000_000_000
+#: Rows :meth:`LogReader.row_blocks` aims at per block, and the decompressed chunk bytes
+#: it locates messages in at a time (a bound on its memory, whatever the array's width).
+JOIN_ROWS = 1 << 16
+JOIN_BYTES = 4 << 20
 
 
 def _define(op: int, b, schemas: dict, channels: dict) -> None:
@@ -322,6 +326,115 @@ class LogReader:
         it = (self._block(s, m) for s, m in self.stored_blocks(array, t0, t1))
         return shape_blocks(_window(it, t0, t1), channels, speed)
 
+    def row_blocks(self, array: str, rows: int = JOIN_ROWS) -> Iterator[SampleBlock]:
+        """The rows of :meth:`blocks` ``(array)``, bit for bit and in the same order, in
+        blocks of about ``rows`` rows (a block's ``recv_ns`` is its last message's), for
+        consumers that need the rows and not the message boundaries.
+
+        In a finalized log whose chunks follow each other in log time (every gyrobench
+        writer's), the messages of a few MB of chunks are located in place and their
+        arrays copied out by one strided (or gathered) numpy copy per array and run of
+        equal-sized messages, with no Python object per message; any other log is read
+        through :meth:`blocks` and joined."""
+        check_channel_pick(self.path, self.arrays(), array, None)
+        topic = sample_topic(array)
+        cids = {cid for cid, c in self._channels.items()
+                if c.topic == topic and self.schema_name(c) == SAMPLE_BLOCK_TYPE}
+        s = self.container.summary
+        chunks = [] if not self.finalized else sorted(
+            (c for c in s.chunks if not c.channels or cids.intersection(c.channels)),
+            key=lambda c: (c.start_time, c.offset))
+        in_order = self.finalized and len(cids) == 1 and bool(s.chunks) and all(
+            b.start_time >= a.end_time and b.offset > a.offset for a, b in zip(chunks, chunks[1:]))
+        if not in_order:
+            yield from join_blocks(self.blocks(array), rows)
+            return
+        f = self.container
+        group, size = [], 0
+        try:
+            for c, data in f.read_chunks(chunks):
+                if data is None:          # a chunk too large to hold: message by message
+                    yield from self._spans_block(group, cids)
+                    group, size = [], 0
+                    blocks = (self._block(self.decode(decode_sample_block, m), m) for m in
+                              (self._mk(*parse_message(b)) for op, b in f.chunk_at(c.offset, c.length)
+                               if op == Op.MESSAGE) if m is not None and m.channel.id in cids)
+                    yield from join_blocks(blocks, rows)
+                    continue
+                group.append((c, data))
+                size += len(data)
+                if size >= JOIN_BYTES:
+                    yield from self._spans_block(group, cids)
+                    group, size = [], 0
+            yield from self._spans_block(group, cids)
+        except McapError as e:
+            raise BadInput(f"{e}; `hil recover` can salvage the rest of the file") from None
+
+    def _spans_block(self, group, cids):
+        """The sample rows of the chunks ``[(chunk, data)]`` as one SampleBlock per run of
+        messages with one header (see :meth:`row_blocks`)."""
+        if not group:
+            return
+        f = self.container
+        spans = []          # (log time, chunk offset, index, payload start, end, publish time)
+        base = 0
+        for c, data in group:
+            for i, (cid, _seq, lt, pt, a, b) in enumerate(f.message_spans(data, c.offset)):
+                if cid in cids:
+                    spans.append((lt, c.offset, i, base + a, base + b, pt, cid))
+            base += len(data)
+        if not spans:
+            return
+        spans.sort()
+        buf = b"".join(d for _, d in group)
+        run, key = [], None
+        for sp in spans:
+            lay = sample_layout(buf, sp[3], sp[4])
+            k = None if lay is None else (lay[0], lay[1], lay[2], lay[3], lay[4])
+            if lay is None or k != key:
+                if run:
+                    yield self._gather(buf, run, key, layout)
+                run, key = [], k
+                if lay is None:      # not the plain layout: decoded field by field (errors named)
+                    ch = self._channels[sp[6]]
+                    m = RawMessage(ch, SAMPLE_BLOCK_TYPE, sp[0], sp[5], 0, memoryview(buf)[sp[3]:sp[4]])
+                    yield self._block(self.decode(decode_sample_block, m), m)
+                    continue
+                layout = lay[5]
+            run.append(sp)
+        if run:
+            yield self._gather(buf, run, key, layout)
+
+    def _gather(self, buf, run, key, layout) -> SampleBlock:
+        array, channels, units, n, c = key
+        starts = np.fromiter((sp[3] for sp in run), np.int64, len(run))
+        k = len(run)
+        u8 = np.frombuffer(buf, np.uint8)
+        steps = np.diff(starts)
+        cols = []
+        for at, dtype, count in layout:
+            dt = np.dtype(dtype)
+            nbytes = count * dt.itemsize
+            if count == 0:
+                cols.append(np.zeros(0, dt.newbyteorder("=")))
+                continue
+            if k == 1:
+                part = u8[starts[0] + at:starts[0] + at + nbytes]
+            elif np.all(steps == steps[0]):
+                part = np.lib.stride_tricks.as_strided(u8[starts[0] + at:], (k, nbytes), (int(steps[0]), 1))
+            else:
+                part = u8[(starts + at)[:, None] + np.arange(nbytes)]
+            cols.append(np.ascontiguousarray(part).view(dt.newbyteorder("=")).reshape(-1))
+        t_ns, values, raw, status, seq = cols
+        if units == "deg/s":
+            values, units = values * (np.pi / 180.0), "rad/s"
+        try:
+            return SampleBlock(array, channels, t_ns, values.reshape(k * n, c), raw.reshape(k * n, c),
+                               status.reshape(k * n, c), seq, int(run[-1][5]), units)
+        except ValueError as e:
+            raise BadInput(f"{self.path}: message on {sample_topic(array)} at log time {run[0][0]} ns "
+                           f"is not a valid sample block: {e}") from None
+
     def truth(self, t0: int | None = None, t1: int | None = None) -> Iterator[RateBlock]:
         """Blocks of the true rate Ω (``/truth``), in log-time order."""
         for m in self.messages([TRUTH_TOPIC], t0, t1, self._margin([TRUTH_TOPIC])):
@@ -350,6 +463,19 @@ class LogReader:
         topics = [c.topic for c in self._channels.values() if self.schema_name(c) == LOG_TYPE]
         for m in self.messages(topics or [EVENTS_TOPIC], t0, t1):
             yield self.decode(decode_event, m)
+
+
+def join_blocks(blocks, rows: int):
+    """Consecutive SampleBlocks joined into blocks of at least ``rows`` rows."""
+    pend, n = [], 0
+    for b in blocks:
+        pend.append(b)
+        n += b.n
+        if n >= rows:
+            yield pend[0] if len(pend) == 1 else concat(pend)
+            pend, n = [], 0
+    if pend:
+        yield pend[0] if len(pend) == 1 else concat(pend)
 
 
 def check_channel_pick(path, arrays, array, channels) -> None:

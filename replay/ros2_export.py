@@ -32,14 +32,14 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from hil.block import STATES_SUFFIX, Status, concat
+from hil.block import STATES_SUFFIX, Status
 from hil.cdr import ros2msg_text
 from hil.errors import BadInput
 from hil.log import LIBRARY, PROFILE
 from hil.mcap import MESSAGE_HEAD_LEN, McapFileWriter, Op
 from hil.model import scale_factor
 from replay.align import follow
-from replay.reader import LogReader
+from replay.reader import LogReader, join_blocks
 
 # ---------------------------------------------------------------------------
 # The message type, as data
@@ -577,7 +577,7 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
         sizes = {lay.size for lay in lays.values()}
         per_msg = max(lay.size for t in bag.topics.values() for lay in (t.layout,))
         per_batch = max(256, (batch_messages or BATCH_BYTES // per_msg) // max(1, len(bag.topics)))
-        for block in batched(r.blocks(array), per_batch):
+        for block in join_blocks(r.blocks(array), per_batch):
             values = block.values
             if block.units == "z":
                 if scale is None:
@@ -620,20 +620,6 @@ def export_ros2_imu(log_path, out_dir, *, array: str | None = None, devices=None
 #: chunk (hil.mcap.DEFAULT_CHUNK_BYTES), so the records are handed to the writer
 #: as one piece (no join), compressed and checksummed while still in cache.
 BATCH_BYTES = 2 << 20
-
-
-def batched(blocks, rows: int):
-    """Join consecutive SampleBlocks into blocks of at least ``rows`` rows."""
-
-    pend, n = [], 0
-    for b in blocks:
-        pend.append(b)
-        n += b.n
-        if n >= rows:
-            yield pend[0] if len(pend) == 1 else concat(pend)
-            pend, n = [], 0
-    if pend:
-        yield pend[0] if len(pend) == 1 else concat(pend)
 
 
 def _nanmean_devices(rates: list[np.ndarray]) -> np.ndarray:

@@ -39,7 +39,7 @@ from hil.cdr import SAMPLE_BLOCK_TYPE, decode_sample_block, encode_sample_block
 from hil.errors import BadInput
 from hil.log import sample_topic
 from hil.mcap import Channel
-from replay.reader import LogReader, RawMessage, check_channel_pick, shape_blocks
+from replay.reader import JOIN_ROWS, LogReader, RawMessage, check_channel_pick, join_blocks, shape_blocks
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
@@ -515,6 +515,10 @@ class ImuBagReader:
                 continue
             yield RawMessage(ch, SAMPLE_BLOCK_TYPE, int(b.t_ns[0]), b.recv_ns, int(b.seq[0]),
                              memoryview(encode_sample_block(b)))
+
+    def row_blocks(self, array: str, rows: int = JOIN_ROWS) -> Iterator[SampleBlock]:
+        """As :meth:`LogReader.row_blocks`: the rows of :meth:`blocks`, joined."""
+        return join_blocks(self.blocks(array), rows)
 
     def stored_blocks(self, array: str | None = None, t0: int | None = None, t1: int | None = None):
         topics = None if array is None else [sample_topic(array)]

@@ -179,3 +179,35 @@ def test_a_summary_changed_in_place_is_parsed_again(tmp_path):
     p.write_bytes(bytes(data))
     with McapFile(p) as m:
         assert not m.finalized and "past the end" in m.not_finalized_reason
+
+
+def _rows(blocks):
+    bl = list(blocks)
+    return {k: np.concatenate([getattr(b, k) for b in bl]) for k in ("t_ns", "values", "raw", "status", "seq")}, bl
+
+
+def test_row_blocks_give_the_rows_of_blocks_bit_for_bit(tmp_path):
+    """Joined rows equal the message-by-message rows: one array of many small chunks, two
+    arrays and a truth topic interleaved (rows of unequal messages), and a cut file."""
+    p = tmp_path / "one.mcap"
+    _write_100hz(p, 5000, channels=4)
+    two = tmp_path / "two.mcap"
+    rng = np.random.default_rng(5)
+    with LogWriter(two, autoflush=False) as w:
+        for k in range(40):
+            n = 50 + (k % 7) * 13
+            t = 10**9 + (k * 1000 + np.arange(n, dtype=np.int64) * (1000 // n)) * 1_000_000
+            w.write_block(SampleBlock.from_values("a", ["a0", "a1"], t, rng.normal(size=(n, 2)), seq0=k * 200))
+            w.write_block(SampleBlock.from_values("b", ["b0"], t, rng.normal(size=(n, 1)), seq0=k * 200))
+            w.write_truth(t, rng.normal(size=(n, 3)))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(p.read_bytes()[:p.stat().st_size * 2 // 3])
+    for path, array in ((p, "arr"), (two, "a"), (two, "b"), (cut, "arr")):
+        with LogReader(path) as r:
+            ref, _ = _rows(r.blocks(array))
+            got, blocks = _rows(r.row_blocks(array, rows=1000))
+        for k in ref:
+            assert got[k].dtype == ref[k].dtype and got[k].tobytes() == ref[k].tobytes(), (path.name, array, k)
+        assert all(b.array == array for b in blocks)
+        if path == p:
+            assert len(blocks) < 5       # 5000 rows of ~150 messages in a few blocks
