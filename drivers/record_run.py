@@ -23,11 +23,19 @@ from hil.metadata import Bench, RunMetadata
 from hil.numbacache import announce
 from hil.paths import check_output, free_link_path
 from hil.progress import BenchMeter
+from hil.clock import TICK_NS
 from hil.recorder import RealClock, RecordResult, VirtualClock, record
 
 from drivers.bench import build_emulators, build_sources, check_budget, init_config, scan_buses
 from drivers.config import BenchConfig, load_bench
 import drivers.warm as kernels  # called through the module, so a test may stand in for warm_bench
+
+#: Poll interval of a real-time recording of serial arrays only: 25 ms, not the 10 ms
+#: of hil.clock. A serial stream queues what arrives between polls (the reader thread
+#: stamps each read), so polling less often loses nothing; each poll has a fixed cost
+#: (decode, clock fit, counters) that 40 polls/s instead of 100 spend less often on a
+#: busy host. I2C chips and IIO buffers are read at the polls: a bench with any keeps 10 ms.
+SERIAL_TICK_NS = 25_000_000
 
 
 class OnlineFusion(Protocol):
@@ -171,7 +179,8 @@ def record_bench(config: str, duration: float | None, out: str, *, ports=(), rec
     meter = BenchMeter(float("inf") if duration is None else duration, f"record -> {out}")
     watched = meter.wrap(sources) if view is None else view.watch(meter.wrap(sources))
     try:
-        res = record(watched, out, duration, clock=VirtualClock() if kind == "virtual" else RealClock(),
+        res = record(watched, out, duration, clock=VirtualClock() if kind == "virtual" else RealClock(
+                         SERIAL_TICK_NS if bench.serial and not (bench.gyros or bench.iio) else TICK_NS),
                      sinks=sinks, config_text=bench.text, config_name=Path(config).name, progress=False,
                      metadata=record_metadata(sources, kind))
     except DeviceError as e:
