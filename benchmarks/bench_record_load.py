@@ -14,8 +14,8 @@ quietly; the ratio of CPU seconds to wall seconds is what compares.
 ``load`` runs `hil record` as a child process (as a user runs it) beside N CPU
 hogs (started and killed here, by PID), three times, and prints for each run:
 rows, the rows expected (duration × rate), the losses the recorder counted,
-what `hil info` counted, and whether the timestamps increase strictly in row
-order. The acceptance figures of issue 12 are the 60 s runs with 4 and 8 hogs:
+what `hil info` counted (I2C: chip-samples with no data, counted again from the
+log), and whether the timestamps increase strictly in row order. The acceptance figures of issue 12 are the 60 s runs with 4 and 8 hogs:
 
     python benchmarks/bench_record_load.py cost [--seconds 10]
     python benchmarks/bench_record_load.py load --hogs 4 [--seconds 60] [--runs 3] [--path serial|i2c|both]
@@ -169,15 +169,16 @@ def _increasing(path: Path) -> tuple[int, int]:
     return rows, bad
 
 
-def load_run(path: str, seconds: float, n_hogs: int, work: Path, tag: str) -> bool:
+def load_run(path: str, seconds: float, n_hogs: int, work: Path, run: int, runs: int) -> bool:
     """One `hil record` child beside ``n_hogs`` hogs; print its figures; True if they hold."""
+    tag = f"{path} run {run}/{runs}, {n_hogs} hogs"
     from drivers.config import load_bench
     from drivers.emulated_serial import EmulatedSerialDevice
     from replay.info import log_info
 
-    out = work / f"{path}-{tag}.mcap"
+    out = work / f"{path}-{run}.mcap"
     if path == "serial":
-        link = work / f"tty-{tag}"
+        link = work / f"tty-{run}"
         cfg_path = serial_bench(work, link)
         bench = load_bench(cfg_path)
         rate, frame = bench.serial[0].rate, bench.serial[0].rows
@@ -206,8 +207,12 @@ def load_run(path: str, seconds: float, n_hogs: int, work: Path, tag: str) -> bo
         agree = arr["recorder_losses"] == lost and arr["drops"] == lost.get("rows_lost", 0)
         n = arr["rows"]
         within = abs(n + counted - expected) <= frame
+        extra = ""
+        if "missing" in lost:  # I2C: chip-samples with no data, counted again from the log
+            in_log = sum(n - c["samples"] for c in arr["channels"] if c["name"].endswith(".x"))
+            agree = agree and in_log == lost["missing"]
+            extra = f", missing chip-samples {lost['missing']} (in the log: {in_log})"
         ok = ok and agree and within
-        extra = (f", missing chip-samples {lost['missing']}" if "missing" in lost else "")
         print(f"  {tag} {arr['name']}: rows {n}, expected {expected}, counted lost {counted} "
               f"(rows_lost {lost.get('rows_lost', 0)}, at end {lost.get('rows_lost_at_end', 0)}{extra}), "
               f"hil info drops {arr['drops']}, summary = info: {agree}, "
@@ -241,8 +246,7 @@ def main() -> None:
         held = []
         for p in paths:
             for i in range(a.runs):
-                held.append(load_run(p, a.seconds or 60.0, a.hogs, work, f"{p} run {i + 1}/{a.runs}, "
-                                                                          f"{a.hogs} hogs"))
+                held.append(load_run(p, a.seconds or 60.0, a.hogs, work, i + 1, a.runs))
     print(f"{sum(held)} of {len(held)} runs hold every figure")
 
 
