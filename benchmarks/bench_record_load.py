@@ -15,7 +15,8 @@ quietly; the ratio of CPU seconds to wall seconds is what compares.
 hogs (started and killed here, by PID), three times, and prints for each run:
 rows, the rows expected (duration × rate), the losses the recorder counted,
 what `hil info` counted (I2C: chip-samples with no data, counted again from the
-log), and whether the timestamps increase strictly in row order. The acceptance figures of issue 12 are the 60 s runs with 4 and 8 hogs:
+log), and whether the timestamps increase strictly in row order. The figures
+that count are the 60 s runs with 4 and with 8 hogs, on an otherwise quiet host:
 
     python benchmarks/bench_record_load.py cost [--seconds 10]
     python benchmarks/bench_record_load.py load --hogs 4 [--seconds 60] [--runs 3] [--path serial|i2c|both]
@@ -37,22 +38,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from test_load import hogs  # noqa: E402  the CPU hogs of the load tests, killed by PID
 HIL = [sys.executable, "-c", "import cli; cli.main()"]
 I2C_RATE = 1000.0
 I2C_CHIPS = 16
-
-
-@contextlib.contextmanager
-def hogs(n: int):
-    """``n`` CPU-bound child processes while the block runs, killed by PID after it."""
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-    try:
-        yield procs
-    finally:
-        for p in procs:
-            p.kill()
-        for p in procs:
-            p.wait()
 
 
 def serial_bench(work: Path, link: Path) -> Path:
