@@ -361,6 +361,13 @@ def ekf_run_dense(t_ns, z, R, x, P, tstate, counts, cf, h_nom_ns, period_ns, gap
 
 # B holds the rows x1, x2, x3, x4, x8, x9 of M (0-based 0, 1, 2, 3, 7, 8) over the
 # columns x1, x2, x3, x4, x6, u, x8, x9 (0-based 0, 1, 2, 3, 5, 6, 7, 8).
+#
+# The columns x8, x9 of B do not depend on the state (x8, x9 feed no other state and
+# their rows of F are constant): they could be computed once per sub-step length.
+# Measured in one process (CPU time, median of 7, load average 8): the recursion on
+# the six other columns with the two columns computed apart took 2.48 µs per update
+# against 1.81 µs with all eight; eight columns fill two 4-wide vector registers, six
+# do not. So all eight run in the lanes.
 
 #: Floating-point flags of the fast kernel: fused multiply-add only (no reassociation,
 #: NaN and infinity keep their meaning: the NaN-sample test relies on it).
