@@ -224,8 +224,10 @@ def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate:
     return f.process(t_ns, z, R)
 
 
-#: Samples a thread of run_ekf_many filters at once before it takes the next piece of work.
-MANY_BLOCK = 2048
+#: Samples a thread of run_ekf_many filters at once before it takes the next piece of work: a piece
+#: costs 17–28 µs of Python and set-up under the GIL (measured on 1-sample calls), 0.5–1.5 % of the
+#: 4096 samples' filtering (1.5 µs, periodic engine 0.45 µs per update); the threads end within one piece.
+MANY_BLOCK = 4096
 
 
 def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
