@@ -325,7 +325,8 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
                 a = min(a, int(np.searchsorted(taus, tau_b)))
                 # the floor is σ_min² less N's share at τ_min (docs/allan.md)
                 floor2 = max(float(dev[i]) ** 2 - (n2 / tau_b if math.isfinite(n2) else 0.0), 0.0)
-            got = k_readoff(taus[a:b + 1], dev[a:b + 1], edf[a:b + 1], floor2, z)
+            got = k_readoff(taus[a:b + 1], dev[a:b + 1], edf[a:b + 1], floor2,
+                            n2 if math.isfinite(n2) else 0.0, z=z)
             if got is not None:
                 values[name], interval[name], used = got
                 tau_range[name] = (float(used[0]), float(used[-1]))
@@ -360,12 +361,12 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
 K_SHARE = 0.5
 
 
-def k_readoff(taus, dev, edf, floor2: float = 0.0, z: float = 1.0):
+def k_readoff(taus, dev, edf, floor2: float = 0.0, n2: float = 0.0, z: float = 1.0):
     """K on the +½ line at τ = 3 s, with the floor's share taken out (IEEE Std 952
     Annex C.5; docs/allan.md, "Reading K").
 
-    Over the region's points, σ_K²(τ) = σ̂²(τ) − floor2 (floor2 the floor's σ², 0
-    without a floor); points where the rise is less than K_SHARE of σ̂² are left
+    Over the region's points, σ_K²(τ) = σ̂²(τ) − floor2 − n2/τ (floor2 the floor's
+    σ², 0 without a floor; n2 = N², N's share); points where the rise is less than K_SHARE of σ̂² are left
     out (near the floor the difference is mostly the floor's noise), and each point
     gives ln K_i = ½ ln(3 σ_K²/τ). ln K is their mean weighted by 1/Var ln K_i,
     Var ln K_i = g_i² · ψ′(edf_i/2)/4 with g_i = σ̂²/σ_K² (the χ² spread of σ̂²
@@ -374,7 +375,7 @@ def k_readoff(taus, dev, edf, floor2: float = 0.0, z: float = 1.0):
     (K, (lo, hi), τ of the points used) or None when no point rises above the floor."""
     taus = np.asarray(taus, dtype=np.float64)
     s2 = np.asarray(dev, dtype=np.float64) ** 2
-    rise = s2 - floor2
+    rise = s2 - floor2 - n2 / taus
     ok = rise >= K_SHARE * s2
     if not ok.any():
         return None

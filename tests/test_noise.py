@@ -390,8 +390,8 @@ def test_region_readoff_recovers_n_b_k_on_realistic_static():
 def ieee952_k_readoff(taus, dev, n_phase, n_si, tau_end):
     """K by the read-off of docs/allan.md ("Reading K"), written here on allantools'
     OADEV: the floor σ_min² less N²/τ_min; from the minimum to ``tau_end``, the points
-    whose rise above the floor is at least half of σ²; ln K the mean of
-    ½ ln(3 (σ² − floor)/τ) weighted by 1/(g² ψ′(edf/2)/4), g = σ²/(σ² − floor), with
+    whose rise r = σ² − floor − N²/τ is at least half of σ²; ln K the mean of
+    ½ ln(3 r/τ) weighted by 1/(g² ψ′(edf/2)/4), g = σ²/r, with
     allantools' Greenhall edf for random-walk FM (α = −2) at each τ."""
     import allantools
     from scipy.special import polygamma
@@ -399,14 +399,15 @@ def ieee952_k_readoff(taus, dev, n_phase, n_si, tau_end):
     i = int(np.argmin(dev))
     floor2 = max(dev[i] ** 2 - n_si ** 2 / taus[i], 0.0)
     sel = [j for j in range(i, len(taus)) if taus[j] <= tau_end * (1 + 1e-9)
-           and dev[j] ** 2 - floor2 >= 0.5 * dev[j] ** 2]
+           and dev[j] ** 2 - floor2 - n_si ** 2 / taus[j] >= 0.5 * dev[j] ** 2]
     t, s2 = taus[sel], dev[sel] ** 2
+    r = s2 - floor2 - n_si ** 2 / t
     m = np.rint(t / taus[0]).astype(int)
     edf = np.array([allantools.edf_greenhall(alpha=-2, d=2, m=int(k), N=n_phase, overlapping=True)
                     for k in m])
-    g = s2 / (s2 - floor2)
+    g = s2 / r
     w = 1.0 / (g ** 2 * polygamma(1, edf / 2.0) / 4.0)
-    return math.exp(np.sum(w * 0.5 * np.log(3.0 * (s2 - floor2) / t)) / w.sum()), t
+    return math.exp(np.sum(w * 0.5 * np.log(3.0 * r / t)) / w.sum()), t
 
 
 def test_k_agrees_with_an_ieee952_readoff_on_allantools(slow_chain):
