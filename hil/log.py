@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import heapq
+import math
 import re
 import signal
 import threading
@@ -127,6 +128,10 @@ class LogWriter:
     flush_s:     the open chunk is written when it holds more than this much
                  log time, or is older than this in wall time (checked on every
                  write and by a background thread when ``autoflush``).
+    wall_clock:  False for a writer fed faster than real time from a file or a
+                 virtual clock (fuse, import, simulate): every rule then follows
+                 log time only, no wall-time flush and no background thread, so
+                 the same input gives the same file on a quiet or a busy host.
     """
 
     def __init__(self, path, *, config_toml: str | bytes | None = None,
@@ -135,7 +140,8 @@ class LogWriter:
                  attachments: Iterable[tuple] = (), block_ns: int = DEFAULT_BLOCK_NS,
                  min_block_rows: int = MIN_BLOCK_ROWS,
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, flush_s: float = DEFAULT_FLUSH_S,
-                 autoflush: bool = True, compression: str = "zstd", level: int = ZSTD_LEVEL):
+                 autoflush: bool = True, compression: str = "zstd", level: int = ZSTD_LEVEL,
+                 wall_clock: bool = True):
         if block_ns <= 0:
             raise ValueError("block_ns must be positive")
         self.path = str(path)
@@ -143,6 +149,8 @@ class LogWriter:
         self.min_block_rows = int(min_block_rows)
         self.flush_ns = int(flush_s * 1e9)
         self.flush_s = float(flush_s)
+        self.wall_clock = bool(wall_clock)
+        autoflush = autoflush and self.wall_clock
         self._mcap = McapFileWriter(path, profile=PROFILE, library=LIBRARY, chunk_bytes=chunk_bytes,
                                     compression=compression, level=level)
         self._lock = threading.RLock()
@@ -427,7 +435,7 @@ class LogWriter:
         first ``flush_s`` of log and wall time, so topics that start one write later
         (truth after the first block, estimates after the first fused block) are
         merged in order from their first message."""
-        now = time.monotonic()
+        now = time.monotonic() if self.wall_clock else -math.inf
         if self._first is not None and self._newest - self._first[0] < self.flush_ns \
                 and now - self._first[1] < self.flush_s:
             return -1
@@ -458,7 +466,7 @@ class LogWriter:
 
     def _maybe_flush(self) -> None:
         m = self._mcap
-        if m.chunk_pending and self._chunk_wall is not None and \
+        if self.wall_clock and m.chunk_pending and self._chunk_wall is not None and \
                 time.monotonic() - self._chunk_wall >= self.flush_s:
             self._flush_all(stale_only=True)
 

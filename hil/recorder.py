@@ -118,8 +118,9 @@ def record(sources: "list[Source]", out, duration_s: float | None, *, clock: Clo
                    recording=Recording(clock.kind, math.inf if until_stopped else float(duration_s)))
     result = RecordResult(str(out), 0.0)
     end_ns = _UNTIL_STOPPED_NS if until_stopped else int(round(duration_s * 1e9))
+    # a virtual clock runs faster than real time: the log follows log time only
     log = LogWriter(out, config_toml=config_text, config_name=config_name, devices=devices,
-                    metadata=meta.records(), **(log_kwargs or {}))
+                    metadata=meta.records(), **{"wall_clock": clock.kind == "real", **(log_kwargs or {})})
     loop = Pipeline(log, sinks)
     bar = Progress(math.inf if until_stopped else duration_s, f"record -> {out}", " s", enabled=progress)
     stop: list[int] = []

@@ -219,7 +219,7 @@ def import_csv(csv_path, out_path, *, rate: float | None = None, units: str | No
     md = {"source": str(csv_path), "units": units, "rows": str(len(t_ns))}
     if rate:
         md["rate_hz"] = repr(float(rate))
-    with LogWriter(out_path, metadata={"csv_import": md}, block_ns=block_ns, autoflush=False) as w:
+    with LogWriter(out_path, metadata={"csv_import": md}, block_ns=block_ns, wall_clock=False) as w:
         w.write_samples(array, channels, t_ns, values, status=status,
                         seq=np.arange(len(t_ns), dtype=np.int64), units=units)
     return {"array": array, "channels": list(channels), "rows": int(len(t_ns)), "units": units,

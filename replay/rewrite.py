@@ -31,7 +31,7 @@ def rewrite(in_path, out_path, sinks=(), *, drop_methods=(), topics=(), stamp: s
     with open_log(in_path, topics, stamp=stamp, as_array=as_array) as r:
         meta = {name: md for name, md in r.metadata() if metadata_kind(name) not in ("device", "gyrobench")}
         atts = [(a["name"], a["data"], a["media_type"]) for a in r.attachments()]
-        with LogWriter(out_path, devices=r.devices(), metadata=meta, attachments=atts) as w:
+        with LogWriter(out_path, devices=r.devices(), metadata=meta, attachments=atts, wall_clock=False) as w:
             loop = Pipeline(w, sinks)
 
             def copy(item) -> None:

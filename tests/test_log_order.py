@@ -151,3 +151,40 @@ def test_every_writer_is_ordered_and_doctor_clean(sim_log, tmp_path):
         assert assert_log_time_order(p) >= 1, name
         assert_doctor_clean(p)
     assert assert_log_time_order(outs["fuse"]) >= 2
+
+
+def _late_topic_log(path, wall_clock: bool, monkeypatch) -> list[tuple[str, int]]:
+    """Samples for 0.2 s of log time, a wall-time pause longer than flush_s (a busy
+    host, faked by moving time.monotonic forward), 0.2 s more samples, then the
+    estimates of the first 0.2 s: all inside the first flush_s of log time.
+    Returns (topic, log_time) in file order."""
+    import time as _time
+
+    from hil import log as hil_log
+
+    offset = [0.0]
+    real = _time.monotonic
+    monkeypatch.setattr(hil_log.time, "monotonic", lambda: real() + offset[0])
+    t = np.arange(0, 200_000_000, 1_000_000, dtype=np.int64)
+    x = np.zeros((t.size, 2))
+    with hil_log.LogWriter(path, wall_clock=wall_clock, autoflush=False) as w:
+        w.write_samples("a", ("g0", "g1"), t, x)
+        offset[0] += 2.0
+        w.write_samples("a", ("g0", "g1"), t + 200_000_000, x)
+        w.write_estimates("a", "average", t, x[:, 0], x[:, 0])
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time) for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+def test_an_offline_writer_follows_log_time_only(tmp_path, monkeypatch):
+    """A writer fed from a file (fuse, import, simulate) does not let a wall-time pause
+    decide the file: estimates that arrive late are merged in at their own log time,
+    as on a quiet host. A real-time writer releases the samples after the pause, and
+    the late estimates are then logged at the latest log time written."""
+    off = _late_topic_log(tmp_path / "off.mcap", False, monkeypatch)
+    fused = [lt for topic, lt in off if topic.startswith("/fused/")]
+    assert fused[0] == 0                                   # at its first row's time
+    assert [lt for _, lt in off] == sorted(lt for _, lt in off)
+    live = _late_topic_log(tmp_path / "live.mcap", True, monkeypatch)
+    assert [lt for topic, lt in live if topic.startswith("/fused/")][0] > 0
+    assert [lt for _, lt in live] == sorted(lt for _, lt in live)
