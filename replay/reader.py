@@ -328,7 +328,8 @@ class LogReader:
 
     def row_blocks(self, array: str, rows: int = JOIN_ROWS) -> Iterator[SampleBlock]:
         """The rows of :meth:`blocks` ``(array)``, bit for bit and in the same order, in
-        blocks of about ``rows`` rows (a block's ``recv_ns`` is its last message's), for
+        blocks of about ``rows`` rows (a block's ``recv_ns`` is its last message's; a
+        run of messages shorter than ``rows`` is a block of its own), for
         consumers that need the rows and not the message boundaries.
 
         In a finalized log whose chunks follow each other in log time (every gyrobench
@@ -354,7 +355,7 @@ class LogReader:
         try:
             for c, data in f.read_chunks(chunks):
                 if data is None:          # a chunk too large to hold: message by message
-                    yield from self._spans_block(group, cids)
+                    yield from _cut_rows(_join_alike(self._spans_block(group, cids)), rows)
                     group, size = [], 0
                     blocks = (self._block(self.decode(decode_sample_block, m), m) for m in
                               (self._mk(*parse_message(b)) for op, b in f.chunk_at(c.offset, c.length)
@@ -364,9 +365,9 @@ class LogReader:
                 group.append((c, data))
                 size += len(data)
                 if size >= JOIN_BYTES:
-                    yield from self._spans_block(group, cids)
+                    yield from _cut_rows(_join_alike(self._spans_block(group, cids)), rows)
                     group, size = [], 0
-            yield from self._spans_block(group, cids)
+            yield from _cut_rows(_join_alike(self._spans_block(group, cids)), rows)
         except McapError as e:
             raise BadInput(f"{e}; `hil recover` can salvage the rest of the file") from None
 
@@ -463,6 +464,28 @@ class LogReader:
         topics = [c.topic for c in self._channels.values() if self.schema_name(c) == LOG_TYPE]
         for m in self.messages(topics or [EVENTS_TOPIC], t0, t1):
             yield self.decode(decode_event, m)
+
+
+def _join_alike(blocks):
+    """Consecutive blocks of the same array, channels and units joined into one."""
+    pend = []
+    for b in blocks:
+        if pend and (b.array, b.channels, b.units) != (pend[0].array, pend[0].channels, pend[0].units):
+            yield pend[0] if len(pend) == 1 else concat(pend)
+            pend = []
+        pend.append(b)
+    if pend:
+        yield pend[0] if len(pend) == 1 else concat(pend)
+
+
+def _cut_rows(blocks, rows: int):
+    """Blocks of more than twice ``rows`` rows cut into pieces of ``rows`` (views)."""
+    for b in blocks:
+        if b.n <= 2 * rows:
+            yield b
+        else:
+            for i in range(0, b.n, rows):
+                yield b.slice(i, min(i + rows, b.n))
 
 
 def join_blocks(blocks, rows: int):

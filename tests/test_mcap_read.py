@@ -209,5 +209,6 @@ def test_row_blocks_give_the_rows_of_blocks_bit_for_bit(tmp_path):
         for k in ref:
             assert got[k].dtype == ref[k].dtype and got[k].tobytes() == ref[k].tobytes(), (path.name, array, k)
         assert all(b.array == array for b in blocks)
-        if path == p:
-            assert len(blocks) < 5       # 5000 rows of ~150 messages in a few blocks
+        assert max(b.n for b in blocks) <= 2000      # long runs are cut to about `rows`
+    with LogReader(p) as r:
+        assert [b.n for b in r.row_blocks("arr", rows=2500)] == [5000]   # ~150 messages located at once
