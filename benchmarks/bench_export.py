@@ -12,7 +12,8 @@ sample) two ways in this process:
 Prints messages (= device samples) per second for both, their ratio, and the
 load average beside them (the rates are of a shared machine; the ratio, of one
 process, is what compares; each side is timed ``--repeat`` times and its best
-run kept, as timeit does). ``--compression`` lists the chunk compressions our
+run kept, as timeit does). Our side is also given per CPU second of this process
+(the rate one whole core gives when the machine is shared). ``--compression`` lists the chunk compressions our
 export is run with (lz4 is its default; the rosbags writer's MCAP storage
 writes zstd chunks).
 
@@ -106,16 +107,17 @@ def main() -> None:
         ours = {}
         for comp in args.compression.split(","):
             out = tmp / f"ours_{comp}"
-            best = None
+            best = cpu = None
             for _ in range(args.repeat):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 res = export_ros2_imu(log, out, compression=comp)
-                dt = time.perf_counter() - t0
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
                 assert res["messages"] == total
                 size = sum(p.stat().st_size for p in out.iterdir())
                 shutil.rmtree(out)
                 best = dt if best is None else min(best, dt)
-            ours[comp] = (total / best, best, size)
+                cpu = dc if cpu is None else min(cpu, dc)
+            ours[comp] = (total / best, best, size, total / cpu)
         peer_s = None
         for _ in range(args.repeat):
             n_peer, dt = rosbags_way(log, tmp / "peer", args.peer_seconds)
@@ -126,12 +128,12 @@ def main() -> None:
         print(f"array: {DEVICES} gyros x 3 axes at {RATE} Hz, {args.seconds} s = {total} device samples; "
               f"best of {args.repeat} runs each")
         print(f"load average (1/5/15 min): {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores")
-        for comp, (rate, dt, size) in ours.items():
+        for comp, (rate, dt, size, per_cpu) in ours.items():
             print(f"ours    (export_ros2_imu, {comp:4s}):      {rate / 1e6:8.3f} M messages/s "
-                  f"({total} in {dt:.2f} s, {size / 1e6:.1f} MB bag)")
+                  f"({total} in {dt:.2f} s, {size / 1e6:.1f} MB bag; {per_cpu / 1e6:.3f} M per CPU second)")
         print(f"rosbags (per-sample serialize+write): {peer / 1e6:8.3f} M messages/s "
               f"({n_peer} in {peer_s:.2f} s)")
-        for comp, (rate, _, _) in ours.items():
+        for comp, (rate, *_) in ours.items():
             print(f"ratio ours ({comp})/rosbags: {rate / peer:.1f}x")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
