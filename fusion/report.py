@@ -227,8 +227,8 @@ class ReportBuilder:
 
     def result(self, *, method: str = "slope") -> dict:
         """The report as a JSON-ready dict (docs/report-schema.md)."""
-        series = [self._series_dict(s) for s in self.series + ([self.fused] if self.fused else [])
-                  if s.allan.n_samples > 0]
+        series = self._map(self._series_dict, [s for s in self.series + ([self.fused] if self.fused else [])
+                                               if s.allan.n_samples > 0])
         return {
             "version": JSON_VERSION,
             "array": self.array,
@@ -243,6 +243,11 @@ class ReportBuilder:
             "series": series,
             "improvement": self._improvement(),
         }
+
+    def _map(self, f, items) -> list:
+        """[f(x) for x in items], on the pool when there is one (each f(x) alone: the
+        same result in the same order)."""
+        return list(map(f, items) if self.pool is None else self.pool.map(f, items))
 
     def _series_dict(self, s: _Series) -> dict:
         from fusion.noise import fit_coefficients, slope_coefficients
@@ -284,8 +289,7 @@ class ReportBuilder:
 
         # each τ fills its own cells: on the pool they run side by side (at most one
         # stack of block sums per worker in memory), with the same result
-        taus = sorted({int(x) for mm in ms for x in mm})
-        list(map(one_tau, taus) if self.pool is None else self.pool.map(one_tau, taus))
+        self._map(one_tau, sorted({int(x) for mm in ms for x in mm}))
         return [carry_alphas(a) for a in ident]
 
     def close(self) -> None:
@@ -296,11 +300,8 @@ class ReportBuilder:
     def _improvement(self) -> dict:
         from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
-        ks, mses, arws = [], [], []
-        alphas = self._subset_alphas()
-        for (k, _idx), s, alpha in zip(self.plan, self.subsets, alphas):
-            if s.count == 0:
-                continue
+        def one_subset(job):
+            (k, _idx), s, alpha = job
             mse = s.sq_sum / s.count
             if not self.has_reference:
                 mse -= (s.total / s.count) ** 2
@@ -309,12 +310,13 @@ class ReportBuilder:
                                                             terms="QNBK").N)
             except BadInput:
                 arw = math.nan
-            ks.append(k)
-            mses.append(mse)
-            arws.append(arw)
-        ks_a, mse_a, arw_a = np.array(ks), np.array(mses), np.array(arws)
+            return k, mse, arw
+
+        alphas = self._subset_alphas()
+        rows = self._map(one_subset, [job for job in zip(self.plan, self.subsets, alphas) if job[1].count])
+        ks_a, mse_a, arw_a = (np.array([r[i] for r in rows]) for i in range(3))
         table = []
-        for k in sorted(set(ks)):
+        for k in sorted({r[0] for r in rows}):
             sel = ks_a == k
             table.append({"k": int(k), "draws": int(sel.sum()), "mse": float(np.mean(mse_a[sel])),
                           "mse_min": float(np.min(mse_a[sel])), "mse_max": float(np.max(mse_a[sel])),
