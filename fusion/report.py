@@ -834,9 +834,10 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
                                        fused_name=f"{fused_method}" if fused_method and axis in fused_axes else None,
                                        pool=pool, workers=workers)
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
+    pieces = _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels)))))
+    pieces = read_ahead(pieces) if pool is not None else pieces
     try:
-        pieces = _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels)))))
-        for block, truth, fused in (read_ahead(pieces) if pool is not None else pieces):
+        for block, truth, fused in pieces:
             v = block.values * k
             for axis, idx in groups.items():
                 ref = None
@@ -852,6 +853,7 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
             r["axis"] = axis
             results.append(r)
     finally:
+        pieces.close()  # on an error too: the reading thread stops before the log is closed
         for b in builders.values():
             b.close()
         if pool is not None:

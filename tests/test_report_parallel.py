@@ -94,3 +94,24 @@ def test_report_draws_a_progress_line_on_a_terminal_and_none_under_json(small_lo
         last = term.text.split("\r")[-1]
         assert last.startswith("report ") and "100.0%" in last and " samples/s" in last
         assert "\n" in last
+
+
+def test_a_bad_sample_stops_the_reading_thread_before_the_error_leaves(tmp_path):
+    import numpy as np
+
+    from fusion.report import build_report
+    from hil.block import SampleBlock
+
+    def stream():   # ten pieces of 64 Ki rows; the bad one is the second
+        for a in range(0, 655_360, 1_024):
+            v = np.full((1_024, 2), 1e-3)
+            if a == 70_656:
+                v[17, 1] = np.nan
+            seq = np.arange(a, a + 1_024, dtype=np.int64)
+            yield SampleBlock(array="a", channels=("g0.z", "g1.z"), t_ns=(seq + 1) * 10_000_000, values=v,
+                              raw=np.zeros(v.shape, np.int32), status=np.zeros(v.shape, np.uint8), seq=seq), None, None
+
+    with pytest.raises(BadInput, match="NaN or infinite sample at row 70673, channel g1.z"):
+        build_report(stream(), log_path="x.mcap", array="a", channels=["g0.z", "g1.z"], rate=100.0,
+                     total_rows=655_360, units="rad/s", progress=False, workers=2)
+    assert not any(t.name == "report-read" and t.is_alive() for t in threading.enumerate())
