@@ -14,39 +14,37 @@ from numba import njit
 
 @njit(cache=True)
 def _middle(a, m):
-    """Order statistics k−1, k, k+1 of a[:m], k = m // 2 (Wirth's selection in place, then the
-    neighbours on either side; an end without a neighbour repeats a[k])."""
+    """Order statistics k−1, k, k+1 of a[:m], k = m // 2: a quickselect in place whose
+    partition step (Lomuto's, the last element as pivot) moves values by selects, not branches,
+    so the random order of a row's channels costs no mispredicted jumps; then the neighbours on
+    either side of k (an end without a neighbour repeats a[k])."""
     k = m // 2
     lo, hi = 0, m - 1
     while lo < hi:
-        x = a[k]
-        i, j = lo, hi
-        while True:
-            while a[i] < x:
-                i += 1
-            while x < a[j]:
-                j -= 1
-            if i <= j:
-                t = a[i]
-                a[i] = a[j]
-                a[j] = t
-                i += 1
-                j -= 1
-            if i > j:
-                break
-        if j < k:
-            lo = i
-        if k < i:
-            hi = j
+        p = a[hi]
+        store = lo
+        for i in range(lo, hi):
+            x = a[i]
+            t = a[store]
+            small = x < p
+            a[i] = t if small else x
+            a[store] = x if small else t
+            store += small
+        a[hi] = a[store]
+        a[store] = p
+        if store == k:
+            break
+        if k < store:
+            hi = store - 1
+        else:
+            lo = store + 1
     mid = a[k]
     below = a[k - 1] if k >= 1 else mid
     for q in range(0, k - 1):
-        if a[q] > below:
-            below = a[q]
+        below = max(below, a[q])
     above = a[k + 1] if k + 1 < m else mid
     for q in range(k + 2, m):
-        if a[q] < above:
-            above = a[q]
+        above = min(above, a[q])
     return below, mid, above
 
 
@@ -251,9 +249,11 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
     scratch = np.empty(y.shape[1])
     cons = np.empty(y.shape[1])
     changes = 0
+    inv_ref = 1.0 / ref_rows  # the weight of the exponential means, once offn reaches ref_rows
     for k in range(n):
         row = row0 + k
         window_end = (row + 1) % noise_rows == 0
+        lagpos = row % lagbuf.shape[1]
         for g in range(ng):
             have = row_consensus(y, k, valid, excl, gidx, gstart[g], gstart[g + 1], scratch, cons)
             for q in range(gstart[g], gstart[g + 1]):
@@ -277,7 +277,6 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                     last[c] = y[k, c]
                 if rep[c] + 1 >= stuck_run[c]:
                     alarm |= 2
-                lagpos = row % lagbuf.shape[1]
                 ml = lagbuf[c, lagpos]  # the consensus of this channel lag rows ago (σ units), or NaN
                 lagbuf[c, lagpos] = np.nan
                 if ok and have:  # (a valid sample of a row with a consensus has one)
@@ -313,7 +312,7 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                             # means, then exponential ones over ref_rows (frozen while excluded
                             # or while a CUSUM sum is up: a step is not learnt as offset)
                             offn[c] += 1
-                            w = 1.0 / min(offn[c], ref_rows)
+                            w = inv_ref if offn[c] >= ref_rows else 1.0 / offn[c]
                             reg[0, c] += w * (sr - reg[0, c])
                             reg[1, c] += w * (ml - reg[1, c])
                             reg[2, c] += w * (ms * ml - reg[2, c])
