@@ -4,8 +4,9 @@ The seed scenario's 64 gyros (demodulator output z at 20 kHz, with one stuck
 channel so the monitors have something to do) are emulated once; the same
 blocks (0.05 s each, as the recorder hands them over) are then fused by a
 streaming ``fusion.api.Fuser`` with ``fdi=None`` and ``fdi=True``, for the
-seed EKF and for the plain average. Each run is repeated and the best wall
-time kept; the printed ratio (with / without − 1) is what FDI adds, over the
+seed EKF and for the plain average. The runs without and with FDI alternate,
+each REPEATS times; the printed ratio (the median over the pairs of with /
+without − 1) is what FDI adds, over the
 whole stream and over the blocks after the first released rows (the monitors'
 calibration on the first 4000 rows is a one-time cost, in the first ratio
 only). The compiled kernels are loaded before the timing starts.
@@ -100,15 +101,19 @@ def main() -> None:
             run(warm_emu, warm, method, fdi)  # load the kernels
     print(f"{N} channels × {seconds:g} s at {FS / 1e3:g} kHz, blocks of {BLOCK} rows, median of {repeats}")
     for method in ("ekf", "average"):
-        whole, steady = {}, {}
-        for fdi in (None, True):
-            times = [run(emu, bl, method, fdi) for _ in range(repeats)]
-            whole[fdi] = statistics.median(t[0] for t in times)
-            steady[fdi] = statistics.median(t[1] for t in times)
+        # the runs without and with FDI alternate (in turn first), so that both see the same load;
+        # what FDI adds is the median of the pairs' ratios
+        times = {None: [], True: []}
+        for r in range(repeats):
+            for fdi in ((None, True) if r % 2 == 0 else (True, None)):
+                times[fdi].append(run(emu, bl, method, fdi))
+        whole = {fdi: statistics.median(t[0] for t in v) for fdi, v in times.items()}
+        steady = {fdi: statistics.median(t[1] for t in v) for fdi, v in times.items()}
+        add = [statistics.median(w[i] / o[i] - 1 for w, o in zip(times[True], times[None])) * 100 for i in (0, 1)]
         print(f"  {method:8s} without FDI {whole[None]:7.3f} s ({seconds / whole[None]:5.2f}× real time), "
-              f"with {whole[True]:7.3f} s: FDI adds {(whole[True] / whole[None] - 1) * 100:5.1f} %; "
+              f"with {whole[True]:7.3f} s: FDI adds {add[0]:5.1f} %; "
               f"after the first rows (calibration done) {steady[None]:6.3f} s against {steady[True]:6.3f} s: "
-              f"adds {(steady[True] / steady[None] - 1) * 100:5.1f} %")
+              f"adds {add[1]:5.1f} %")
     p = split(emu, bl, repeats)
     print(f"  monitors: calibration {p['calibrate']:.1f} ms once; per block of {BLOCK} rows the kernel "
           f"{p['kernel']:.2f} ms, of which the per-row median {p['consensus']:.2f} ms, the tests "
