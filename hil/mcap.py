@@ -1099,6 +1099,15 @@ class McapFile:
         for cid, seq, lt, pt, start, end in self.message_spans(data, offset, other):
             yield cid, seq, lt, pt, mv[start:end]
 
+    def messages_of(self, chunk: ChunkInfo, data):
+        """``(channel_id, sequence, log_time, publish_time, payload)`` of each Message record
+        of the indexed ``chunk``, given ``data`` as :meth:`read_chunks` yields it: from the
+        decompressed records in memory, or, when ``data`` is None (a chunk too large to
+        hold), parsed as the chunk streams out of :meth:`chunk_at`."""
+        if data is not None:
+            return self.chunk_messages(data, chunk.offset)
+        return (parse_message(b) for op, b in self.chunk_at(chunk.offset, chunk.length) if op == Op.MESSAGE)
+
     def message_spans(self, data, offset: int, other=None, base: int = 0):
         """As :meth:`chunk_messages`, with the payload as its ``(start, end)`` in ``data``;
         the chunk's records start at ``data[base]``."""

@@ -203,9 +203,7 @@ class LogReader:
                         key=lambda c: c.offset)
         try:
             for c, data in f.read_chunks(chunks):
-                records = f.chunk_messages(data, c.offset) if data is not None else \
-                    (parse_message(b) for op, b in f.chunk_at(c.offset, c.length) if op == Op.MESSAGE)
-                for cid, seq, lt, pt, payload in records:
+                for cid, seq, lt, pt, payload in f.messages_of(c, data):
                     if cid in cids:
                         try:
                             rows += sample_block_header(payload)[3]
@@ -240,12 +238,8 @@ class LogReader:
         for c, data in f.read_chunks(chunks):
             while heap and heap[0][0] < c.start_time:
                 yield pop(heap)[3]
-            if data is None:   # a chunk too large to hold: its records as it decompresses
-                records = (parse_message(b) for op, b in f.chunk_at(c.offset, c.length) if op == Op.MESSAGE)
-            else:
-                records = f.chunk_messages(data, c.offset)
             i = 0
-            for cid, seq, lt, pt, payload in records:
+            for cid, seq, lt, pt, payload in f.messages_of(c, data):
                 if (wanted is not None and cid not in wanted) or lt < lo_ or lt >= hi_:
                     continue
                 ch = channels.get(cid)
@@ -358,8 +352,8 @@ class LogReader:
                     yield from _cut_rows(_join_alike(self._spans_block(group, cids)), rows)
                     group, size = [], 0
                     blocks = (self._block(self.decode(decode_sample_block, m), m) for m in
-                              (self._mk(*parse_message(b)) for op, b in f.chunk_at(c.offset, c.length)
-                               if op == Op.MESSAGE) if m is not None and m.channel.id in cids)
+                              (self._mk(*r) for r in f.messages_of(c, None))
+                              if m is not None and m.channel.id in cids)
                     yield from join_blocks(blocks, rows)
                     continue
                 group.append((c, data))

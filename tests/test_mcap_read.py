@@ -212,3 +212,25 @@ def test_row_blocks_give_the_rows_of_blocks_bit_for_bit(tmp_path):
         assert max(b.n for b in blocks) <= 2000      # long runs are cut to about `rows`
     with LogReader(p) as r:
         assert [b.n for b in r.row_blocks("arr", rows=2500)] == [5000]   # ~150 messages located at once
+
+
+def test_a_chunk_too_large_to_hold_is_read_as_it_streams(tmp_path, monkeypatch):
+    """Chunks above the streaming limit are parsed as they decompress: the messages, row count
+    and joined rows are those of the in-memory path, checked against mcap-python."""
+    import hil.mcap as M
+
+    p = tmp_path / "big.mcap"
+    _write_100hz(p, 3000, channels=2)
+    ref = _reference(p)
+    with LogReader(p) as r:
+        mem_rows = r.sample_rows("arr")
+        mem_msgs = [(m.log_time, bytes(m.data)) for m in r.messages(["/gyro/arr"])]
+    monkeypatch.setattr(M, "STREAM_CHUNK_BYTES", 1024)   # every chunk of this log is larger
+    with LogReader(p) as r:
+        assert all(c.uncompressed_size > 1024 for c in r.container.summary.chunks)
+        assert all(d is None for _, d in r.container.read_chunks(r.container.summary.chunks))
+        assert r.sample_rows("arr") == mem_rows == len(ref["t_ns"]) == 3000
+        assert [(m.log_time, bytes(m.data)) for m in r.messages(["/gyro/arr"])] == mem_msgs
+        got, _ = _rows(r.row_blocks("arr", rows=1000))
+    for k in ref:
+        assert got[k].tobytes() == ref[k].astype(got[k].dtype).tobytes(), k
