@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hil.block import SampleBlock  # noqa: E402
-from hil.cdr import (SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE, decode_sample_block,  # noqa: E402
+from hil.cdr import (SAMPLE_BLOCK_MSG, SAMPLE_BLOCK_TYPE, SampleDecoder,  # noqa: E402
                      encode_sample_block)
 from hil.log import LogWriter  # noqa: E402
 from replay.reader import iter_blocks  # noqa: E402
@@ -103,7 +103,8 @@ def bench_cdr(second) -> None:
 
     e_ours = rate(lambda: encode_sample_block(blk))
     e_ref = rate(lambda: enc(msg), 1.0)
-    d_ours = rate(lambda: decode_sample_block(ours).values.sum())
+    samples = SampleDecoder()   # a reader's decoder: the header is known after the first message
+    d_ours = rate(lambda: samples.decode(ours).values.sum())
     d_ref = rate(lambda: dec(theirs), 1.0)
     cs = BLOCK * CHANNELS
     print(f"CDR encode, one 80x192 SampleBlock ({len(ours)} bytes): ours {e_ours:,.0f} msg/s "

@@ -404,59 +404,16 @@ class CdrReader:
         return a
 
 
-#: Recently seen channel-name sections: (alignment, raw bytes, names). Blocks of
-#: one array repeat the same names, so a memcmp replaces parsing 100s of strings.
-_NAME_SECTIONS: list[tuple[int, bytes, tuple[str, ...]]] = []
-
-
-def _channel_names(r: "CdrReader") -> tuple[str, ...]:
-    start = r.o
-    align = (start - 4) % 4
-    for a, raw, names in _NAME_SECTIONS:
-        if a == align and r.d[start:start + len(raw)] == raw:
-            r.o = start + len(raw)
-            return names
-    names = r.strings()
-    _NAME_SECTIONS.insert(0, (align, bytes(r.d[start:r.o]), names))
-    del _NAME_SECTIONS[8:]
-    return names
-
-
-#: Recently seen SampleBlock headers (the bytes from after the stamp up to the row count:
-#: frame id, array, channel names, units): (bytes, array, channels, units). The messages of
-#: a topic repeat them, so one memcmp replaces the string parsing of each message.
-_SAMPLE_HEADERS: list[tuple[bytes, str, tuple[str, ...], str]] = []
 _ARRAY_FIELDS = (("t_ns", "<i8", 8), ("values", "<f8", 8), ("raw", "<i4", 4), ("status", "u1", 1),
                  ("seq", "<i8", 8))
 _TWO_U32 = struct.Struct("<II")
 
 
-def _known_header(data, start: int = 0, end: int | None = None):
-    """``(array, channels, units, offset after the header)`` when the little-endian message
-    ``data[start:end]`` has a header seen before, else None (offsets relative to ``start``)."""
-    end = len(data) if end is None else end
-    if end - start < 16 or data[start + 1] != 1:
-        return None
-    for raw, array, channels, units in _SAMPLE_HEADERS:
-        stop = start + 12 + len(raw)
-        if stop <= end and data[start + 12:stop] == raw:
-            return array, channels, units, 12 + len(raw)
-    return None
-
-
-def _remember_header(data, end: int, array: str, channels: tuple[str, ...], units: str) -> None:
-    if data[1] == 1:
-        _SAMPLE_HEADERS.insert(0, (bytes(data[12:end]), array, channels, units))
-        del _SAMPLE_HEADERS[8:]
-
-
-#: Where the arrays of a SampleBlock lie after a known header, by (header end, rows,
-#: channels): a struct reading the five element counts at once, the counts it must
-#: read, and each array's (offset, dtype, count); the offsets follow from CDR's alignment.
-_LAYOUTS: dict[tuple[int, int, int], tuple] = {}
-
-
 def _array_layout(o: int, n: int, c: int) -> tuple:
+    """Where the arrays of a SampleBlock of ``n`` rows and ``c`` channels lie when its row
+    count ends at ``o``: a struct reading the five element counts at once, where it
+    starts, the counts it must read, each array's (offset, dtype, count) and the end;
+    the offsets follow from CDR's alignment."""
     fmt, at, first, arrays = "<", None, 0, []
     counts = (n, n * c, n * c, n * c, n)
     for (_, dtype, size), count in zip(_ARRAY_FIELDS, counts):
@@ -470,94 +427,145 @@ def _array_layout(o: int, n: int, c: int) -> tuple:
             o += -(o - 4) % size
         arrays.append((o, dtype, count))
         o += count * size
-    if len(_LAYOUTS) > 64:
-        _LAYOUTS.clear()
     return struct.Struct(fmt), first, counts, arrays, o
 
 
-def sample_layout(data, start: int = 0, end: int | None = None):
-    """Where the arrays of the SampleBlock message ``data[start:end]`` lie, when it is
-    little-endian with a header seen before and its five element counts are exactly
-    those of its rows and channels: ``(array, channels, units, n, c, arrays)`` with
-    ``arrays`` the (offset from ``start``, dtype, count) of t_ns, values, raw, status
-    and seq; else None (:func:`decode_sample_block` then reads it field by field, with
-    its errors)."""
-    end = len(data) if end is None else end
-    known = _known_header(data, start, end)
-    if known is None:
-        return None
-    array, channels, units, o = known
-    o += -(o - 4) % 4
-    if start + o + 8 > end:
-        return None
-    n, c = _TWO_U32.unpack_from(data, start + o)
-    key = (o, n, c)
-    lay = _LAYOUTS.get(key)
-    if lay is None:
-        if c != len(channels):
+class SampleDecoder:
+    """Decoder of ``gyrobench_msgs/msg/SampleBlock`` messages that remembers what the
+    messages it decoded repeat: the messages of one topic carry the same header (frame
+    id, array, channel names, units) and mostly the same row count, so a memcmp of the
+    header and a layout looked up by (header end, rows, channels) replace parsing 100s
+    of strings and five counts per message. A reader holds one for its log; what it
+    remembers is bounded (:attr:`HEADERS_KEPT` headers and name sections,
+    :attr:`LAYOUTS_KEPT` layouts) and only ever saves work: a message whose header or
+    counts differ is read field by field, with that path's errors."""
+
+    HEADERS_KEPT = 8
+    LAYOUTS_KEPT = 64
+    __slots__ = ("_headers", "_names", "_layouts")
+
+    def __init__(self) -> None:
+        #: (bytes after the stamp up to the row count, array, channels, units)
+        self._headers: list[tuple[bytes, str, tuple[str, ...], str]] = []
+        #: channel-name sections: (alignment, raw bytes, names)
+        self._names: list[tuple[int, bytes, tuple[str, ...]]] = []
+        #: (header end, rows, channels) -> :func:`_array_layout`
+        self._layouts: dict[tuple[int, int, int], tuple] = {}
+
+    # -- what it remembers ---------------------------------------------------------
+    def _channel_names(self, r: CdrReader) -> tuple[str, ...]:
+        start = r.o
+        align = (start - 4) % 4
+        for a, raw, names in self._names:
+            if a == align and r.d[start:start + len(raw)] == raw:
+                r.o = start + len(raw)
+                return names
+        names = r.strings()
+        self._names.insert(0, (align, bytes(r.d[start:r.o]), names))
+        del self._names[self.HEADERS_KEPT:]
+        return names
+
+    def _known_header(self, data, start: int = 0, end: int | None = None):
+        """``(array, channels, units, offset after the header)`` when the little-endian
+        message ``data[start:end]`` has a header seen before, else None (offsets relative
+        to ``start``)."""
+        end = len(data) if end is None else end
+        if end - start < 16 or data[start + 1] != 1:
             return None
-        lay = _LAYOUTS[key] = _array_layout(o + 8, n, c)
-    counts, first, expect, arrays, stop = lay
-    if end - start < stop or counts.unpack_from(data, start + first) != expect:
+        for raw, array, channels, units in self._headers:
+            stop = start + 12 + len(raw)
+            if stop <= end and data[start + 12:stop] == raw:
+                return array, channels, units, 12 + len(raw)
         return None
-    return array, channels, units, n, c, arrays
 
+    def _read_header(self, data) -> tuple[CdrReader, tuple[str, tuple[str, ...], str]]:
+        """The header read field by field (and remembered): the reader after it, and
+        (array, channel names, units)."""
+        r = CdrReader(data)
+        r.stamp()
+        r.string()  # frame_id
+        array = r.string()
+        channels = self._channel_names(r)
+        head = array, channels, r.string()
+        if data[1] == 1:
+            self._headers.insert(0, (bytes(data[12:r.o]), *head))
+            del self._headers[self.HEADERS_KEPT:]
+        return r, head
 
-def _fast_sample_block(data) -> StoredSamples | None:
-    """The SampleBlock of a message :func:`sample_layout` locates, as views; else None."""
-    lay = sample_layout(data)
-    if lay is None:
-        return None
-    array, channels, units, n, c, arrays = lay
-    t_ns, values, raw, status, seq = (np.frombuffer(data, dtype, count, at) if count else
-                                      np.zeros(0, np.dtype(dtype).newbyteorder("="))
-                                      for at, dtype, count in arrays)
-    return StoredSamples(array, channels, units, t_ns, values.reshape(n, c), raw.reshape(n, c),
-                         status.reshape(n, c), seq)
+    # -- decoding --------------------------------------------------------------------
+    def layout(self, data, start: int = 0, end: int | None = None):
+        """Where the arrays of the SampleBlock message ``data[start:end]`` lie, when it is
+        little-endian with a header seen before and its five element counts are exactly
+        those of its rows and channels: ``(array, channels, units, n, c, arrays)`` with
+        ``arrays`` the (offset from ``start``, dtype, count) of t_ns, values, raw, status
+        and seq; else None (:meth:`decode` then reads it field by field, with its errors)."""
+        end = len(data) if end is None else end
+        known = self._known_header(data, start, end)
+        if known is None:
+            return None
+        array, channels, units, o = known
+        o += -(o - 4) % 4
+        if start + o + 8 > end:
+            return None
+        n, c = _TWO_U32.unpack_from(data, start + o)
+        key = (o, n, c)
+        lay = self._layouts.get(key)
+        if lay is None:
+            if c != len(channels):
+                return None
+            if len(self._layouts) >= self.LAYOUTS_KEPT:
+                self._layouts.clear()
+            lay = self._layouts[key] = _array_layout(o + 8, n, c)
+        counts, first, expect, arrays, stop = lay
+        if end - start < stop or counts.unpack_from(data, start + first) != expect:
+            return None
+        return array, channels, units, n, c, arrays
+
+    def decode(self, data) -> StoredSamples:
+        """Decode a ``gyrobench_msgs/msg/SampleBlock`` (arrays are read-only views)."""
+        lay = self.layout(data)
+        if lay is not None:
+            array, channels, units, n, c, arrays = lay
+            t_ns, values, raw, status, seq = (np.frombuffer(data, dtype, count, at) if count else
+                                              np.zeros(0, np.dtype(dtype).newbyteorder("="))
+                                              for at, dtype, count in arrays)
+            return StoredSamples(array, channels, units, t_ns, values.reshape(n, c), raw.reshape(n, c),
+                                 status.reshape(n, c), seq)
+        r, (array, channels, units) = self._read_header(data)
+        n, c = r.u32(), r.u32()
+        if c != len(channels):
+            raise CdrError(f"n_channels={c} but {len(channels)} channel names")
+        t_ns = r.array("i8")
+        values, raw, status, seq = r.array("f8"), r.array("i4"), r.array("u1"), r.array("i8")
+        for name, a, size in (("t_ns", t_ns, n), ("values", values, n * c), ("raw", raw, n * c),
+                              ("status", status, n * c), ("seq", seq, n)):
+            if a.size != size:
+                raise CdrError(f"{name} has {a.size} elements, expected {size}")
+        return StoredSamples(array, channels, units, t_ns, values.reshape(n, c),
+                             raw.reshape(n, c), status.reshape(n, c), seq)
+
+    def header(self, data) -> tuple[str, tuple[str, ...], str, int]:
+        """(array, channel names, units, rows) of a ``SampleBlock`` message, read from its
+        header only (the arrays that follow are not touched)."""
+        known = self._known_header(data)
+        if known is not None:
+            o = known[3] + (-(known[3] - 4) % 4)
+            if o + 4 <= len(data):
+                return (*known[:3], _U32.unpack_from(data, o)[0])
+        r, head = self._read_header(data)
+        return (*head, r.u32())
 
 
 def decode_sample_block(data) -> StoredSamples:
-    """Decode a ``gyrobench_msgs/msg/SampleBlock`` (arrays are read-only views)."""
-    fast = _fast_sample_block(data)
-    if fast is not None:
-        return fast
-    r = CdrReader(data)
-    array, channels, units = _block_header(r)
-    _remember_header(data, r.o, array, channels, units)
-    n, c = r.u32(), r.u32()
-    if c != len(channels):
-        raise CdrError(f"n_channels={c} but {len(channels)} channel names")
-    t_ns = r.array("i8")
-    values, raw, status, seq = r.array("f8"), r.array("i4"), r.array("u1"), r.array("i8")
-    for name, a, size in (("t_ns", t_ns, n), ("values", values, n * c), ("raw", raw, n * c),
-                          ("status", status, n * c), ("seq", seq, n)):
-        if a.size != size:
-            raise CdrError(f"{name} has {a.size} elements, expected {size}")
-    return StoredSamples(array, channels, units, t_ns, values.reshape(n, c),
-                         raw.reshape(n, c), status.reshape(n, c), seq)
+    """Decode one ``gyrobench_msgs/msg/SampleBlock`` (arrays are read-only views); to decode
+    many, keep a :class:`SampleDecoder`."""
+    return SampleDecoder().decode(data)
 
 
 def sample_block_header(data) -> tuple[str, tuple[str, ...], str, int]:
-    """(array, channel names, units, rows) of a ``SampleBlock`` message, read from its
-    header only (the arrays that follow are not touched)."""
-    known = _known_header(data)
-    if known is not None:
-        o = known[3] + (-(known[3] - 4) % 4)
-        if o + 4 <= len(data):
-            return (*known[:3], _U32.unpack_from(data, o)[0])
-    r = CdrReader(data)
-    head = _block_header(r)
-    _remember_header(data, r.o, *head)
-    return (*head, r.u32())
-
-
-def _block_header(r: CdrReader) -> tuple[str, tuple[str, ...], str]:
-    """Read a SampleBlock's header up to its row count: (array, channel names, units)."""
-    r.stamp()
-    r.string()  # frame_id
-    array = r.string()
-    channels = _channel_names(r)
-    return array, channels, r.string()
+    """(array, channel names, units, rows) of one ``SampleBlock`` message, from its header
+    (see :meth:`SampleDecoder.header`)."""
+    return SampleDecoder().header(data)
 
 
 def decode_rate_block(data, recv_ns: int = 0) -> RateBlock:

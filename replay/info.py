@@ -19,7 +19,7 @@ import numpy as np
 
 from hil.block import Status
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE,
-                     decode_estimate_block, decode_event, decode_rate_block, decode_sample_block)
+                     SampleDecoder, decode_estimate_block, decode_event, decode_rate_block)
 from hil.log import EVENTS_TOPIC, metadata_kind, sample_topic
 from replay.reader import LogReader
 
@@ -156,13 +156,14 @@ def log_info(path, topics=(), *, stamp: str = "header", as_array: str | None = N
         events = {"count": 0, "by_kind": {}, "list": []}
         t_min = t_max = None
         messages = 0
+        samples = SampleDecoder()
         for m in r.messages():
             messages += 1
             t_min = m.log_time if t_min is None else min(t_min, m.log_time)
             t_max = m.log_time if t_max is None else max(t_max, m.log_time)
             kind = m.schema_name
             if kind == SAMPLE_BLOCK_TYPE:
-                s = r.decode(decode_sample_block, m)
+                s = r.decode(samples.decode, m)
                 st = arrays.get(s.array) or arrays.setdefault(s.array, _ArrayStats(s.array, m.channel.topic))
                 ro = order.get(m.channel.id)
                 if ro is None:
@@ -246,7 +247,7 @@ def log_outline(path, topics=(), *, stamp: str = "header", as_array: str | None 
                     break
                 continue
             # full decode until the sample period is known (as _ArrayStats finds it)
-            s = r.decode(decode_sample_block, m)
+            s = r.decode(r.samples.decode, m)
             if s.t_ns.size == 0:
                 continue
             if a is None:

@@ -25,8 +25,8 @@ import numpy as np
 
 from hil.block import EstimateBlock, SampleBlock, concat
 from hil.cdr import (ESTIMATE_BLOCK_TYPE, LOG_TYPE, RATE_BLOCK_TYPE, SAMPLE_BLOCK_TYPE, CdrError,
-                     RateBlock, StoredSamples, decode_estimate_block, decode_event, decode_rate_block,
-                     decode_sample_block, sample_block_header, sample_layout)
+                     RateBlock, SampleDecoder, StoredSamples, decode_estimate_block, decode_event,
+                     decode_rate_block)
 from hil.errors import BadInput
 from hil.events import Event
 from hil.log import EVENTS_TOPIC, TRUTH_TOPIC, metadata_kind, sample_topic
@@ -79,6 +79,9 @@ class LogReader:
         self.truncated_at: int | None = None
         #: why the file counts as not finalized ("" when it is)
         self.not_finalized_reason = self.container.not_finalized_reason
+        #: the :class:`hil.cdr.SampleDecoder` of this log's sample blocks (what it remembers
+        #: of their headers and layouts is this reader's own)
+        self.samples = SampleDecoder()
         if self.finalized:
             self._schemas = dict(self.container.summary.schemas)
             self._channels = dict(self.container.summary.channels)
@@ -206,7 +209,7 @@ class LogReader:
                 for cid, seq, lt, pt, payload in f.messages_of(c, data):
                     if cid in cids:
                         try:
-                            rows += sample_block_header(payload)[3]
+                            rows += self.samples.header(payload)[3]
                         except CdrError as e:
                             raise BadInput(f"{self.path}: message on {topic} at log time {lt} ns does not "
                                            f"decode as {SAMPLE_BLOCK_TYPE}: {e}") from None
@@ -216,7 +219,7 @@ class LogReader:
 
     def header(self, m: RawMessage) -> tuple[str, tuple[str, ...], str, int]:
         """(array, channels, units, rows) of a SampleBlock message, from its header only."""
-        return self.decode(sample_block_header, m)
+        return self.decode(self.samples.header, m)
 
     def _mk(self, cid, seq, lt, pt, data) -> RawMessage | None:
         ch = self._channels.get(cid)
@@ -306,7 +309,7 @@ class LogReader:
         topics = [sample_topic(a) for a in arrays]
         for m in self.messages(topics, t0, t1, self._margin(topics)):
             if m.schema_name == SAMPLE_BLOCK_TYPE:
-                yield self.decode(decode_sample_block, m), m
+                yield self.decode(self.samples.decode, m), m
 
     def blocks(self, array: str | None = None, channels=None, t0: int | None = None,
                t1: int | None = None, speed: float | None = None) -> Iterator[SampleBlock]:
@@ -351,7 +354,7 @@ class LogReader:
                 if data is None:          # a chunk too large to hold: message by message
                     yield from _cut_rows(_join_alike(self._spans_block(group, cids)), rows)
                     group, size = [], 0
-                    blocks = (self._block(self.decode(decode_sample_block, m), m) for m in
+                    blocks = (self._block(self.decode(self.samples.decode, m), m) for m in
                               (self._mk(*r) for r in f.messages_of(c, None))
                               if m is not None and m.channel.id in cids)
                     yield from join_blocks(blocks, rows)
@@ -384,7 +387,7 @@ class LogReader:
         buf = b"".join(d for _, d in group)
         run, key = [], None
         for sp in spans:
-            lay = sample_layout(buf, sp[3], sp[4])
+            lay = self.samples.layout(buf, sp[3], sp[4])
             k = None if lay is None else (lay[0], lay[1], lay[2], lay[3], lay[4])
             if lay is None or k != key:
                 if run:
@@ -393,7 +396,7 @@ class LogReader:
                 if lay is None:      # not the plain layout: decoded field by field (errors named)
                     ch = self._channels[sp[6]]
                     m = RawMessage(ch, SAMPLE_BLOCK_TYPE, sp[0], sp[5], 0, memoryview(buf)[sp[3]:sp[4]])
-                    yield self._block(self.decode(decode_sample_block, m), m)
+                    yield self._block(self.decode(self.samples.decode, m), m)
                     continue
                 layout = lay[5]
             run.append(sp)

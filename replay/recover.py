@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from hil.cdr import SAMPLE_BLOCK_TYPE, CdrError, decode_sample_block
+from hil.cdr import SAMPLE_BLOCK_TYPE, CdrError, SampleDecoder
 from hil.errors import BadInput
 from hil.mcap import (MAX_CHUNK_BYTES, Fields, McapError, McapFile, McapFileWriter, Op,
                       parse_attachment, parse_channel, parse_message, parse_metadata, parse_schema)
@@ -285,6 +285,7 @@ def _resync(src: McapFile, start: int, limit: int) -> int | None:
 class _Recoverer:
     def __init__(self, src: McapFile, out: McapFileWriter, stats: RecoverStats):
         self.src, self.out, self.stats = src, out, stats
+        self.samples = SampleDecoder()
         self.schemas: dict[int, object] = {}
         self.channels: dict[int, object] = {}
         self.sample_cids: set[int] = set()
@@ -334,7 +335,7 @@ class _Recoverer:
         self.stats.messages_kept += 1
         if cid in self.sample_cids:
             try:
-                self.stats.samples_kept += decode_sample_block(data).t_ns.shape[0]
+                self.stats.samples_kept += self.samples.decode(data).t_ns.shape[0]
             except CdrError:
                 pass
 

@@ -111,6 +111,7 @@ def test_sample_block_decoded_by_layout_equals_mcap_ros2(array, channels):
     dec = generate_dynamic(C.SAMPLE_BLOCK_TYPE, C.SCHEMAS[C.SAMPLE_BLOCK_TYPE])[C.SAMPLE_BLOCK_TYPE]
     names = tuple(f"c{i}" * (i + 1) for i in range(channels))
     rng = np.random.default_rng(channels)
+    samples = C.SampleDecoder()
     for rep in range(2):                   # first: field by field (learns the header); then by layout
         for n in (0, 1, 2, 3):
             v = rng.normal(size=(n, channels))
@@ -118,7 +119,8 @@ def test_sample_block_decoded_by_layout_equals_mcap_ros2(array, channels):
             st = rng.integers(0, 255, size=(n, channels)).astype(np.uint8)
             seq = np.arange(n, dtype=np.int64) + 7
             data = C.encode_sample_block(SampleBlock(array, names, seq * 3 + 1, v, raw, st, seq))
-            got = C.decode_sample_block(memoryview(data))
+            assert (samples.layout(data) is None) == (rep == 0 and n == 0)
+            got = samples.decode(memoryview(data))
             ref = dec(data)
             assert got.array == ref.array == array and got.channels == tuple(ref.channels) == names
             assert got.units == ref.units
@@ -127,7 +129,7 @@ def test_sample_block_decoded_by_layout_equals_mcap_ros2(array, channels):
             assert bytes(got.status.ravel()) == bytes(ref.status)
             assert np.array_equal(got.t_ns, np.asarray(ref.t_ns)) and np.array_equal(got.seq, seq)
             assert got.values.shape == (n, channels)
-            assert C.sample_block_header(data) == (array, names, "rad/s", n)
+            assert samples.header(data) == C.sample_block_header(data) == (array, names, "rad/s", n)
 
 
 def test_a_damaged_count_after_a_known_header_is_still_an_error():
@@ -135,14 +137,50 @@ def test_a_damaged_count_after_a_known_header_is_still_an_error():
     seq = np.arange(4, dtype=np.int64)
     good = C.encode_sample_block(SampleBlock("arr", names, seq, np.ones((4, 2)), np.zeros((4, 2), np.int32),
                                              np.zeros((4, 2), np.uint8), seq))
-    C.decode_sample_block(good)            # the header is known from here on
+    samples = C.SampleDecoder()
+    samples.decode(good)                   # the header is known from here on
+    assert samples.layout(good) is not None
     v_count = good.index(np.uint32(8).tobytes(), 60)   # the values' element count (4 x 2)
     bad = bytearray(good)
     bad[v_count:v_count + 4] = np.uint32(9).tobytes()
     with pytest.raises(C.CdrError):
-        C.decode_sample_block(bytes(bad))
+        samples.decode(bytes(bad))
     with pytest.raises(C.CdrError):
-        C.decode_sample_block(good[:-5])    # the seq array runs past the end
+        samples.decode(good[:-5])          # the seq array runs past the end
+
+
+def _message(array: str, rows: int = 3) -> bytes:
+    seq = np.arange(rows, dtype=np.int64)
+    return C.encode_sample_block(SampleBlock(array, ("x", "y"), seq + 1, np.ones((rows, 2)),
+                                             np.zeros((rows, 2), np.int32), np.zeros((rows, 2), np.uint8), seq))
+
+
+def test_what_a_decoder_remembers_is_its_own_and_bounded():
+    """Headers and layouts learnt by one decoder (one reader's) are not seen by another, nor
+    left behind by the one-message functions; a decoder keeps the last HEADERS_KEPT headers."""
+    first = _message("first")
+    one, other = C.SampleDecoder(), C.SampleDecoder()
+    assert one.layout(first) is None
+    one.decode(first)
+    C.decode_sample_block(_message("module"))
+    assert one.layout(first) is not None
+    assert other.layout(first) is None and C.SampleDecoder().layout(_message("module")) is None
+    assert other.decode(first).values.tobytes() == one.decode(first).values.tobytes()
+    for k in range(C.SampleDecoder.HEADERS_KEPT):          # as many other headers as it keeps
+        one.decode(_message(f"a{k}"))
+    assert one.layout(first) is None                        # the oldest is gone
+    assert one.layout(_message(f"a{C.SampleDecoder.HEADERS_KEPT - 1}")) is not None
+
+
+def test_two_readers_do_not_share_what_they_learnt(tmp_path):
+    p = tmp_path / "r.mcap"
+    _write_100hz(p, 500)
+    with LogReader(p) as a, LogReader(p) as b:
+        m = next(a.messages(["/gyro/arr"]))
+        assert a.samples is not b.samples
+        assert a.samples.layout(m.data) is None
+        list(a.blocks("arr"))
+        assert a.samples.layout(m.data) is not None and b.samples.layout(m.data) is None
 
 
 def test_row_count_from_headers_finalized_and_not(tmp_path):
