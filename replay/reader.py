@@ -449,12 +449,40 @@ class LogReader:
                   and (method is None or c.metadata.get("method") == method)]
         if not topics:
             return
-        # estimates the fusion held back are logged when made, after their rows' times:
-        # a window's end does not bound their log time
+        # Estimates the fusion held back (until it had its noise variances) are logged when
+        # they are made, at the latest log time written: a window's end does not bound their
+        # log time. A topic's rows follow each other in time, though, so the topic is done
+        # at its first message whose rows start at or after t1, or once the log time read
+        # has passed the end of its last chunk; the read stops when every topic is done.
+        open_, last_end = set(topics), self._last_chunk_end(topics)
         for m in self.messages(topics, t0, None, self._margin(topics)):
             b = self.decode(decode_estimate_block, m)
+            if t1 is not None:
+                if b.t_ns.size and b.t_ns[0] >= t1:
+                    open_.discard(m.channel.topic)
+                open_.difference_update([t for t in open_ if last_end.get(t, 1 << 64) < m.log_time])
+                if not open_:
+                    return
+                if m.channel.topic not in open_:
+                    continue
             b = EstimateBlock(b.array, b.method, b.axes, b.t_ns, b.value, b.var, m.publish_time)
             yield from _window((b,), t0, t1)
+
+    def _last_chunk_end(self, topics) -> dict[str, int]:
+        """Topic -> the end log time of the last indexed chunk holding it (finalized files
+        whose chunk index names the channels; other topics are left out)."""
+        out: dict[str, int] = {}
+        if not self.finalized:
+            return out
+        ids = {cid: c.topic for cid, c in self._channels.items() if c.topic in set(topics)}
+        for c in self.container.summary.chunks:
+            if not c.channels:      # a chunk without message indexes may hold any topic
+                return {}
+            for cid in c.channels:
+                t = ids.get(cid)
+                if t is not None:
+                    out[t] = max(out.get(t, 0), c.end_time)
+        return out
 
     def events(self, t0: int | None = None, t1: int | None = None) -> Iterator[Event]:
         """Events (``/events``), in log-time order."""
