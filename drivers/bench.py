@@ -99,7 +99,7 @@ def i2c_sources(cfg: BenchConfig, *, clock: str | None = None, duration_s: float
     BadInput); emulated buses on ``clock`` (default ``[emulation].clock``).
     ``duration_s`` lets each source read everything left at the end.
     """
-    from drivers.i2c import I2CArray, I2CSource
+    from drivers.i2c import I2CArray, I2CSource, start_sources
 
     if not cfg.gyros:
         return []
@@ -134,8 +134,7 @@ def i2c_sources(cfg: BenchConfig, *, clock: str | None = None, duration_s: float
                 until_ns=None if duration_s is None else int(round(duration_s * 1e9)),
                 lookahead_ns=0 if kind == "virtual" else max(0, tick_ns - 1_000_000))
             sources.append(src)
-        for src in sources:
-            src.start(stream_at_ns=0)
+        start_sources(sources, stream_at_ns=0)
     except BaseException:
         for src in sources:
             src.close()

@@ -547,11 +547,15 @@ class I2CArray:
             # keep the row pointer so the channels stay MISSING until it is back
             pass
 
-    def start(self, stream_at_ns: int | None = None) -> None:
+    def start(self, stream_at_ns: int | None = None, *, hold_streams: bool = False) -> None:
         """Bring every chip up (stages interleaved, waits shared).
 
         ``stream_at_ns``: FIFOs/streams are not started before this clock time
-        (a recording that begins at a known instant)."""
+        (a recording that begins at a known instant). ``hold_streams``: stop
+        once every reachable chip is configured and past its start-up delay,
+        with no FIFO running yet; a later ``start()`` starts the streams (so
+        several buses brought up one after the other start streaming together,
+        and no FIFO fills while another bus is being configured)."""
         t_end = None
         while True:
             now = self.clock.now_ns()
@@ -564,9 +568,11 @@ class I2CArray:
                 break
             progressed = False
             # streams start together once every reachable chip is configured
-            together = all(m.state in ("stream", "faulty", "ok") and
-                           (m.state != "stream" or now >= m.ready_at) for m in self.members) \
-                and (stream_at_ns is None or now >= stream_at_ns)
+            configured = all(m.state in ("stream", "faulty", "ok") and
+                             (m.state != "stream" or now >= m.ready_at) for m in self.members)
+            if hold_streams and configured:
+                return
+            together = configured and not hold_streams and (stream_at_ns is None or now >= stream_at_ns)
             for m in self._order:
                 if m.state != "ok" and now >= m.ready_at and (m.state != "stream" or together):
                     try:
@@ -786,6 +792,10 @@ class I2CSource(Source):
         self.rows_after_end = 0  # rows sampled after until_ns (not logged, not lost)
         self._t_first: dict[str, int] = {}  # array -> time of its first row
 
+    def prepare(self) -> None:
+        """Reset and configure every chip, their FIFOs not started yet (:func:`start_sources`)."""
+        self.array.start(hold_streams=True)
+
     def start(self, stream_at_ns: int | None = 0) -> None:
         """Bring every chip up; the recording starts now (or at ``stream_at_ns``)."""
         self.array.start(stream_at_ns=stream_at_ns)
@@ -896,6 +906,18 @@ class I2CSource(Source):
             except OSError:
                 pass
         self.bus = None
+
+
+def start_sources(sources: Sequence[I2CSource], stream_at_ns: int | None = 0) -> None:
+    """Start several buses' recordings together: every bus's chips are reset and
+    configured first (bus by bus: the waits of one bus are not shared with another),
+    then every FIFO is started. Started bus by bus instead, the FIFOs of the first
+    bus fill while the next is configured (an MPU-6050's 1024 bytes hold 170 ms at
+    1 kHz, less than its 100 ms reset + 30 ms start-up on a busy host)."""
+    for src in sources:
+        src.prepare()
+    for src in sources:
+        src.start(stream_at_ns=stream_at_ns)
 
 
 # =========================================================================== scan

@@ -195,3 +195,54 @@ def test_ctrl_c_stops_with_the_log_finalized(tmp_path):
     assert 125 <= b.n <= 2_500 and np.all(np.diff(b.seq) == 1)
     with LogReader(out) as r:
         assert r.finalized
+
+
+THREE_BUSES = """
+[bench]
+name = "tri"
+[buses]
+b0 = "emulated"
+b1 = "emulated"
+b2 = "emulated"
+[defaults]
+part = "MPU-6050"
+odr_hz = 1000
+""" + "".join(f"""
+[[gyros]]
+name = "g{k}{j}"
+bus = "b{k}"
+address = 0x{0x68 + j:02x}
+""" for k in range(3) for j in range(2)) + """
+[emulation]
+seed = 2
+"""
+
+
+def test_buses_start_streaming_together(monkeypatch):
+    """Three 1 kHz buses on the real clock: every FIFO starts within a few ms of the
+    others. Started bus by bus, the first bus's FIFOs ran through the next two buses'
+    reset (100 ms) and start-up (30 ms) waits, longer than the 170 ms an MPU-6050's
+    FIFO holds at 1 kHz on a busy host: hundreds of chip-samples lost at the start."""
+    from drivers.bench import i2c_sources
+
+    started = []
+    stream = GyroDriver.stage_stream
+
+    def stamped(self):
+        started.append(time.monotonic_ns())
+        return stream(self)
+
+    monkeypatch.setattr(GyroDriver, "stage_stream", stamped)
+    cfg = bench_config.loads(THREE_BUSES, "tri.toml")
+    sources = i2c_sources(cfg, clock="real", duration_s=1.0)
+    try:
+        assert len(sources) == 3 and len(started) == 6
+        # bus by bus the spread is at least two buses' reset + start-up waits: 260 ms
+        assert max(started) - min(started) < 100_000_000, [(t - started[0]) / 1e6 for t in started]
+        for src in sources:
+            src.poll(0)  # the first read of every bus: no overflow
+        for src in sources:
+            assert src.stats()["gaps"] == 0 and all(m.drv.overflows == 0 for m in src.array.members)
+    finally:
+        for src in sources:
+            src.close()
