@@ -42,24 +42,31 @@ class _Group:
         self.keep_truth = keep_truth
         self._truth: list[Truth] = []
         self.min_batch = max(1, int(round(0.25 * odr)))
+        self.max_batch = 4 * self.min_batch  # 1 s of rows per truth-model call
 
     @property
     def end(self) -> int:
         return self.base + self.buf.shape[0]
 
-    def _generate(self, k_end: int) -> None:
-        need = k_end - self.end
-        if need <= 0:
-            return
-        block, truth = self.emu.read(max(need, self.min_batch))
-        self.buf = np.concatenate([self.buf, block.values]) if self.buf.shape[0] else block.values
-        if self.keep_truth:
-            self._truth.append(Truth(truth.t_ns + self.origin, truth.omega))
+    def _generate(self, k_end: int, keep: int) -> None:
+        """Rows up to ``k_end``, at most ``max_batch`` at a time: a chip read after a
+        long stall of the host (its FIFO overflowed) asks for rows far ahead, and the
+        truth model's temporaries grow with the batch (80 kHz internal steps: about
+        1 GB for 200 s at once), so rows below ``keep`` that no live chip reads are
+        dropped between batches."""
+        while self.end < k_end:
+            block, truth = self.emu.read(min(max(k_end - self.end, self.min_batch), self.max_batch))
+            self.buf = np.concatenate([self.buf, block.values]) if self.buf.shape[0] else block.values
+            if self.keep_truth:
+                self._truth.append(Truth(truth.t_ns + self.origin, truth.omega))
+            if self.end < k_end:
+                self._trim(keep)
 
-    def _trim(self) -> None:
+    def _trim(self, keep: int | None = None) -> None:
         live = [k for k in self.cursors.values() if k >= self.end - self.history]
-        # a margin below the oldest cursor: a chip may look one sample back (stuck data)
-        low = (min(live) if live else self.end) - self.min_batch
+        # a margin below the oldest cursor: a chip may look one sample back (stuck data);
+        # never past the rows made so far, nor past ``keep`` (the rows being asked for)
+        low = min(min(live) if live else self.end, self.end, self.end if keep is None else keep) - self.min_batch
         self.cursors = {f: k for f, k in self.cursors.items() if k >= self.end - self.history}
         drop = low - self.base
         if drop > 0 and drop * 2 >= self.buf.shape[0]:
@@ -70,7 +77,7 @@ class _Group:
         """Rows ``k`` (emulator indices, ascending) of chip ``col``: float64[n, 3]."""
         if k.size == 0:
             return np.zeros((0, 3))
-        self._generate(int(k[-1]) + 1)
+        self._generate(int(k[-1]) + 1, int(k[0]))
         idx = np.clip(k - self.base, 0, None)  # rows no longer kept: the oldest kept row
         return self.buf[idx, 3 * col:3 * col + 3]
 

@@ -246,3 +246,29 @@ def test_buses_start_streaming_together(monkeypatch):
     finally:
         for src in sources:
             src.close()
+
+
+def test_a_read_after_a_long_stall_makes_the_model_rows_in_bounded_batches():
+    """A chip read 20 s after the last one (a host that stalled; its FIFO overflowed)
+    asks the model for rows 20 s ahead. Made in one batch, the truth model's
+    temporaries (80 kHz internal steps) took 220 MB for 30 s and grew with the stall,
+    so a starved recorder grew without bound; in 1 s batches the peak stays small
+    and the rows are the same bits."""
+    import tracemalloc
+
+    cfg = bench_config.load_bench(EX16)
+    hub = model_hub(cfg, origin_ns=0)
+    a, b = hub.feed("g00"), hub.feed("g01")
+    a.rates(4_000_000, 170, 250.0)
+    b.rates(4_000_000, 170, 250.0)  # b stays behind: its cursor is no longer live after 10 s
+    t_late = 20 * S
+    tracemalloc.start()
+    try:
+        late = a.rates(t_late, 170, 250.0)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20 * 2**20, peak / 2**20  # one batch of 20 s: ~150 MB
+    t_model, want = model_hub(cfg, origin_ns=0).table("g00", 20 * 250 + 200)
+    k = int(np.searchsorted(t_model, t_late))
+    np.testing.assert_array_equal(late, want[k:k + 170])
