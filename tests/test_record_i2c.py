@@ -195,3 +195,80 @@ def test_ctrl_c_stops_with_the_log_finalized(tmp_path):
     assert 125 <= b.n <= 2_500 and np.all(np.diff(b.seq) == 1)
     with LogReader(out) as r:
         assert r.finalized
+
+
+THREE_BUSES = """
+[bench]
+name = "tri"
+[buses]
+b0 = "emulated"
+b1 = "emulated"
+b2 = "emulated"
+[defaults]
+part = "MPU-6050"
+odr_hz = 1000
+""" + "".join(f"""
+[[gyros]]
+name = "g{k}{j}"
+bus = "b{k}"
+address = 0x{0x68 + j:02x}
+""" for k in range(3) for j in range(2)) + """
+[emulation]
+seed = 2
+"""
+
+
+def test_buses_start_streaming_together(monkeypatch):
+    """Three 1 kHz buses on the real clock: every FIFO starts within a few ms of the
+    others. Started bus by bus, the first bus's FIFOs ran through the next two buses'
+    reset (100 ms) and start-up (30 ms) waits, longer than the 170 ms an MPU-6050's
+    FIFO holds at 1 kHz on a busy host: hundreds of chip-samples lost at the start."""
+    from drivers.bench import i2c_sources
+
+    started = []
+    stream = GyroDriver.stage_stream
+
+    def stamped(self):
+        started.append(time.monotonic_ns())
+        return stream(self)
+
+    monkeypatch.setattr(GyroDriver, "stage_stream", stamped)
+    cfg = bench_config.loads(THREE_BUSES, "tri.toml")
+    sources = i2c_sources(cfg, clock="real", duration_s=1.0)
+    try:
+        assert len(sources) == 3 and len(started) == 6
+        # bus by bus the spread is at least two buses' reset + start-up waits: 260 ms
+        assert max(started) - min(started) < 100_000_000, [(t - started[0]) / 1e6 for t in started]
+        for src in sources:
+            src.poll(0)  # the first read of every bus: no overflow
+        for src in sources:
+            assert src.stats()["gaps"] == 0 and all(m.drv.overflows == 0 for m in src.array.members)
+    finally:
+        for src in sources:
+            src.close()
+
+
+def test_a_read_after_a_long_stall_makes_the_model_rows_in_bounded_batches():
+    """A chip read 20 s after the last one (a host that stalled; its FIFO overflowed)
+    asks the model for rows 20 s ahead. Made in one batch, the truth model's
+    temporaries (80 kHz internal steps) took 220 MB for 30 s and grew with the stall,
+    so a starved recorder grew without bound; in 1 s batches the peak stays small
+    and the rows are the same bits."""
+    import tracemalloc
+
+    cfg = bench_config.load_bench(EX16)
+    hub = model_hub(cfg, origin_ns=0)
+    a, b = hub.feed("g00"), hub.feed("g01")
+    a.rates(4_000_000, 170, 250.0)
+    b.rates(4_000_000, 170, 250.0)  # b stays behind: its cursor is no longer live after 10 s
+    t_late = 20 * S
+    tracemalloc.start()
+    try:
+        late = a.rates(t_late, 170, 250.0)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20 * 2**20, peak / 2**20  # one batch of 20 s: ~150 MB
+    t_model, want = model_hub(cfg, origin_ns=0).table("g00", 20 * 250 + 200)
+    k = int(np.searchsorted(t_model, t_late))
+    np.testing.assert_array_equal(late, want[k:k + 170])
