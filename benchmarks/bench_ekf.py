@@ -12,14 +12,18 @@ model, data (seed scenario, N = 1) and sub-steps, timed in this one process:
 Every time is the median of 3 runs. The periodic-gain engine ("numba-periodic")
 on the real-time series beside the exact one, with its MSE. Then 6 independent
 20 kHz streams (3 axes × 2 arrays) through ``fusion.ekf.run_ekf_many`` on 1
-thread and on 2, alternating, for the exact and the periodic engine: the
-scaling. Beside each, what the machine gives two threads at that moment: two
-runs of pure arithmetic (no memory traffic, no Python) of the same length, one
-after the other and side by side; on a machine shared with other jobs that is
-the ceiling of any scaling, and the EKF's share of it says what the filter
-itself loses. The machine's load average is printed beside the numbers. Run:
+thread and on 2, alternating, 5 pairs, for the exact and the periodic engine:
+the scaling is the median of the pairs' ratios. The streams are made long enough
+for ``--cpu-per-thread`` seconds (0.5) of CPU per thread on 2 threads. Beside it,
+the former split (pieces of 4096 samples from one queue: the pieces' own cost is
+what kept it below 1.7×, docs/fusion.md "Two cores"), and what the machine gives
+two threads at the same moments: pure arithmetic of the same length, latency-bound
+(a chain of square roots) and port-bound (12 multiply-add chains: two hyper-threads
+of one core would halve it), one after the other and side by side. On a machine
+shared with other jobs that is the ceiling of any scaling. The load average is
+printed beside each two-core line. Run:
 
-    .venv/bin/python benchmarks/bench_ekf.py [--seconds 2] [--ref-samples 1000] [--streams 6]
+    .venv/bin/python benchmarks/bench_ekf.py [--seconds 2] [--ref-samples 1000] [--streams 6] [--cpu-per-thread 0.5]
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ from fusion.ekf import EKFSettings, SeedEKF, initial_state, run_ekf_many  # noqa
 from fusion.ekf_filterpy import SeedEKFReference, f_seed, jacobian_seed, noise_input  # noqa: E402
 
 RUNS = 3
+#: 1-thread / 2-thread pairs of the two-core run (alternating; the median of the pairs is the figure)
+PAIRS = 5
 
 
 def median_time(fn, runs: int = RUNS) -> float:
@@ -74,34 +80,58 @@ def spin(n: int) -> float:
     return x
 
 
-def spin_threads(n: int, threads: int) -> None:
-    """Two spins of n steps: one after the other (threads = 1) or side by side on two threads."""
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def spin_fma(n: int) -> float:
+    """n steps of 12 independent multiply-add chains: bound by the two FMA ports of a core (4-cycle
+    latency, Intel's optimization manual for Skylake), not by latency; no memory traffic. Two
+    hyper-threads of one core would share those ports and each run at about half speed."""
+    a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = a10 = a11 = 1.0
+    m = 0.999999
+    c = 1e-7
+    for _ in range(n):
+        a0 = a0 * m + c
+        a1 = a1 * m + c
+        a2 = a2 * m + c
+        a3 = a3 * m + c
+        a4 = a4 * m + c
+        a5 = a5 * m + c
+        a6 = a6 * m + c
+        a7 = a7 * m + c
+        a8 = a8 * m + c
+        a9 = a9 * m + c
+        a10 = a10 * m + c
+        a11 = a11 * m + c
+    return a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7 + a8 + a9 + a10 + a11
+
+
+def spin_threads(fn, n: int, threads: int) -> None:
+    """Two runs of fn(n): one after the other (threads = 1) or side by side on two threads."""
     if threads == 1:
-        spin(n)
-        spin(n)
+        fn(n)
+        fn(n)
         return
-    pool = [threading.Thread(target=spin, args=(n,)) for _ in range(2)]
+    pool = [threading.Thread(target=fn, args=(n,)) for _ in range(2)]
     for th in pool:
         th.start()
     for th in pool:
         th.join()
 
 
-def spin_calibration() -> float:
-    """Spin steps per second on one core (median of RUNS)."""
-    spin(10)
+def spin_calibration(fn) -> float:
+    """Steps of fn per second on one core (median of RUNS)."""
+    fn(10)
     n = 2_000_000
-    return n / median_time(lambda: spin(n))
+    return n / median_time(lambda: fn(n))
 
 
-def scaling(*fns) -> list[dict]:
-    """Each fn(1) and fn(2), RUNS rounds, all alternating within a round (a change of the
+def scaling(*fns, rounds: int = RUNS) -> list[dict]:
+    """Each fn(1) and fn(2), ``rounds`` rounds, all alternating within a round (a change of the
     machine's load hits them alike). Per fn: the median wall times, the ratio of each pair
     (1 thread / 2 threads, run one after the other) and their median (the scaling), and the
     median ratio of the process's CPU time on 2 threads to 1 thread (1.00: the second thread
     adds no work; more: each thread runs slower beside the other)."""
     rec = [dict(ones=[], twos=[], c1=[], c2=[]) for _ in fns]
-    for _ in range(RUNS):
+    for _ in range(rounds):
         for fn, r in zip(fns, rec):
             for th, wall, cpu in ((1, r["ones"], r["c1"]), (2, r["twos"], r["c2"])):
                 t0, p0 = time.perf_counter(), time.process_time()
@@ -162,6 +192,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds for the real-time factor")
     ap.add_argument("--ref-samples", type=int, default=1000, help="samples for the filterpy anchors")
     ap.add_argument("--streams", type=int, default=6, help="independent 20 kHz streams for the two-core run")
+    ap.add_argument("--cpu-per-thread", type=float, default=0.5,
+                    help="seconds of CPU per thread on 2 threads that set the streams' length")
+    ap.add_argument("--max-stream-s", type=int, default=60, help="longest stream of the two-core run, s")
     a = ap.parse_args()
     print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
     t1, z1, om1 = truth(1.0)
@@ -224,22 +257,36 @@ def main() -> None:
           f"MSE of x̂6 {mse_p:.4e} against the exact filter's {mse_e:.4e}")
 
     k = a.streams
-    zs = np.stack([z1 * (1 + 0.1 * i) + SIGMA * rng.standard_normal(z1.size) for i in range(k)])
-    cal = spin_calibration()
+    load = lambda: " ".join(f"{v:.2f}" for v in os.getloadavg())  # noqa: E731
+    cal = {f: spin_calibration(f) for f in (spin, spin_fma)}
     for engine in ("numba", "numba-periodic"):
+        zs = np.stack([z1 * (1 + 0.1 * i) + SIGMA * rng.standard_normal(z1.size) for i in range(k)])
         run_ekf_many(t1[:10], zs[:, :10], R, FS, threads=2, engine=engine)  # compile / load the cache
-        t_serial = median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=1, engine=engine), runs=1)
-        # the machine's own two-core figure at the same moments: pure arithmetic of the same duration
-        spins = int(cal * t_serial / 2)
-        sc, sm = scaling(lambda th: run_ekf_many(t1, zs, R, FS, threads=th, engine=engine),
-                         lambda th: spin_threads(spins, th))
-        print(f"{k} independent 20 kHz streams of 1 s, engine {engine} (medians of {RUNS}, 1 and 2 threads "
-              f"alternating): 1 thread {sc['one']:.3f} s, 2 threads {sc['two']:.3f} s  ->  scaling "
-              f"{sc['ratio']:.2f}x on 2 cores, the median of the pairs ({sc['pairs']}; {k / sc['two']:.1f}x real time for the {k} "
-              f"streams together); CPU time of the process, 2 threads / 1 thread: {sc['cpu']:.2f}")
-        print(f"    the machine at the same moments: two threads of pure arithmetic of that length scale "
-              f"{sm['ratio']:.2f}x (pairs: {sm['pairs']}; CPU 2 / 1: {sm['cpu']:.2f}); the EKF gets "
-              f"{sc['ratio'] / sm['ratio']:.0%} of that")
+        # streams long enough for ≥ 0.5 s of CPU per thread on 2 threads
+        t_1s = median_time(lambda: run_ekf_many(t1, zs, R, FS, threads=1, engine=engine), runs=1)
+        secs = max(1, min(a.max_stream_s, math.ceil(a.cpu_per_thread * 2 / t_1s)))
+        tk = np.concatenate([t1 + r * 1_000_000_000 for r in range(secs)])
+        zk = np.stack([np.tile(z1, secs) * (1 + 0.1 * i) + SIGMA * rng.standard_normal(tk.size) for i in range(k)])
+        t_serial = median_time(lambda: run_ekf_many(tk, zk, R, FS, threads=1, engine=engine), runs=1)
+        # the machine's own two-core figures at the same moments: pure arithmetic of the same duration,
+        # latency-bound (a chain of square roots) and port-bound (12 multiply-add chains)
+        spins = {f: int(c * t_serial / 2) for f, c in cal.items()}
+        before = load()
+        sc, old, sl, sf = scaling(lambda th: run_ekf_many(tk, zk, R, FS, threads=th, engine=engine),
+                                  lambda th: run_ekf_many(tk, zk, R, FS, threads=th, engine=engine, block=4096),
+                                  lambda th: spin_threads(spin, spins[spin], th),
+                                  lambda th: spin_threads(spin_fma, spins[spin_fma], th), rounds=PAIRS)
+        print(f"{k} independent 20 kHz streams of {secs} s, engine {engine} (medians of {PAIRS} pairs, 1 and 2 "
+              f"threads alternating; load average {before} -> {load()}): 1 thread {sc['one']:.3f} s, "
+              f"2 threads {sc['two']:.3f} s  ->  scaling {sc['ratio']:.2f}x on 2 cores, the median of the pairs "
+              f"({sc['pairs']}; {k * secs / sc['two']:.1f}x real time for the {k} streams together); "
+              f"CPU time of the process, 2 threads / 1 thread: {sc['cpu']:.2f}")
+        print(f"    the former split, pieces of 4096 samples: scaling {old['ratio']:.2f}x (pairs {old['pairs']}), "
+              f"CPU 2 threads / 1 thread (whole series) {old['cpu']:.2f}")
+        print(f"    the machine at the same moments, two threads of pure arithmetic of that length: latency-bound "
+              f"{sl['ratio']:.2f}x (pairs {sl['pairs']}; CPU 2 / 1: {sl['cpu']:.2f}), port-bound {sf['ratio']:.2f}x "
+              f"(pairs {sf['pairs']}; CPU 2 / 1: {sf['cpu']:.2f}); the EKF gets {sc['ratio'] / sl['ratio']:.0%} "
+              f"of the latency-bound figure")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     if not math.isfinite(t_fast):
         sys.exit(1)

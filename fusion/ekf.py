@@ -86,7 +86,7 @@ from fusion.ekf_common import (DEFAULT_SUBSTEP_RATE, FLAG_GAP, FLAG_NO_UPDATE, E
 
 __all__ = ["DEFAULT_SUBSTEP_RATE", "ENGINES", "FLAG_GAP", "FLAG_NO_UPDATE", "EKFOutput", "EKFSettings", "EKFState",
            "SeedEKF", "check_times", "from_u", "initial_state", "make_ekf", "q6_for_rate_psd", "run_ekf",
-           "run_ekf_many", "transform_matrix", "MANY_BLOCK"]
+           "run_ekf_many", "transform_matrix", "MANY_BLOCK", "many_block"]
 
 
 class SeedEKF(EKFTiming):
@@ -224,15 +224,38 @@ def run_ekf(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate:
     return f.process(t_ns, z, R)
 
 
-#: Samples a thread of run_ekf_many filters at once before it takes the next piece of work: a piece
-#: costs 17–28 µs of Python and set-up under the GIL (measured on 1-sample calls), 0.5–1.5 % of the
-#: 4096 samples' filtering (1.5 µs, periodic engine 0.45 µs per update); the threads end within one piece.
-MANY_BLOCK = 4096
+#: Pieces of run_ekf_many: by default each series is cut into the fewest equal pieces that share out
+#: evenly over the threads (:func:`many_block`). Pieces cost more than their call: 4096-sample pieces
+#: with Python between them took 10 % (exact engine) and 22 % (periodic engine) more CPU time per
+#: sample than whole series on one thread, the cost rising with the piece (0.12 ms for 64 samples,
+#: 0.44 ms for 4096, exact engine), and 12–25 % more with two threads (docs/fusion.md, "Two cores").
+MANY_BLOCK = None
+
+
+def many_block(n_filters: int, n: int, threads: int) -> int:
+    """Samples per piece of :func:`run_ekf_many`'s default split of F series of n samples over
+    ``threads`` threads: threads / gcd(F, threads) equal pieces per series, so every thread gets
+    the same number of pieces of the same length (6 series on 2 threads: whole series; 3 series:
+    halves)."""
+    import math
+
+    pieces = max(1, int(threads)) // math.gcd(max(1, int(n_filters)), max(1, int(threads)))
+    return max(1, -(-int(n) // pieces))
+
+
+def _writable_rows(a: np.ndarray, nf: int, n: int) -> list[np.ndarray]:
+    """nf contiguous, writable float64/int64 rows of a [n] or [nf, n] array, without copying a
+    contiguous writable input; a row shared by every series is one array (the kernels only read it)."""
+    if a.ndim == 1:
+        row = a if a.flags.c_contiguous and a.flags.writeable else np.array(a)
+        return [row] * nf
+    a = a if a.flags.c_contiguous and a.flags.writeable else np.array(a, order="C")
+    return [a[k] for k in range(nf)]
 
 
 def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_rate: float,
                  settings: EKFSettings | None = None, *, threads: int | None = None, engine: str = "numba",
-                 block: int = MANY_BLOCK, **overrides) -> list[EKFOutput]:
+                 block: int | None = MANY_BLOCK, **overrides) -> list[EKFOutput]:
     """Filter F independent series at once, spread over ``threads`` cores.
 
     t_ns: int64[n] shared by every series, or [F, n]; z: float64[F, n]; R: scalar,
@@ -244,41 +267,61 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
     The kernels release the GIL and work on copies of the filter state made by
     their own thread (fusion/ekf_kernel.py, ``own_state``). With ``threads`` > 1
     (default: the number of cores) that many OS threads share one queue of work:
-    a thread takes a filter, runs its next ``block`` samples and puts it back, so
-    a thread slowed by other jobs on the machine takes fewer pieces and both end
-    together (a filter's pieces run in order, never two at once). One thread runs
-    each series in one call.
+    a thread takes a filter, runs its next piece (one kernel call) and puts it back,
+    so a thread slowed by other jobs on the machine takes fewer pieces (a filter's
+    pieces run in order, never two at once). ``block``: samples per piece; by
+    default :func:`many_block` (the fewest equal pieces that share out evenly). A
+    thread that finishes a filter also builds its output. One thread runs each
+    series in one call.
     """
     import os
     import queue
     import threading
 
-    z = np.ascontiguousarray(np.atleast_2d(np.asarray(z, np.float64)))
+    z = np.atleast_2d(np.asarray(z, np.float64))
     nf, n = z.shape
+    z = z if z.flags.c_contiguous and z.flags.writeable else np.array(z, order="C")
     t_ns = np.asarray(t_ns, dtype=np.int64)
     if t_ns.shape not in ((n,), (nf, n)):
         raise BadInput(f"EKF: expected t_ns of shape ({n},) or ({nf}, {n}), got {t_ns.shape}")
-    t_ns = np.ascontiguousarray(np.broadcast_to(t_ns, (nf, n)))
     R = np.asarray(R, np.float64)
-    R = np.ascontiguousarray(np.broadcast_to(R[:, None] if R.ndim == 1 else R, (nf, n)))
+    R = np.broadcast_to(R[:, None] if R.ndim == 1 else R, (nf, n))  # a view: checks the shape
     if engine not in ENGINES[:3]:
         raise BadInput(f"run_ekf_many: engine {engine!r}: expected one of {', '.join(map(repr, ENGINES[:3]))}")
-    if int(block) < 1:
+    if block is not None and int(block) < 1:
         raise BadInput(f"run_ekf_many: block: expected a whole number of samples ≥ 1, got {block!r}")
     filters = [make_ekf(sample_rate, settings, engine=engine, **overrides) for _ in range(nf)]
     if n == 0:
         return [empty_output(False) for _ in range(nf)]
-    for f, t in zip(filters, t_ns):  # bad timestamps are refused before any thread starts
+    t_rows = _writable_rows(t_ns, nf, n)
+    for f, t in zip(filters, t_rows):  # bad timestamps are refused before any thread starts
         f.start(int(t[0]))
         check_times(t, f.state.t_ns)
-    rows = [np.empty((n, 6)) for _ in range(nf)]
+    # R's rows: the caller's [F, n] rows, or one array per distinct value, filled by the thread
+    # that starts the filter (a stride-0 row of the broadcast is not a kernel argument)
+    r_full = R.strides[1] != 0
+    R_rows: list[np.ndarray | None] = _writable_rows(np.asarray(R), nf, n) if r_full else [None] * nf
+    rows = [np.empty((0, 6))] * nf
+    results: list[EKFOutput | None] = [None] * nf
     no_states = np.empty((0, 9))
     nt = max(1, min(int(threads) if threads else (os.cpu_count() or 1), nf))
+
+    def piece(k: int, a: int, b: int) -> None:
+        """Filter k's samples a:b; its output at its last sample."""
+        if a == 0:
+            rows[k] = np.empty((n, 6))
+            if R_rows[k] is None:
+                R_rows[k] = np.full(n, R[k, 0])
+        filters[k].filter_rows(t_rows[k][a:b], z[k, a:b], R_rows[k][a:b], rows[k][a:b], no_states)
+        if b == n:
+            results[k] = output_from_rows(t_rows[k], rows[k], None)
+            rows[k] = R_rows[k] = None
+
     if nt == 1:
         for k in range(nf):
-            filters[k].filter_rows(t_ns[k], z[k], R[k], rows[k], no_states)
+            piece(k, 0, n)
     else:
-        step = int(block)
+        step = int(block) if block is not None else many_block(nf, n, nt)
         work: queue.SimpleQueue = queue.SimpleQueue()
         for k in range(nf):
             work.put((k, 0))
@@ -294,7 +337,7 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
                 k, a = item
                 b = min(a + step, n)
                 try:
-                    filters[k].filter_rows(t_ns[k, a:b], z[k, a:b], R[k, a:b], rows[k][a:b], no_states)
+                    piece(k, a, b)
                 except BaseException as e:  # noqa: BLE001 - re-raised in the calling thread
                     errors.append(e)
                     b = n
@@ -314,4 +357,4 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
             th.join()
         if errors:
             raise errors[0]
-    return [output_from_rows(t_ns[k], rows[k], None) for k in range(nf)]
+    return results

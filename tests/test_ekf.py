@@ -21,7 +21,7 @@ import sympy as sp
 from scipy import stats
 
 from fusion_seed_data import FS, SIGMA, truth
-from fusion.ekf import EKFSettings, SeedEKF, initial_state, run_ekf, run_ekf_many, transform_matrix
+from fusion.ekf import EKFSettings, SeedEKF, initial_state, many_block, run_ekf, run_ekf_many, transform_matrix
 from fusion.ekf_filterpy import f_seed, jacobian_seed, noise_input
 from hil.errors import BadInput
 from hil.model import GyroParams
@@ -208,6 +208,38 @@ def test_many_filters_over_threads_equal_one_by_one():
     bad[1500] = bad[1499]  # refused before any thread starts, naming the sample
     with pytest.raises(BadInput, match="sample 1500"):
         run_ekf_many(bad, z, R, FS, threads=2)
+
+
+def test_many_filters_are_cut_into_the_fewest_even_pieces(monkeypatch):
+    """The default split of run_ekf_many: 6 series on 2 threads are 6 kernel calls (whole series,
+    no pieces: 4096-sample pieces cost 10–25 % more CPU, docs/fusion.md "Two cores"); 3 series on
+    2 threads are halves (3 pieces per thread), 4 on 3 thirds; an explicit block still cuts pieces."""
+    assert many_block(6, 20000, 2) == 20000
+    assert many_block(3, 20000, 2) == 10000
+    assert many_block(5, 1001, 2) == 501
+    assert many_block(4, 900, 3) == 300
+    assert many_block(1, 7, 1) == 7
+    calls = []
+    real = SeedEKF.filter_rows
+
+    def counted(self, t_ns, z, R, out, states):
+        calls.append(t_ns.size)
+        return real(self, t_ns, z, R, out, states)
+
+    monkeypatch.setattr(SeedEKF, "filter_rows", counted)
+    t_ns, _ = _noisy_seed(2000)
+    z = np.stack([_noisy_seed(2000, seed=s)[1] for s in range(6)])
+    out = run_ekf_many(t_ns, z, SIGMA**2, FS, threads=2)
+    assert sorted(calls) == [2000] * 6
+    calls.clear()
+    three = run_ekf_many(t_ns, z[:3], SIGMA**2, FS, threads=2)
+    assert sorted(calls) == [1000] * 6
+    calls.clear()
+    run_ekf_many(t_ns, z[:3], SIGMA**2, FS, threads=2, block=300)
+    assert sorted(calls) == sorted([300] * 18 + [200] * 3)
+    for k in range(3):  # halves give the bits of whole series
+        assert np.array_equal(three[k].omega_x6, out[k].omega_x6)
+        assert np.array_equal(three[k].var_x8, out[k].var_x8)
 
 
 def test_block_by_block_is_bit_identical():
