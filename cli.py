@@ -17,7 +17,7 @@ import click
 
 from hil.console import duration as _duration, json_option as _json_option, out_option as _out_option  # noqa: I001
 from hil.console import print_json as _print_json, run, speed as _speed, topic_option as _topic_option
-from hil.console import check_junit_option as _check_junit_option, echo_lines as _echo_lines
+from hil.console import check_junit_option as _check_junit_option, echo_lines as _echo_lines, workers_options as _workers_options
 from hil.console import int_list as _int_list, overload_option as _overload_option, scan_options as _scan_options
 from hil.console import force_option as _force_option, spec_failed as _spec_failed, spec_options as _spec_options
 from hil.console import accel_options as _accel_options, fdi_option as _fdi_option, live_options as _live_options
@@ -209,12 +209,12 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @click.option("--method", "coeff_method", type=click.Choice(["fit", "slope"]), default="slope", show_default=True,
               help="How coefficients are read from the Allan curve: slope = regions the curve shows (IEEE 952), fit = five-term cross-check.")
 @click.option("--draws", type=click.IntRange(1, 10_000), default=3, show_default=True, help="Random subsets per k for the improvement.")
-@click.option("--workers", type=click.IntRange(1, 256), default=None, help="Threads (default: one per core; same numbers).")
+@_workers_options("Processes the report's tasks run on (default 1; the same numbers for any, docs/allan.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 @_accel_options
 @_topic_option
 def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, workers, as_json, junit_path,
-           topics, stamp, as_array, accel=None) -> None:
+           topics, stamp, as_array, accel=None, dask=None) -> None:
     """Allan deviation, IEEE 952 coefficients, improvement against N, pass/fail against a spec.
 
     RUN may be a folder of logs: one report per log in OUT/<log>/ and the fleet table OUT/fleet.*."""
@@ -227,12 +227,12 @@ def report(run, out_dir, spec_path, array, fused_method, coeff_method, draws, wo
     if Path(run).is_dir() and not is_ros2_bag(run):
         rep, files, failures = run_fleet(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
                                          junit_path=junit_path, progress=False if as_json else None,
-                                         workers=workers)
+                                         workers=workers, dask=dask)
         lines = fleet_lines(rep, files)
     else:
         rep, files, failures = run_report(run, out_dir, spec_path, array, fused_method, coeff_method, draws,
                                           topics=topics, stamp=stamp, as_array=as_array, junit_path=junit_path,
-                                          progress=False if as_json else None, workers=workers, accel=accel)
+                                          progress=False if as_json else None, workers=workers, accel=accel, dask=dask)
         _echo_lines((f"hil: {m}" for m in rep.get("kalibr", {}).get("messages", [])), err=True)
         lines = report_lines(rep, files)
     click.echo(Path(files["json"]).read_text().rstrip()) if as_json else _echo_lines(lines)

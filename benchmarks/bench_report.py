@@ -20,6 +20,15 @@ the two peaks (the bound must not depend on the length):
     python benchmarks/bench_report.py --memory 1h,6h [--channels 64] [--dir DIR]
 
 With ``--dir`` the simulated logs are kept in DIR and reused by later runs.
+
+Two cores (issue 18): ``--cores`` runs ``hil report --workers 1`` and
+``--workers 2`` by turns on 64 channels × 10 min of the static scenario at
+100 Hz (3.84e6 samples, 255 series with the subsets: the parallel part
+dominates as on a real bench array), three times each in this process, and
+prints the median wall times, their ratio, the CPU time of the pool's processes
+and the load average; the report.json of the two must be equal:
+
+    python benchmarks/bench_report.py --cores [--dir DIR] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -109,13 +118,73 @@ def memory(durations: str, channels: int, where: str | None) -> None:
             print(f"peak RSS ratio longest/shortest: {vals[-1] / vals[0]:.3f} (target within 10 %)")
 
 
+def cores(where: str | None, repeat: int) -> None:
+    import json
+    import resource
+    import statistics
+    import subprocess
+
+    import cli
+
+    root = __file__.rsplit("/benchmarks/", 1)[0]
+    with tempfile.TemporaryDirectory(dir=where) as d:
+        log = Path(where or d) / "static-64ch-10m.mcap"
+        if not log.exists():
+            part = Path(d) / log.name
+            subprocess.run([sys.executable, "-c", "import cli; cli.main()", "simulate", "--scenario", "static",
+                            "--duration", "10m", "--channels", "64", "-o", str(part)], check=True, cwd=root,
+                           stdout=subprocess.DEVNULL)
+            os.replace(part, log)
+
+        def run(workers: int, out: str) -> tuple[float, float]:
+            t0, c0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
+            cli.cli.main(args=["report", str(log), "-o", str(Path(d) / out), "--force", "--workers", str(workers),
+                               "--json"], standalone_mode=False)
+            c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            return time.perf_counter() - t0, (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
+
+        import contextlib
+        import io
+
+        with contextlib.redirect_stdout(io.StringIO()):
+            run(1, "warm")   # kernels loaded, matplotlib imported: the timings are the report itself
+            walls = {1: [], 2: []}
+            pool_cpu = []
+            loads = []
+            for _ in range(repeat):
+                for w in (1, 2):
+                    wall, child = run(w, f"w{w}")
+                    walls[w].append(wall)
+                    if w == 2:
+                        pool_cpu.append(child)
+                    loads.append(os.getloadavg()[0])
+        docs = []
+        for w in (1, 2):
+            doc = json.loads((Path(d) / f"w{w}" / "report.json").read_text())
+            doc.pop("files")
+            doc.get("kalibr", {}).pop("files", None)
+            docs.append(doc)
+    one, two = statistics.median(walls[1]), statistics.median(walls[2])
+    print(f"hil report on 64 ch x 10 min at 100 Hz ({log.name}), median of {repeat}:")
+    print(f"  --workers 1: {one:.2f} s wall  ({', '.join(f'{x:.2f}' for x in walls[1])})")
+    print(f"  --workers 2: {two:.2f} s wall  ({', '.join(f'{x:.2f}' for x in walls[2])}); "
+          f"pool processes {statistics.median(pool_cpu):.2f} s CPU")
+    print(f"two cores / one: {one / two:.2f}x faster (target >= 1.7); report.json equal: {docs[0] == docs[1]}; "
+          f"load average {min(loads):.1f}-{max(loads):.1f} over the runs")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=float, default=1e6)
     ap.add_argument("--channels", type=int, default=6)
     ap.add_argument("--memory", default=None, help="durations, e.g. 1h,6h: peak RSS of hil report on 64 ch")
     ap.add_argument("--dir", default=None, help="where the --memory logs are kept and reused (default: a temp folder)")
+    ap.add_argument("--cores", action="store_true", help="hil report on one and on two cores (64 ch x 10 min)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each for --cores (the median is printed)")
     args = ap.parse_args()
+    if args.cores:
+        cores(args.dir, args.repeat)
+        return
     if args.memory:
         memory(args.memory, 64 if args.channels == 6 else args.channels, args.dir)
         return

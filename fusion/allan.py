@@ -890,6 +890,8 @@ class StreamingAllan:
 
     def update(self, chunk) -> None:
         """Add the next rate samples (1-D array) of the record."""
+        if self._mask < 0:
+            raise ValueError("streaming Allan: update after drop_ring()")
         y = _as_rate_samples(chunk, where=f"rate samples from {self._total}")
         if self._spill is not None:
             if self._offset is None:  # keeps the phase small: c = mean of the first chunk
@@ -955,6 +957,13 @@ class StreamingAllan:
             self._long_sums(long_k)
         return _result("oadev", self.rate, self.m[keep], ns[keep], self._sums[keep],
                        self._total, self.ci, self.noise, self.edf, z_of_m or self.block_sums, alphas)
+
+    def drop_ring(self) -> None:
+        """Free the ring of recent samples after the last update (``result`` does not
+        need it), so a finished accumulator is small to keep or send; a later update
+        is refused."""
+        self._ring = np.zeros(0)
+        self._mask = -1
 
     def taus_m(self) -> np.ndarray:
         """The averaging factors `result()` gives now (those with ≥ 2 terms)."""

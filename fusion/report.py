@@ -93,7 +93,9 @@ class _Series:
         if e.size == 0:
             return
         self.allan.update(e)
-        self.sq_sum += float(np.dot(e, e))
+        # numpy's pairwise sum, not BLAS: a threaded dot product rounds by its thread
+        # count, which differs between a process pool and a Dask worker
+        self.sq_sum += float(np.sum(np.square(e)))
         self.total += float(e.sum())
         self.count += int(e.size)
 
@@ -112,23 +114,37 @@ def subset_plan(n_channels: int, draws: int, seed: int = 0) -> list[tuple[int, n
     return plan
 
 
-class ReportBuilder:
-    """Accumulates the statistics of one array's report, block by block.
+@dataclass(frozen=True)
+class ReportPart:
+    """The share of one axis's series a builder accumulates (a task of a parallel
+    report): channel columns, the array average, the fused output and subsets (indices
+    into :func:`subset_plan`). Every series of a part sees exactly the samples, in the
+    same pieces, that it sees in the whole report, so a report assembled from parts
+    has the same bits whatever the split."""
 
-    ``update(values, t_ns, reference, fused)``: values float64[n, C] in rad/s;
-    reference float64[n] (truth on the channels' axis) or None; fused
-    float64[n] estimate rows at the same instants, or None.
+    channels: tuple[int, ...]
+    average: bool = True
+    fused: bool = True
+    subsets: tuple[int, ...] = ()
+
+    @classmethod
+    def whole(cls, n_channels: int, n_subsets: int) -> "ReportPart":
+        return cls(tuple(range(n_channels)), True, True, tuple(range(n_subsets)))
+
+
+class ReportBuilder:
+    """Accumulates the statistics of one array's report (or of one :class:`ReportPart`
+    of it), block by block.
+
+    ``update(values, t_ns, reference, fused)``: values float64[n, C] in rad/s (every
+    channel of the axis, whatever the part); reference float64[n] (truth on the
+    channels' axis) or None; fused float64[n] estimate rows at the same instants, or None.
     """
 
     def __init__(self, array: str, channels, rate: float, total_rows: int, *, has_reference: bool,
                  settle_ns: int = 0, draws: int = 3, seed: int = 0, fused_name: str | None = None,
-                 pool=None, workers: int = 1) -> None:
+                 part: ReportPart | None = None) -> None:
         from fusion.allan import StreamingAllan
-
-        #: an executor (``map``) the series' updates run on, or None: one after the other;
-        #: ``workers``: how many groups of series are handed to it per block
-        self.pool = pool
-        self.workers = max(1, int(workers))
 
         self.array = array
         self.channels = tuple(channels)
@@ -146,17 +162,23 @@ class ReportBuilder:
             return StreamingAllan(self.rate, "octave", max_m=mm, samples=self.total_rows, ring_m=RING_M,
                                   block_sums=block_sums)
 
-        self.series = [_Series(ch, "channel", acc(max_m)) for ch in self.channels]
-        self.series.append(_Series("average", "average", acc(max_m)))
-        self.fused = _Series(fused_name, "fused", acc(max_m)) if fused_name else None
         self.plan = subset_plan(len(self.channels), draws, seed)
+        self.part = part or ReportPart.whole(len(self.channels), len(self.plan))
+        #: the part's channel series by column, the average, the fused output (or None)
+        self.chan = {i: _Series(self.channels[i], "channel", acc(max_m)) for i in self.part.channels}
+        self.average = _Series("average", "average", acc(max_m)) if self.part.average else None
+        self.fused = _Series(fused_name, "fused", acc(max_m)) if fused_name and self.part.fused else None
         # A subset average's block sums (noise identification) are the mean of its
         # channels' block sums: the subsets keep none of their own.
-        self.subsets = [_Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m, False))
-                        for k, idx in self.plan]
+        self.subsets = {j: _Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m, False))
+                        for j, (k, idx) in enumerate(self.plan) if j in set(self.part.subsets)}
         # the time-series plot: the first eight channels, the average and the fused output
-        for s in self.series[:min(8, len(self.channels))] + self.series[-1:] + ([self.fused] if self.fused else []):
-            s.trace = MinMaxTrace(self.total_rows)
+        for i, s in self.chan.items():
+            if i < 8:
+                s.trace = MinMaxTrace(self.total_rows)
+        for s in (self.average, self.fused):
+            if s is not None:
+                s.trace = MinMaxTrace(self.total_rows)
         self.rows = 0
         self.rows_without_reference = 0
         self.t_first: int | None = None
@@ -187,67 +209,48 @@ class ReportBuilder:
                 return
         ref = reference if reference is not None else 0.0
         err = values - (ref[:, None] if reference is not None else 0.0)
-        # Every series is independent of the others: on a pool its kernels (nogil)
-        # run side by side, each doing exactly what it does alone (same bits).
-        jobs = [(s, c) for c, s in enumerate(self.series[:-1])]
-        jobs.append((self.series[-1], None))
-        jobs += [(s, idx) for (_k, idx), s in zip(self.plan, self.subsets)]
-
-        def add(job, err=err):
-            s, pick = job
-            if pick is None:
-                s.add(err.mean(axis=1))
-            elif isinstance(pick, int):
-                s.add(np.ascontiguousarray(err[:, pick]))
-            else:
-                s.add(err[:, pick].mean(axis=1))
-
-        if self.pool is None:
-            for job in jobs:
-                add(job)
-        else:
-            # one task per worker and block (series dealt out in turn): a task per
-            # series would cost more in hand-overs than a 4 Ki-row update takes
-            def add_all(group):
-                for job in group:
-                    add(job)
-
-            list(self.pool.map(add_all, [jobs[w::self.workers] for w in range(self.workers)]))
+        for i, s in self.chan.items():
+            e = np.ascontiguousarray(err[:, i])
+            s.add(e)
+            if s.trace is not None:
+                s.trace.add(t_ns, e)
+        if self.average is not None:
+            e = err.mean(axis=1)
+            self.average.add(e)
+            self.average.trace.add(t_ns, e)
+        for j, s in self.subsets.items():
+            s.add(err[:, self.plan[j][1]].mean(axis=1))
         if self.fused is not None and fused is not None:
             # The fused series starts when the filter gives estimates (NaN before).
             ok = np.isfinite(fused)
             f_err = (fused - ref)[ok]
             self.fused.add(f_err)
             self.fused.trace.add(t_ns[ok], f_err)
-        for i, s in enumerate(self.series):
-            if s.trace is not None:
-                s.trace.add(t_ns, err[:, i] if i < len(self.channels) else err.mean(axis=1))
         self.rows += values.shape[0]
         self.t_last = int(t_ns[-1])
 
-    def result(self, *, method: str = "slope") -> dict:
-        """The report as a JSON-ready dict (docs/report-schema.md)."""
-        series = self._map(self._series_dict, [s for s in self.series + ([self.fused] if self.fused else [])
-                                               if s.allan.n_samples > 0])
-        return {
-            "version": JSON_VERSION,
-            "array": self.array,
-            "rate_hz": self.rate,
-            "samples": self.rows,
-            "duration_s": self.rows / self.rate,
-            "reference": "truth" if self.has_reference else "none",
-            "analysed": "error against the reference" if self.has_reference else "rate",
-            "settle_s": self.settle_ns / 1e9,
-            "rows_without_reference": self.rows_without_reference,
-            "coefficient_method": method,
-            "series": series,
-            "improvement": self._improvement(),
-        }
+    def part_result(self) -> dict:
+        """What this part contributes to the report (picklable, small): its series as
+        report dicts keyed by their place (channel column, then average, then fused),
+        its channels' block sums per τ (the subsets' noise identification) and its
+        subsets' accumulators, their rings dropped."""
+        n = len(self.channels)
+        placed = [(i, s) for i, s in self.chan.items()]
+        placed += [(n, self.average)] if self.average is not None else []
+        placed += [(n + 1, self.fused)] if self.fused is not None else []
+        series = {place: self._series_dict(s) for place, s in placed if s.allan.n_samples > 0}
+        sums = {i: {int(m): s.allan.block_sums(int(m)) for m in s.allan.taus_m()} for i, s in self.chan.items()}
+        subsets = {}
+        for j, s in self.subsets.items():
+            s.allan.drop_ring()
+            subsets[j] = s
+        return {"rows": self.rows, "rows_without_reference": self.rows_without_reference,
+                "series": series, "block_sums": sums, "subsets": subsets}
 
-    def _map(self, f, items) -> list:
-        """[f(x) for x in items], on the pool when there is one (each f(x) alone: the
-        same result in the same order)."""
-        return list(map(f, items) if self.pool is None else self.pool.map(f, items))
+    def result(self, *, method: str = "slope") -> dict:
+        """The report as a JSON-ready dict (docs/report-schema.md); the builder holds
+        the whole report (no part)."""
+        return assemble_parts(self, [self.part_result()], method=method)
 
     def _series_dict(self, s: _Series) -> dict:
         from fusion.noise import fit_coefficients, slope_coefficients
@@ -269,66 +272,106 @@ class ReportBuilder:
             "_plot": s.trace.points() if s.trace is not None else (np.empty(0, np.int64), np.empty(0)),
         }
 
-    def _subset_alphas(self) -> list:
-        """Noise exponents per τ of every subset average, identified from the mean of
-        its channels' block sums (one τ at a time: one stack of block sums in memory)."""
-        from fusion.allan import carry_alphas, identify_noise
-
-        ms = [s.allan.taus_m() for s in self.subsets]
-        ident = [[None] * len(m) for m in ms]
-
-        def one_tau(m):
-            zs = [s.allan.block_sums(m) for s in self.series[:len(self.channels)]]
-            if zs[0] is None:
-                return
-            z = np.stack(zs)
-            for i, ((_k, idx), mm) in enumerate(zip(self.plan, ms)):
-                pos = np.flatnonzero(mm == m)
-                if pos.size:
-                    ident[i][int(pos[0])] = identify_noise(z[idx].mean(axis=0))
-
-        # each τ fills its own cells: on the pool they run side by side (at most one
-        # stack of block sums per worker in memory), with the same result
-        self._map(one_tau, sorted({int(x) for mm in ms for x in mm}))
-        return [carry_alphas(a) for a in ident]
-
     def close(self) -> None:
         """Delete the Allan accumulators' spill files."""
-        for s in self.series + self.subsets + ([self.fused] if self.fused else []):
-            s.allan.close()
+        for s in [*self.chan.values(), self.average, self.fused, *self.subsets.values()]:
+            if s is not None:
+                s.allan.close()
 
-    def _improvement(self) -> dict:
-        from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
-        def one_subset(job):
-            (k, _idx), s, alpha = job
-            mse = s.sq_sum / s.count
-            if not self.has_reference:
-                mse -= (s.total / s.count) ** 2
-            try:
-                arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(alphas=alpha),
-                                                            terms="QNBK").N)
-            except BadInput:
-                arw = math.nan
-            return k, mse, arw
+def assemble_parts(builder: ReportBuilder, parts: list[dict], *, method: str = "slope", tasks=None) -> dict:
+    """One axis's report from the :meth:`ReportBuilder.part_result` of parts that
+    together cover every series once (``builder``: a builder of that axis, for its
+    settings; it need not have seen any data). The subsets' noise is identified and
+    their ARW fitted here, from the channels' block sums (the fits on ``tasks``, a
+    fusion.cluster task map, when given)."""
+    series = {}
+    sums, subsets = {}, {}
+    for p in parts:
+        series.update(p["series"])
+        sums.update(p["block_sums"])
+        subsets.update(p["subsets"])
+    head = max(parts, key=lambda p: p["rows"])
+    rows = head["rows"]
+    b = builder
+    return {
+        "version": JSON_VERSION,
+        "array": b.array,
+        "rate_hz": b.rate,
+        "samples": rows,
+        "duration_s": rows / b.rate,
+        "reference": "truth" if b.has_reference else "none",
+        "analysed": "error against the reference" if b.has_reference else "rate",
+        "settle_s": b.settle_ns / 1e9,
+        "rows_without_reference": head["rows_without_reference"],
+        "coefficient_method": method,
+        "series": [series[k] for k in sorted(series)],
+        "improvement": _improvement(b.plan, [subsets[j] for j in sorted(subsets)], sorted(subsets), sums,
+                                    b.has_reference, tasks),
+    }
 
-        alphas = self._subset_alphas()
-        rows = self._map(one_subset, [job for job in zip(self.plan, self.subsets, alphas) if job[1].count])
-        ks_a, mse_a, arw_a = (np.array([r[i] for r in rows]) for i in range(3))
-        table = []
-        for k in sorted({r[0] for r in rows}):
-            sel = ks_a == k
-            table.append({"k": int(k), "draws": int(sel.sum()), "mse": float(np.mean(mse_a[sel])),
-                          "mse_min": float(np.min(mse_a[sel])), "mse_max": float(np.max(mse_a[sel])),
-                          "arw_deg_per_sqrt_h": float(np.nanmean(arw_a[sel])) if np.any(np.isfinite(arw_a[sel]))
-                          else math.nan})
-        if table:
-            m1, a1 = table[0]["mse"], table[0]["arw_deg_per_sqrt_h"]
-            for row in table:
-                row["mse_ratio"] = m1 / row["mse"] if row["mse"] > 0 else math.nan
-                row["arw_ratio"] = a1 / row["arw_deg_per_sqrt_h"] if row["arw_deg_per_sqrt_h"] > 0 else math.nan
-        return {"measure": "mse against the reference" if self.has_reference else "variance about the mean",
-                "table": table}
+
+def _subset_alphas(idx: np.ndarray, s: _Series, sums: dict) -> np.ndarray:
+    """Noise exponents per τ of a subset average, identified from the mean of its
+    channels' block sums ``sums`` {column: {m: block sums | None}}."""
+    from fusion.allan import carry_alphas, identify_noise
+
+    ident = []
+    for m in s.allan.taus_m():
+        m = int(m)
+        if sums[0].get(m) is None:
+            ident.append(None)
+            continue
+        ident.append(identify_noise(np.stack([sums[int(c)][m] for c in idx]).mean(axis=0)))
+    return carry_alphas(ident)
+
+
+def _subset_rows(job) -> list:
+    """(k, MSE, ARW) of subsets: job = ([(k, channel indices, accumulator)], the channels'
+    block sums, has_reference)."""
+    from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
+
+    subsets, sums, has_reference = job
+    rows = []
+    for k, idx, s in subsets:
+        mse = s.sq_sum / s.count
+        if not has_reference:
+            mse -= (s.total / s.count) ** 2
+        try:
+            arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(alphas=_subset_alphas(idx, s, sums)),
+                                                        terms="QNBK").N)
+        except BadInput:
+            arw = math.nan
+        rows.append((k, mse, arw))
+    return rows
+
+
+def _improvement(plan, subsets, order, sums, has_reference, tasks=None) -> dict:
+    """The improvement table from the subsets' accumulators (``order``: their indices
+    into ``plan``) and the channels' block sums; ``tasks``: a fusion.cluster task map
+    the subsets' noise identification and fits are spread over (in order: the same rows)."""
+    jobs = [(plan[j][0], plan[j][1], s) for j, s in zip(order, subsets) if s.count]
+    w = 1 if tasks is None else max(1, tasks.workers)
+    # dealt out in turn (the cost grows with k), put back in order
+    groups = [(jobs[g::w], sums, has_reference) for g in range(w)]
+    rows: list = [None] * len(jobs)
+    for g, part in enumerate(map(_subset_rows, groups) if w == 1 else tasks.map(_subset_rows, groups)):
+        rows[g::w] = part
+    ks_a, mse_a, arw_a = (np.array([r[i] for r in rows]) for i in range(3))
+    table = []
+    for k in sorted({r[0] for r in rows}):
+        sel = ks_a == k
+        table.append({"k": int(k), "draws": int(sel.sum()), "mse": float(np.mean(mse_a[sel])),
+                      "mse_min": float(np.min(mse_a[sel])), "mse_max": float(np.max(mse_a[sel])),
+                      "arw_deg_per_sqrt_h": float(np.nanmean(arw_a[sel])) if np.any(np.isfinite(arw_a[sel]))
+                      else math.nan})
+    if table:
+        m1, a1 = table[0]["mse"], table[0]["arw_deg_per_sqrt_h"]
+        for row in table:
+            row["mse_ratio"] = m1 / row["mse"] if row["mse"] > 0 else math.nan
+            row["arw_ratio"] = a1 / row["arw_deg_per_sqrt_h"] if row["arw_deg_per_sqrt_h"] > 0 else math.nan
+    return {"measure": "mse against the reference" if has_reference else "variance about the mean",
+            "table": table}
 
 
 def _coeff_dict(c) -> dict:
@@ -574,10 +617,21 @@ def _fmt(v) -> str:
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4g}"
 
 
-def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | None = None) -> dict:
+_PLOTS = {"allan_png": ("allan.png", "plot_allan"), "improvement_png": ("improvement.png", "plot_improvement"),
+          "timeseries_png": ("timeseries.png", "plot_series")}
+
+
+def _draw(job) -> str:
+    """One of the report's plots: job = (function name in this module, report, path)."""
+    name, report, path = job
+    return globals()[name](report, path)
+
+
+def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | None = None, tasks=None) -> dict:
     """report.json, report.html (self-contained), coefficients.csv, allan.csv, improvement.csv,
     allan.png, improvement.png, timeseries.png and the Kalibr imu.yaml files (fusion.kalibr;
-    ``accel``: its accelerometer keyword arguments) into ``out_dir``."""
+    ``accel``: its accelerometer keyword arguments) into ``out_dir``; ``tasks``: a
+    fusion.cluster task map the three plots are drawn on side by side."""
     import base64
     import html
     import json
@@ -585,9 +639,9 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | No
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    files = {"allan_png": plot_allan(report, out / "allan.png"),
-             "improvement_png": plot_improvement(report, out / "improvement.png"),
-             "timeseries_png": plot_series(report, out / "timeseries.png")}
+    jobs = [(fn, report, str(out / name)) for name, fn in _PLOTS.values()]
+    drawn = list(map(_draw, jobs)) if tasks is None or tasks.workers < 2 else tasks.map(_draw, jobs)
+    files = dict(zip(_PLOTS, drawn))
     method = report["coefficient_method"]
     rows = ["series,axis,kind,method," + ",".join(k for k, _ in _TABLE_KEYS) + ",mse"]
     for s in report["series"]:
@@ -735,52 +789,6 @@ CHUNK_ROWS = 1 << 16
 CHUNK_CELLS = 1 << 18
 
 
-def read_ahead(items, depth: int = 2):
-    """The items of an iterator, produced by a thread up to ``depth`` ahead of the
-    consumer, so reading and decoding the log overlap with the computation (the
-    decoder and the kernels release the GIL). An exception of the producer is raised
-    in the consumer at its place in the sequence; leaving early stops the producer."""
-    import queue
-    import threading
-
-    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
-    stop = threading.Event()
-    done = object()
-
-    def produce():
-        try:
-            for item in items:
-                while not stop.is_set():
-                    try:
-                        q.put((item, None), timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            q.put((done, None))
-        except BaseException as e:  # handed to the consumer, raised there
-            q.put((done, e))
-
-    th = threading.Thread(target=produce, name="report-read", daemon=True)
-    th.start()
-    try:
-        while True:
-            item, err = q.get()
-            if item is done:
-                if err is not None:
-                    raise err
-                return
-            yield item
-    finally:
-        stop.set()
-        while th.is_alive():
-            try:
-                q.get(timeout=0.1)
-            except queue.Empty:
-                pass
-
-
 def _rechunk(stream, chunk_rows: int = CHUNK_ROWS):
     """Join consecutive (block, truth, fused) items into pieces of ≥ chunk_rows rows."""
     from hil.block import concat
@@ -803,59 +811,71 @@ def _rechunk(stream, chunk_rows: int = CHUNK_ROWS):
         yield joined()
 
 
+def axis_builders(*, array: str, channels, rate: float, total_rows: int, has_reference: bool = False,
+                  settle_ns: int = 0, fused_method: str | None = None, fused_axes=None, draws: int = 3,
+                  seed: int = 0, parts: dict | None = None) -> dict:
+    """{axis: (column indices, ReportBuilder)} for the axes of ``channels``; ``parts``:
+    {axis: ReportPart} to build only those parts (an axis not named gets a builder of
+    no series: its settings, for :func:`assemble_parts`)."""
+    from fusion.average import channel_groups
+
+    fused_axes = list(fused_axes or [])
+    out = {}
+    for axis, idx in channel_groups(list(channels)).items():
+        part = None if parts is None else parts.get(axis, ReportPart((), average=False, fused=False))
+        out[axis] = (idx, ReportBuilder(array, [channels[i] for i in idx], rate, total_rows,
+                                        has_reference=has_reference, settle_ns=settle_ns, draws=draws, seed=seed,
+                                        fused_name=fused_method if fused_method and axis in fused_axes else None,
+                                        part=part))
+    return out
+
+
 def build_report(stream, *, log_path: str, array: str, channels, rate: float, total_rows: int, units: str,
                  scale_factor: float | None = None, has_reference: bool = False, settle_ns: int = 0,
                  fused_method: str | None = None, fused_axes=None, draws: int = 3, seed: int = 0,
-                 method: str = "slope", progress: bool | None = None, workers: int | None = None) -> dict:
+                 method: str = "slope", progress: bool | None = None, parts: dict | None = None):
     """A report from ``stream`` = iterable of (SampleBlock, truth[n, 3] | None, fused[n, a] | None)
-    (``replay.align.aligned`` gives exactly that). ``workers``: threads the series are
-    updated on (default: one per core; the numbers do not depend on it)."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
-    from fusion.average import channel_groups
+    (``replay.align.aligned`` gives exactly that). ``parts``: {axis: ReportPart}: only
+    those series are accumulated and {axis: part result} is returned (a task of
+    fusion.report_tasks) instead of the report."""
     from hil.progress import Progress
-
-    workers = workers or os.cpu_count() or 1
-    if workers < 1:
-        raise BadInput(f"--workers: must be >= 1, got {workers}")
-    pool = ThreadPoolExecutor(workers, thread_name_prefix="report") if workers > 1 else None
 
     if units == "z" and not scale_factor:
         raise BadInput(f"{log_path}: array {array!r} holds demodulator output z; a scale factor is needed")
     k = 1.0 / scale_factor if units == "z" else 1.0
-    groups = channel_groups(list(channels))
-    axes = list(groups)
     fused_axes = list(fused_axes or [])
-    builders = {}
-    for axis, idx in groups.items():
-        builders[axis] = ReportBuilder(array, [channels[i] for i in idx], rate, total_rows,
-                                       has_reference=has_reference, settle_ns=settle_ns, draws=draws, seed=seed,
-                                       fused_name=f"{fused_method}" if fused_method and axis in fused_axes else None,
-                                       pool=pool, workers=workers)
+    builders = axis_builders(array=array, channels=channels, rate=rate, total_rows=total_rows,
+                             has_reference=has_reference, settle_ns=settle_ns, fused_method=fused_method,
+                             fused_axes=fused_axes, draws=draws, seed=seed, parts=parts)
+    active = {axis: ib for axis, ib in builders.items() if parts is None or axis in parts}
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
     pieces = _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels)))))
-    pieces = read_ahead(pieces) if pool is not None else pieces
     try:
         for block, truth, fused in pieces:
             v = block.values * k
-            for axis, idx in groups.items():
+            for axis, (idx, b) in active.items():
                 ref = None
                 if has_reference and truth is not None:
                     ref = truth[:, "xyz".index(axis)] if axis in "xyz" else truth[:, 2]
                 f = fused[:, fused_axes.index(axis)] if fused is not None and axis in fused_axes else None
-                builders[axis].update(v[:, idx], block.t_ns, ref, f)
+                b.update(v[:, idx], block.t_ns, ref, f)
             bar.update(block.n)
         bar.close()
-        results = []
-        for axis in axes:
-            r = builders[axis].result(method=method)
-            r["axis"] = axis
-            results.append(r)
+        if parts is not None:
+            return {axis: b.part_result() for axis, (_idx, b) in active.items()}
+        return assemble_report(builders, {axis: [b.part_result()] for axis, (_idx, b) in builders.items()},
+                               log_path, method=method)
     finally:
-        pieces.close()  # on an error too: the reading thread stops before the log is closed
-        for b in builders.values():
+        pieces.close()  # on an error too: the log's reader is released before the log is closed
+        for _idx, b in builders.values():
             b.close()
-        if pool is not None:
-            pool.shutdown()
+
+
+def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str = "slope", tasks=None) -> dict:
+    """The report from :func:`axis_builders`' builders and {axis: [part results]}."""
+    results = []
+    for axis, (_idx, b) in builders.items():
+        r = assemble_parts(b, parts[axis], method=method, tasks=tasks)
+        r["axis"] = axis
+        results.append(r)
     return merge(results, log_path)

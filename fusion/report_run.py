@@ -25,15 +25,16 @@ FLEET_JSON_VERSION = 1
 
 def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="slope", draws=3,
                topics=(), stamp="header", as_array=None, *, junit_path=None, progress: bool | None = None,
-               workers: int | None = None, accel: dict | None = None):
+               workers: int | None = None, dask: str | None = None, accel: dict | None = None):
     """Read the log (replay), build the report (fusion), check the spec, write the files
     (and the JUnit XML of the spec's checks); returns (report, files, failures).
-    ``workers``: threads for the series (default one per core; same numbers for any).
+    ``workers``: processes the report's tasks run on (default 1: this process), or
+    ``dask``: a Dask scheduler's address or "local" (fusion.report_tasks); the same
+    numbers for any.
     ``accel``: ``accel_noise_density``/``accel_random_walk`` for the Kalibr files (fusion.kalibr)."""
-    from fusion.report import build_report, check_spec, load_spec, write_report
+    from fusion.report import load_spec
     from hil.block import STATES_SUFFIX
     from hil.config import load_toml
-    from replay.align import aligned
     from replay.info import log_outline
     from replay.ros2_import import open_log
 
@@ -60,6 +61,19 @@ def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coef
         raise BadInput(f"{run}: no fused estimates by {fused_method!r} for array {array!r} "
                        f"(run `hil fuse {run} --method {fused_method} -o OUT.mcap` first)")
     fused_axes = next((f["axes"] for f in fused if f["method"] == fused_method), None)
+    from fusion.cluster import task_map
+
+    with task_map(workers if dask else workers or 1, dask) as tasks:
+        return _report(run, out_dir, spec, spec_path, info, array, a, fused_method, fused_axes, coeff_method, draws,
+                       topics, stamp, as_array, junit_path, progress, tasks, accel)
+
+
+def _report(run, out_dir, spec, spec_path, info, array, a, fused_method, fused_axes, coeff_method, draws, topics,
+            stamp, as_array, junit_path, progress, tasks, accel):
+    from fusion.report import build_report, check_spec, write_report
+    from replay.align import aligned
+    from replay.ros2_import import open_log
+
     with open_log(run, topics, stamp=stamp, as_array=as_array) as r:
         sim = dict(r.metadata()).get("simulation", {})
         S = float(sim["scale_factor"]) if "scale_factor" in sim else None
@@ -67,13 +81,19 @@ def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coef
             from hil.model import scale_factor
 
             S = scale_factor(sample_rate=a["rate_hz"])
-        rep = build_report(aligned(r, array, truth=info["truth"] is not None, method=fused_method),
-                           log_path=run, array=array, channels=[c["name"] for c in a["channels"]],
-                           rate=a["rate_hz"], total_rows=a["rows"], units=a["units"], scale_factor=S,
-                           has_reference=info["truth"] is not None,
-                           settle_ns=int(float(sim.get("settle_s", "0")) * 1e9),
-                           fused_method=fused_method, fused_axes=fused_axes, draws=draws, method=coeff_method,
-                           progress=progress, workers=workers)
+        settings = dict(log_path=run, array=array, channels=[c["name"] for c in a["channels"]],
+                        rate=a["rate_hz"], total_rows=a["rows"], units=a["units"], scale_factor=S,
+                        has_reference=info["truth"] is not None,
+                        settle_ns=int(float(sim.get("settle_s", "0")) * 1e9),
+                        fused_method=fused_method, fused_axes=fused_axes, draws=draws, seed=0, method=coeff_method)
+        if not tasks.serial:
+            from fusion.report_tasks import LogSource, parallel_report
+
+            source = LogSource(str(run), array, tuple(topics or ()), stamp, as_array, info["truth"] is not None)
+            rep = parallel_report(source, settings, tasks, log_path=run, method=coeff_method, progress=progress)
+        else:
+            rep = build_report(aligned(r, array, truth=info["truth"] is not None, method=fused_method),
+                               progress=progress, **settings)
         from fusion.fdi import log_health
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -83,7 +103,7 @@ def run_report(run, out_dir, spec_path=None, array=None, fused_method=None, coef
     failures = check_spec(rep, spec, spec_path) if spec else []
     if spec:
         rep["spec"] = {"file": spec_path, "passed": not failures, "failures": failures}
-    files = write_report(rep, out_dir, accel=accel)
+    files = write_report(rep, out_dir, accel=accel, tasks=tasks)
     if mask_png:
         files["fdi_mask_png"] = mask_png
     if junit_path:
@@ -149,7 +169,8 @@ FLEET_COLUMNS = ("log", "array", "axis", "channels", "duration_s", "rate_hz", "b
 
 
 def run_fleet(folder, out_dir, spec_path=None, array=None, fused_method=None, coeff_method="slope", draws=3,
-              *, junit_path=None, progress: bool | None = None, workers: int | None = None):
+              *, junit_path=None, progress: bool | None = None, workers: int | None = None,
+              dask: str | None = None):
     """A report per log of ``folder`` into ``out_dir/<log name>/`` and the fleet table
     (``fleet.csv``, ``fleet.json``, ``fleet.html``); returns (fleet dict, files, failures),
     each failure naming its log under ``"log"``."""
@@ -160,7 +181,7 @@ def run_fleet(folder, out_dir, spec_path=None, array=None, fused_method=None, co
     for log in logs:
         sub = out / (log.stem if log.is_file() else log.name)
         rep, _files, fails = run_report(str(log), sub, spec_path, array, fused_method, coeff_method, draws,
-                                        progress=progress, workers=workers)
+                                        progress=progress, workers=workers, dask=dask)
         rows += fleet_row(log, rep, sub, fails, checked=spec_path is not None)
         failures += [dict(f, log=log.name) for f in fails]
         if junit_path:

@@ -304,50 +304,31 @@ def _call(args):
 
 
 def _run_local(args, workers, keep) -> None:
-    workers = workers or os.cpu_count() or 1
-    if workers == 1:
+    from concurrent.futures import as_completed
+
+    from fusion.cluster import default_workers, process_pool
+
+    if default_workers(workers) == 1:
         for a in args:
             keep(_call(a))
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     # Larger tasks first keeps the pool busy to the end.
     order = sorted(range(len(args)), key=lambda i: -args[i][1])
-    # fork where there is one: workers inherit the loaded kernels, and a user's
-    # script needs no `if __name__ == "__main__":` guard (spawn re-imports it).
-    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with process_pool(workers) as pool:
         futures = [pool.submit(_call, args[i]) for i in order]
         for f in as_completed(futures):
             keep(f.result())
 
 
 def _run_dask(args, address: str, workers, keep) -> None:
-    try:
-        from distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        raise BadInput("--dask needs the optional dependency: pip install 'gyrobench[dask]'") from None
-    cluster = None
-    try:
-        if address == "local":
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
-            client = Client(cluster, timeout="30s")
-        else:
-            client = Client(address, timeout="5s")
-    except (OSError, TimeoutError, ValueError) as e:
-        if cluster is not None:
-            cluster.close()
-        raise BadInput(f"--dask {address}: cannot reach the scheduler ({e})") from None
-    try:
+    from fusion.cluster import dask_client
+
+    with dask_client(address, workers) as client:
+        from distributed import as_completed
+
         futures = client.map(_call, args, pure=False)
         for f in as_completed(futures):
             keep(f.result())
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def write_outputs(result: SweepResult, out_dir: str | Path) -> dict:

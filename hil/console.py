@@ -136,6 +136,16 @@ def accel_options(f):
                         help="Kalibr imu.yaml: accelerometer_noise_density, m/s²/√Hz (the log has no accelerometer).")(cmd)
 
 
+def workers_options(workers_help: str):
+    """``--workers W`` (processes, 1 to 256) and ``--dask ADDR|local`` (a Dask scheduler's
+    tcp://HOST:PORT, or a LocalCluster started for the command)."""
+    def decorate(f):
+        f = click.option("--dask", "dask", default=None, metavar="ADDR|local",
+                         help="Run the tasks on the Dask scheduler at tcp://HOST:PORT, or 'local' (a LocalCluster).")(f)
+        return click.option("--workers", type=click.IntRange(1, 256), default=None, help=workers_help)(f)
+    return decorate
+
+
 def fdi_option(fdi_help: str):
     """``--fdi on|off`` (default on): fault detection and isolation (docs/fdi.md)."""
     return click.option("--fdi", type=click.Choice(["on", "off"]), default="on", show_default=True, help=fdi_help)

@@ -1,49 +1,17 @@
-"""The report on two cores (issue 18): the log is read a few blocks ahead on its own
-thread; what the consumer sees is the same sequence, errors included."""
+"""The report on two cores and on Dask (issue 18): the report split into tasks, each
+accumulating its part of the series from the log, assembles to the same bits as the
+report of one process; a real Dask LocalCluster gives the same report.json."""
 
-import threading
-import time
+import json
+import math
 
+import numpy as np
 import pytest
 
-from fusion.report import read_ahead
+from fusion.report import ReportPart, assemble_report, axis_builders, build_report, subset_plan
+from fusion.report_tasks import LogSource, parallel_report, plan_tasks, run_task
+from hil.block import SampleBlock
 from hil.errors import BadInput
-
-
-def test_read_ahead_gives_the_same_items_in_order():
-    assert list(read_ahead(iter(range(1000)), depth=3)) == list(range(1000))
-    assert list(read_ahead(iter([]))) == []
-
-
-def test_read_ahead_raises_the_producers_error_at_its_place():
-    def items():
-        yield 1
-        yield 2
-        raise BadInput("run.mcap: chunk at offset 1234: bad CRC")
-
-    got = []
-    with pytest.raises(BadInput, match="offset 1234"):
-        for x in read_ahead(items()):
-            got.append(x)
-    assert got == [1, 2]
-
-
-def test_read_ahead_stays_at_most_depth_ahead_and_stops_when_left():
-    made = []
-
-    def items():
-        for i in range(10_000):
-            made.append(i)
-            yield i
-
-    it = read_ahead(items(), depth=2)
-    assert next(it) == 0
-    time.sleep(0.3)
-    # one handed over, two queued, one waiting to be queued
-    assert len(made) <= 4, len(made)
-    it.close()
-    assert not any(t.name == "report-read" and t.is_alive() for t in threading.enumerate())
-    assert len(made) <= 5
 
 
 class _Terminal:
@@ -96,12 +64,7 @@ def test_report_draws_a_progress_line_on_a_terminal_and_none_under_json(small_lo
         assert "\n" in last
 
 
-def test_a_bad_sample_stops_the_reading_thread_before_the_error_leaves(tmp_path):
-    import numpy as np
-
-    from fusion.report import build_report
-    from hil.block import SampleBlock
-
+def test_a_bad_sample_is_named_by_row_and_channel_whole_or_in_parts():
     def stream():   # ten pieces of 64 Ki rows; the bad one is the second
         for a in range(0, 655_360, 1_024):
             v = np.full((1_024, 2), 1e-3)
@@ -111,7 +74,131 @@ def test_a_bad_sample_stops_the_reading_thread_before_the_error_leaves(tmp_path)
             yield SampleBlock(array="a", channels=("g0.z", "g1.z"), t_ns=(seq + 1) * 10_000_000, values=v,
                               raw=np.zeros(v.shape, np.int32), status=np.zeros(v.shape, np.uint8), seq=seq), None, None
 
-    with pytest.raises(BadInput, match="NaN or infinite sample at row 70673, channel g1.z"):
-        build_report(stream(), log_path="x.mcap", array="a", channels=["g0.z", "g1.z"], rate=100.0,
-                     total_rows=655_360, units="rad/s", progress=False, workers=2)
-    assert not any(t.name == "report-read" and t.is_alive() for t in threading.enumerate())
+    kw = dict(log_path="x.mcap", array="a", channels=["g0.z", "g1.z"], rate=100.0, total_rows=655_360,
+              units="rad/s", progress=False)
+    for parts in (None, {"z": ReportPart((1,), average=False, fused=False)}):
+        with pytest.raises(BadInput, match="NaN or infinite sample at row 70673, channel g1.z"):
+            build_report(stream(), parts=parts, **kw)
+
+
+CHANNELS = [f"g{i}.{a}" for i in range(5) for a in "xz"]
+
+
+def _blocks(rows=40_000, block=777, seed=4):
+    """A two-axis array with a moving truth (NaN at the start: rows without reference)
+    and a fused estimate of each axis (NaN until the filter starts)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for a in range(0, rows, block):
+        n = min(block, rows - a)
+        seq = np.arange(a, a + n, dtype=np.int64)
+        t = (seq + 1) * 5_000_000
+        truth = np.column_stack([np.sin(seq / 300.0), np.zeros(n), 0.1 * np.cos(seq / 500.0)])
+        truth[seq < 50] = np.nan
+        v = np.nan_to_num(truth)[:, [0, 2] * 5] + rng.normal(0, 1e-3, (n, 10)) + np.cumsum(rng.normal(0, 1e-6, (n, 10)), axis=0)
+        fused = truth[:, [0, 2]] + rng.normal(0, 3e-4, (n, 2))
+        fused[seq < 300] = np.nan
+        out.append((SampleBlock(array="a", channels=tuple(CHANNELS), t_ns=t, values=v,
+                                raw=np.zeros(v.shape, np.int32), status=np.zeros(v.shape, np.uint8), seq=seq),
+                    truth, fused))
+    return out
+
+
+SETTINGS = dict(log_path="x.mcap", array="a", channels=CHANNELS, rate=200.0, total_rows=40_000, units="rad/s",
+                has_reference=True, settle_ns=100_000_000, fused_method="ekf", fused_axes=["x", "z"], draws=3)
+
+
+def _same(a, b, where="report"):
+    """Equal to the bit: dicts, lists, floats (NaN equal to NaN) and numpy arrays."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and list(a) == list(b), where
+        for k in a:
+            _same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{where}[{i}]")
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), where
+    elif isinstance(a, float) and math.isnan(a):
+        assert isinstance(b, float) and math.isnan(b), where
+    else:
+        assert a == b, where
+
+
+@pytest.mark.parametrize("n_tasks", [2, 3, 7])
+def test_parts_in_any_split_assemble_to_the_bits_of_the_whole_report(n_tasks):
+    blocks = _blocks()
+    whole = build_report(iter(blocks), progress=False, **SETTINGS)
+    meta = {k: SETTINGS[k] for k in ("array", "channels", "rate", "total_rows", "has_reference", "settle_ns",
+                                     "fused_method", "fused_axes", "draws")}
+    empty = axis_builders(**meta, parts={})
+    plans = {axis: b.plan for axis, (_i, b) in empty.items()}
+    tasks = plan_tasks({"x": 5, "z": 5}, plans, ["x", "z"], n_tasks)
+    assert len(tasks) == n_tasks
+    results = [build_report(iter(blocks), parts=parts, progress=False, **SETTINGS) for parts in tasks]
+    parts = {axis: [r[axis] for r in results if axis in r] for axis in ("x", "z")}
+    _same(assemble_report(empty, parts, "x.mcap", method="slope"), whole)
+    assert [s["kind"] for s in whole["series"]].count("fused") == 2 and whole["rows_without_reference"] > 0
+
+
+def test_plan_tasks_deals_every_series_once_and_balances_the_cost():
+    plan = subset_plan(64, 3)
+    tasks = plan_tasks({"z": 64}, {"z": plan}, ["z"], 2)
+    got = [p["z"] for p in tasks]
+    assert sorted(c for p in got for c in p.channels) == list(range(64))
+    assert sorted(j for p in got for j in p.subsets) == list(range(len(plan)))
+    assert sum(p.average for p in got) == 1 and sum(p.fused for p in got) == 1
+
+    def cost(p):
+        return (len(p.channels) + p.average * 2.28 + p.fused
+                + sum(1.0 + 0.02 * plan[j][0] for j in p.subsets))
+
+    a, b = cost(got[0]), cost(got[1])
+    assert abs(a - b) <= 1.0 + 0.02 * 64, (a, b)   # at most the dearest series apart
+    # more tasks asked than series: one series each, no empty task
+    assert len(plan_tasks({"z": 2}, {"z": subset_plan(2, 1)}, [], 50)) == 2 + 1 + 2
+
+
+@pytest.fixture(scope="module")
+def dask_cluster():
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    yield cluster
+    cluster.close()
+
+
+def _public(doc: dict) -> dict:
+    """report.json without what names the output folder (the same report written elsewhere)."""
+    doc = dict(doc)
+    doc.pop("files")
+    doc.get("kalibr", {}).pop("files", None)
+    return doc
+
+
+def test_a_dask_local_cluster_gives_the_report_json_of_one_process(small_log, tmp_path, dask_cluster, capsys):
+    import cli
+
+    docs = []
+    for name, extra in (("one", ["--workers", "1"]), ("dask", ["--dask", dask_cluster.scheduler_address])):
+        cli.cli.main(args=["report", str(small_log), "-o", str(tmp_path / name), "--json"] + extra,
+                     standalone_mode=False)
+        capsys.readouterr()
+        docs.append(_public(json.loads((tmp_path / name / "report.json").read_text())))
+    assert docs[0] == docs[1]
+    assert (tmp_path / "one" / "allan.csv").read_bytes() == (tmp_path / "dask" / "allan.csv").read_bytes()
+    assert (tmp_path / "one" / "improvement.csv").read_bytes() == (tmp_path / "dask" / "improvement.csv").read_bytes()
+
+
+def test_a_worker_that_cannot_open_the_log_fails_the_report_with_one_line(small_log, tmp_path, dask_cluster):
+    from fusion.cluster import task_map
+
+    settings = dict(SETTINGS, log_path=str(small_log))
+    missing = tmp_path / "elsewhere" / "run.mcap"
+    with pytest.raises(BadInput, match=r"elsewhere/run.mcap: cannot be read on worker \S+ .*must be at this path"):
+        run_task(LogSource(str(missing), "a"), settings, {"z": ReportPart((0,))})
+    with task_map(dask=dask_cluster.scheduler_address) as tasks:
+        assert tasks.workers == 2
+        with pytest.raises(BadInput, match=r"run.mcap: cannot be read on worker") as e:
+            parallel_report(LogSource(str(missing), "a"), settings, tasks, log_path=str(missing))
+    assert "\n" not in str(e.value)

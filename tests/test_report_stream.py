@@ -147,7 +147,7 @@ def test_streaming_report_equals_the_batch_numbers_on_the_demo_log(demo_run, tmp
     assert log.read_bytes() == before
 
 
-def test_report_on_two_threads_gives_the_same_bits_as_one(static_log, tmp_path):
+def test_report_on_two_processes_gives_the_same_bits_as_one(static_log, tmp_path):
     reps = [run_report(str(static_log), tmp_path / f"w{w}", progress=False, workers=w)[0] for w in (1, 2)]
     docs = [json.loads((tmp_path / f"w{w}" / "report.json").read_text()) for w in (1, 2)]
     for d in docs:
