@@ -61,8 +61,9 @@ def run(emu, bl, method: str, fdi) -> tuple[float, float]:
 
 
 def split(emu, bl, repeats: int) -> dict[str, float]:
-    """Median wall times (ms) of the monitors' parts: calibration, and per block the
-    per-row consensus, the whole kernel and the average alone."""
+    """Median CPU times of this thread (ms; on a shared machine the wall time also counts the
+    waits for a core) of the monitors' parts: calibration, and per block the per-row consensus,
+    the whole kernel and the average alone."""
     f = Fuser("average", emu.channels, sample_rate=FS, units="z", fdi=True)
     for b in bl[:4]:
         f.process(b)  # released and calibrated
@@ -75,11 +76,11 @@ def split(emu, bl, repeats: int) -> dict[str, float]:
     out = {k: [] for k in ("calibrate", "consensus", "kernel", "average")}
     prepared = [(avg.prepare(b.values, b.status), b) for b in bl[4:]]
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         mon.calibrate(y0[:w], v0[:w])
-        out["calibrate"].append(time.perf_counter() - t0)
+        out["calibrate"].append(time.thread_time() - t0)
         for key in ("consensus", "kernel", "average"):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             for (y, v), b in prepared:
                 if key == "consensus":
                     consensus(y, v, mon.gidx, mon.gstart)
@@ -87,7 +88,7 @@ def split(emu, bl, repeats: int) -> dict[str, float]:
                     mon.process(y, v, np.zeros_like(v), b.t_ns)
                 else:
                     avg.average(y, v)
-            out[key].append((time.perf_counter() - t0) / len(prepared))
+            out[key].append((time.thread_time() - t0) / len(prepared))
     return {k: statistics.median(v) * 1e3 for k, v in out.items()}
 
 
@@ -115,7 +116,7 @@ def main() -> None:
               f"after the first rows (calibration done) {steady[None]:6.3f} s against {steady[True]:6.3f} s: "
               f"adds {add[1]:5.1f} %")
     p = split(emu, bl, repeats)
-    print(f"  monitors: calibration {p['calibrate']:.1f} ms once; per block of {BLOCK} rows the kernel "
+    print(f"  monitors (CPU time): calibration {p['calibrate']:.1f} ms once; per block of {BLOCK} rows the kernel "
           f"{p['kernel']:.2f} ms, of which the per-row median {p['consensus']:.2f} ms, the tests "
           f"{p['kernel'] - p['consensus']:.2f} ms; the average alone {p['average']:.2f} ms")
 

@@ -254,9 +254,11 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     window does not raise the others' levels)."""
     c = y.shape[1]
     r, med = consensus_residuals(y, valid, groups)
-    from fusion.fdi_kernel import channel_levels
+    from fusion.fdi_kernel import channel_levels, repeat_counts
 
-    rows, sigma, moments, kappa_ch, excess_ch = channel_levels(r, med, _LAG, _MAD_SCALE, _TRIM, _KAPPA_BLOCK)
+    # column by column: the kernel reads each channel's rows, contiguous in Fortran order
+    rows, sigma, moments, kappa_ch, excess_ch = channel_levels(np.asfortranarray(r), np.asfortranarray(med), _LAG,
+                                                               _MAD_SCALE, _TRIM, _KAPPA_BLOCK)
     good = np.isfinite(sigma) & (sigma > 0)
     fallback = float(np.median(sigma[good])) if good.any() else 1.0
     sigma = np.where(good, sigma, fallback)
@@ -276,12 +278,9 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
             se = math.sqrt(2.0 / nb) / math.sqrt(kc.size)
             kappa[g] = k_hat if k_hat > 1.0 + 3.0 * se else 1.0
     # repeat probability per channel, with one pseudo-count each way
-    stuck_run = np.empty(c, np.int64)
-    for j in range(c):
-        col = y[:, j][valid[:, j]]
-        pairs = max(col.size - 1, 0)
-        reps = int(np.sum(col[1:] == col[:-1])) if pairs else 0
-        stuck_run[j] = repeat_run((reps + 1.0) / (pairs + 2.0), settings.p_stuck)
+    reps, pairs = repeat_counts(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_))
+    stuck_run = np.array([repeat_run((int(k) + 1.0) / (int(p) + 2.0), settings.p_stuck) for k, p in zip(reps, pairs)],
+                         np.int64)
     fs = float(sample_rate)
     nu = 0.5 * settings.step_min / math.sqrt(fs)
     h = cusum_threshold(nu, 1.0 / settings.p_step)

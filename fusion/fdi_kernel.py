@@ -50,15 +50,15 @@ def _middle(a, m):
 
 @njit(cache=True)
 def _leave_one_out(v, member, m, below, mid, above):
-    """The median of the consensus set without the value v (when v is a member of it)."""
+    """The median of the consensus set without the value v (when v is a member of it). Which
+    side of the median v lies on is random from channel to channel, so the choice is made by
+    selects, not jumps."""
     if not member:
         return mid if m % 2 == 1 else 0.5 * (below + mid)
     if m % 2 == 1:
-        if v < mid:
-            return 0.5 * (mid + above)
-        if v > mid:
-            return 0.5 * (below + mid)
-        return 0.5 * (below + above)
+        out = 0.5 * (below + above)
+        out = 0.5 * (below + mid) if v > mid else out
+        return 0.5 * (mid + above) if v < mid else out
     return mid if v <= below else below
 
 
@@ -191,6 +191,26 @@ def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
             z = inner / sigma[j]
             excess[j] = np.mean(z ** 4) - 3.0
     return rows, sigma, moments, kappa, excess
+
+
+@njit(cache=True)
+def repeat_counts(y, valid):
+    """Per column: the pairs of consecutive valid samples (invalid ones skipped) and how many of
+    them repeat the same value."""
+    n, c = y.shape
+    reps = np.zeros(c, np.int64)
+    pairs = np.zeros(c, np.int64)
+    last = np.zeros(c)
+    seen = np.zeros(c, np.bool_)
+    for k in range(n):
+        for j in range(c):
+            if valid[k, j]:
+                if seen[j]:
+                    pairs[j] += 1
+                    reps[j] += y[k, j] == last[j]
+                last[j] = y[k, j]
+                seen[j] = True
+    return reps, pairs
 
 
 @njit(cache=True)

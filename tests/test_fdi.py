@@ -210,6 +210,30 @@ def test_scale_difference_is_learnt_without_the_consensus_noise_bias():
     assert np.all(np.abs(np.delete(eps, 3)) < 4 * se)
 
 
+def test_consensus_is_the_median_of_the_other_valid_channels():
+    """docs/fdi.md §2 against numpy's median of the other valid channels of the axis: odd and
+    even counts, ties (quantised values), invalid samples, rows with fewer than 3 valid."""
+    from fusion.fdi import consensus_residuals
+
+    rng = np.random.default_rng(12)
+    groups = [np.arange(0, 9), np.arange(9, 17)]  # 9 and 8 channels: both parities when one leaves
+    y = rng.standard_normal((400, 17))
+    y[200:] = np.round(y[200:] * 2) / 2  # many ties
+    valid = rng.random((400, 17)) > 0.15
+    valid[:20, 2:9] = False  # rows with only 2 valid channels on the first axis
+    r, cons = consensus_residuals(y, valid, groups)
+    for g in groups:
+        for k in range(y.shape[0]):
+            ok = [c for c in g if valid[k, c]]
+            for c in g:
+                others = [y[k, j] for j in ok if j != c]
+                if len(ok) < 3 or not valid[k, c]:
+                    assert np.isnan(cons[k, c]) and np.isnan(r[k, c])
+                else:
+                    assert cons[k, c] == np.median(others), (k, c)
+                    assert r[k, c] == y[k, c] - cons[k, c]
+
+
 def test_siegmund_run_length_is_that_of_a_simulated_cusum():
     """The formula behind h, against a direct simulation of the CUSUM on N(0, 1) samples."""
     from fusion.fdi import cusum_threshold
