@@ -275,6 +275,14 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
             notes[name] = why or f"no τ-region with slope {_SLOPE_NAMES[name]}"
             continue
         regions[name] = best[1:]
+    if "N" not in regions:
+        # No clean −½ run (a slow low-pass squeezes it against the floor): N, the
+        # shaping's 1/τ² tail and the floor fitted jointly after the roll-off
+        # (n_joint; docs/allan.md, "N beside a slow low-pass").
+        got = n_joint(taus, dev, edf, slope, z=z)
+        if got is not None:
+            values["N"], interval["N"], tau_range["N"] = got
+            notes.pop("N", None)
     # B: the flat minimum.
     i = int(np.argmin(dev))
     tau_b = math.nan
@@ -282,15 +290,17 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
         values["B"], notes["B"] = math.nan, "the curve rises from the shortest τ: no minimum"
     else:
         flat = np.append(np.abs(slope) <= zscale * se + tol, False)
-        a, b = i, i
-        while a > 0 and flat[a - 1]:
-            a -= 1
-        while b < dev.size - 1 and flat[b]:
-            b += 1
+        if i == dev.size - 1 and not flat[i - 1]:
+            # The last τ (edf ~2) may fall below a floor the curve has already
+            # risen from: the minimum is then the interior one.
+            j = int(np.argmin(dev[:-1]))
+            if 0 < j and _rise(log_t, log_s, v, j, dev.size - 2, zscale) is not None:
+                i = j
+        a, b = _flat_around(log_t, log_s, v, flat, i, z, tol)
         if i == dev.size - 1 and not flat[i - 1]:
             values["B"], notes["B"] = math.nan, (f"the curve still falls at the longest τ ({taus[i]:.3g} s): "
                                                  "record too short to show the bias-instability floor")
-        elif not _resolved_flat(log_t, log_s, v, a, b, z, tol):
+        elif a is None:
             values["B"], notes["B"] = math.nan, (f"minimum at τ {taus[i]:.3g} s: no flat region around it "
                                                  f"over {MIN_STEPS} or more τ steps, resolved from the "
                                                  "neighbouring slopes")
@@ -306,11 +316,13 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
         # taken out); the last, low-edf points of a record may fall again.
         a = i
         b = a + int(np.argmax(dev[a:]))
-        if b - a >= MIN_STEPS:
-            s_end, se_end = _end_slope(log_t, log_s, v, a, b)
-            if s_end - zscale * se_end > 0:
-                regions["K"] = (a, b)
-                notes.pop("K", None)
+        s_end, se_end = _end_slope(log_t, log_s, v, a, b) if b - a >= MIN_STEPS else (0.0, 1.0)
+        if s_end - zscale * se_end <= 0:
+            # the highest point may be the last, low-edf one: the best resolved rise
+            b = _rise(log_t, log_s, v, a, dev.size - 1, zscale)
+        if b is not None:
+            regions["K"] = (a, b)
+            notes.pop("K", None)
     for name, (mu, tau_ref) in SLOPES.items():
         if name not in regions:
             continue
@@ -357,6 +369,51 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
                              notes=notes, **values)
 
 
+#: The roll-off of output shaping has ended where the local slope changes by less
+#: than this from one τ step to the next (a first-order low-pass: −0.40, −0.25,
+#: −0.13 per octave, then < 0.05).
+SHAPING_END = 0.15
+#: Fewest points of the joint N fit beyond its three columns.
+JOINT_SPARE = 2
+#: At the first point of the joint fit N's share of σ̂² is at least this, and the
+#: shaping tail's at most this part of N's (the 1/τ² term is the tail of the
+#: roll-off, not the roll-off itself).
+JOINT_N_SHARE, JOINT_TAIL = 0.5, 0.5
+
+
+def n_joint(taus, dev, edf, slope, z: float = 1.0):
+    """N where the curve shows no −½ run: σ̂²(τ) = N²/τ + a/τ² + c fitted by
+    generalised least squares (_gls, nested covariance) from the end of the
+    short-τ roll-off to the minimum of the curve (docs/allan.md, "N beside a slow
+    low-pass"). The roll-off has ended at the first step whose slope differs from
+    the previous one by less than SHAPING_END, after the slope has turned
+    negative; the fit starts at that step's right point. a/τ² is the tail of the
+    shaping (either sign), c the floor, both nuisance terms. N is identified
+    when, at the first point, N²/τ is at least JOINT_N_SHARE of the fitted σ² and
+    |a|/τ² at most JOINT_TAIL of N²/τ. Returns (N, (lo, hi), (τ first, τ last))
+    or None."""
+    i_min = int(np.argmin(dev))
+    start = None
+    for j in range(1, slope.size):
+        if slope[j - 1] < 0 and abs(slope[j] - slope[j - 1]) < SHAPING_END:
+            start = j
+            break
+    if start is None or i_min - start + 1 < 3 + JOINT_SPARE:
+        return None
+    sl = slice(start, i_min + 1)
+    t = taus[sl]
+    beta, cov = _gls(t, dev[sl] ** 2, _log_var(edf[sl]), ("N", "shaping", "B"))
+    n2, a, c = beta
+    if not (n2 > 0 and c >= 0):
+        return None
+    first = n2 / t[0] + a / t[0] ** 2 + c * B_FLOOR ** 2
+    if n2 / t[0] < JOINT_N_SHARE * first or abs(a) / t[0] ** 2 > JOINT_TAIL * n2 / t[0]:
+        return None
+    sd2 = math.sqrt(max(cov[0, 0], 0.0))
+    return (math.sqrt(n2), (math.sqrt(max(n2 - z * sd2, 0.0)), math.sqrt(n2 + z * sd2)),
+            (float(t[0]), float(t[-1])))
+
+
 #: Share of σ̂² the rise above the floor must have at a τ for it to read K there.
 K_SHARE = 0.5
 
@@ -386,6 +443,36 @@ def k_readoff(taus, dev, edf, floor2: float = 0.0, n2: float = 0.0, z: float = 1
     level = float(np.sum(w * ln_k) / w.sum())
     se = math.sqrt(float(w @ np.minimum(var[:, None], var[None, :]) @ w)) / float(w.sum())
     return math.exp(level), (math.exp(level - z * se), math.exp(level + z * se)), t
+
+
+def _rise(log_t, log_s, v, a, last, z):
+    """The point b in a + MIN_STEPS … last to which the curve rises from point a
+    most clearly (largest end-to-end slope over its standard error), when that
+    slope is positive beyond z standard errors; else None."""
+    best, best_t = None, 0.0
+    for b in range(a + MIN_STEPS, last + 1):
+        s_end, se_end = _end_slope(log_t, log_s, v, a, b)
+        if s_end - z * se_end > 0 and s_end / se_end > best_t:
+            best, best_t = b, s_end / se_end
+    return best
+
+
+def _flat_around(log_t, log_s, v, flat, i, z, tol):
+    """The floor's points around the minimum i: the run of flat steps through i,
+    or, when that run's end-to-end slope does not resolve 0 (it reaches into a
+    rise whose last points have a wide interval), the widest part of it around
+    i that does. (None, None) when no part does."""
+    a, b = i, i
+    while a > 0 and flat[a - 1]:
+        a -= 1
+    while b < flat.size - 1 and flat[b]:
+        b += 1
+    parts = sorted(((aa, bb) for aa in range(a, i + 1) for bb in range(i, b + 1)),
+                   key=lambda p: (p[0] - p[1], p[0]))
+    for aa, bb in parts:
+        if _resolved_flat(log_t, log_s, v, aa, bb, z, tol):
+            return aa, bb
+    return None, None
 
 
 def _resolved_flat(log_t, log_s, v, a, b, z, tol) -> bool:

@@ -323,17 +323,14 @@ def rec_array(sh, hold=1):
 
 
 def rec_medians(y, rate):
-    """Medians over the channels where a term is identified. No term is ever 0; one
-    not identified has its reason in notes. N is identified on every channel; B and
-    K, read off the last octaves of a 2.9 h record, on 7 or 8 of 8 (docs/allan.md's
-    side-by-side table counts them per row)."""
+    """Medians over the channels. No term is ever 0, and N, B and K, all present,
+    are identified on every channel (with an interval and a τ-range)."""
     cs = [noise.slope_coefficients(allan.oadev(y[:, c], rate)) for c in range(y.shape[1])]
     for k in "NBK":
         vals = [getattr(c, k) for c in cs]
-        assert all(v > 0 or (math.isnan(v) and c.notes.get(k)) for v, c in zip(vals, cs)), (k, vals)
-        seen = sum(math.isfinite(v) for v in vals)
-        assert seen == len(cs) if k == "N" else seen >= len(cs) - 1, (k, [c.notes.get(k) for c in cs])
-    return {k: float(np.nanmedian([getattr(c, k) for c in cs])) for k in "NBK"}
+        assert all(math.isfinite(v) and v > 0 for v in vals), (k, [c.notes.get(k) for c in cs])
+        assert all(k in c.interval and k in c.tau_range for c in cs), k
+    return {k: float(np.median([getattr(c, k) for c in cs])) for k in "NBK"}
 
 
 def assert_recovered(m, n_true):
@@ -342,19 +339,13 @@ def assert_recovered(m, n_true):
     assert abs(got[0] - 1) < 0.10 and abs(got[1] - 1) < 0.25 and abs(got[2] - 1) < 0.30, got
 
 
-#: Settings whose low-pass is slow for its ODR (bandwidth ≤ ODR/4 at the ODR): at
-#: these N, B and K the −½ region is squeezed between the roll-off and the floor
-#: (local slope no steeper than −0.43 over two octaves), so N is not identified on
-#: some or all channels (docs/allan.md's side-by-side table: 5/8, 0/8, 0/8).
-SLOW_FILTERS = {("LSM6DSO", 52.0, 2), ("BMI088-gyro", 100.0, 0x05), ("L3GD20H", 100.0, None)}
 #: The default suite runs one setting that filters at its ODR (the cheapest to
-#: make); all ten are a soak run (-m soak): the MPU-6050's filter runs at 1 kHz,
-#: 10^7 input samples per channel, ~15 s of CPU each on a quiet core.
-DEFAULT_REC = ("BMI088-gyro", 100.0, 0x07)
+#: make; a slow low-pass, with no −½ run, is test_a_slow_lowpass_…); all ten are
+#: a soak run (-m soak): the MPU-6050's filter runs at 1 kHz, 10^7 input samples
+#: per channel, ~15 s of CPU each on a quiet core.
+DEFAULT_REC = {("BMI088-gyro", 100.0, 0x07)}
 REC_SETTINGS = [pytest.param(p, o, c, id=f"{p.part}-{o:g}-{c}", marks=(
-    () if (p.part, o, c) == DEFAULT_REC else (pytest.mark.soak,)) + (
-    (pytest.mark.xfail(strict=True, reason="−½ region squeezed by a slow low-pass"),)
-    if (p.part, o, c) in SLOW_FILTERS else ())) for p, o, c in SETTINGS]
+    () if (p.part, o, c) in DEFAULT_REC else (pytest.mark.soak,))) for p, o, c in SETTINGS]
 
 
 @pytest.mark.parametrize("part,odr,code", REC_SETTINGS)
@@ -385,6 +376,35 @@ def test_region_readoff_recovers_n_b_k_on_realistic_static():
                                sc.shaping.decimation)) / SH_N * REC_N
     n_out = math.sqrt(n_out ** 2 + sc.shaping.lsb ** 2 / 12.0 / sc.shaping.odr_hz)
     assert_recovered(rec_medians(y, sc.sample_rate), n_out)
+
+
+def test_a_slow_lowpass_has_no_half_slope_run_and_n_comes_from_the_joint_fit():
+    """BMI088 12 Hz at 100 Hz (as LSM6DSO 13 Hz at 52 Hz, L3GD20H 12.5 Hz at 100 Hz):
+    between the roll-off and the floor the local slope gets no steeper than −0.45,
+    so no −½ run exists; N comes from N²/τ + a/τ² + floor fitted after the roll-off
+    (noise.n_joint). On a floor that stays flat down to 0.01 s (flicker-like, as a
+    real part's) it is the output's N within 2 %; with the emulator's default floor
+    (its fastest Gauss–Markov process at 1 s, so the floor falls below 1 s) it
+    reads ~5 % low, still within 10 %."""
+    sh = chips.BMI088_GYRO.output_shaping(100.0, 0x05, range_dps=250)
+    n_out = sh.output_arw(REC_N)
+    from hil.shaping import shaped_static
+
+    for bi_tau, limit in (((0.01, 1e4), 0.02), ((1.0, 1e4), 0.10)):
+        y, rate = shaped_static(sh, REC_S, 2, arw=REC_N, bias_instability=REC_B, rrw=REC_K,
+                                seed=7, bi_tau=bi_tau)
+        for c in range(y.shape[1]):
+            res = allan.oadev(y[:, c], rate)
+            _, _, slope, _ = noise.local_slopes(res)
+            assert slope[:12].min() > -0.45, slope
+            co = noise.slope_coefficients(res)
+            lo, hi = co.interval["N"]
+            t0, t1 = co.tau_range["N"]
+            # starts after the roll-off (≥ 6 time constants of the 12 Hz low-pass,
+            # slope already below −0.3 there), ends at the floor's minimum
+            assert t0 >= 6.0 / (2 * math.pi * sh.bandwidth_hz) and t1 == co.tau_B
+            assert slope[int(np.searchsorted(res.taus, t0))] < -0.3
+            assert lo < co.N < hi and rel(co.N, n_out) < limit, (bi_tau, co.N / n_out)
 
 
 def ieee952_k_readoff(taus, dev, n_phase, n_si, tau_end):
