@@ -189,7 +189,7 @@ class SerialConfig:
     def make_decoder(self, *, synced: bool = False):
         """A fresh protocol decoder for this stream (unsynchronised by default)."""
         if self.mode == "csv":
-            return CsvLineDecoder(self.channels, synced=synced)
+            return CsvLineDecoder(self.channels, synced=synced, period_us=self.period_us)
         return FrameDecoder(self.channels, self.fmt, self.max_rows, synced=synced)
 
     def warm_up(self) -> None:

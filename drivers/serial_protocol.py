@@ -502,6 +502,10 @@ class CsvCounters(_Counters):
     seq_gaps: int = 0
     frames_lost: int = 0  # lines missing by sequence number
     seq_resets: int = 0
+    #: lines dropped because their seq disagrees with their device time: seq says "a
+    #: gap" or "a restart" where t_us says "the next line" (a corrupted seq digit);
+    #: counted in bad_lines too, and the line as lost at the next good one
+    bad_seq: int = 0
 
 
 _DEC_FIELDS = [f.name for f in fields(DecoderCounters)]
@@ -510,9 +514,11 @@ _CSV_FIELDS = [f.name for f in fields(CsvCounters)]
 (_C_BYTES, _C_OK, _C_ROWS, _C_CRC, _C_COBS, _C_LEN, _C_OVER, _C_MAL, _C_MIS, _C_RESYNC,
  _C_SKIP, _C_GAPS, _C_LOST, _C_RESET) = range(len(_DEC_FIELDS))
 (_V_BYTES, _V_OK, _V_BAD, _V_LONG, _V_HDR, _V_HMIS, _V_COMMENT, _V_RESYNC, _V_SKIP,
- _V_GAPS, _V_LOST, _V_RESET) = range(len(_CSV_FIELDS))
+ _V_GAPS, _V_LOST, _V_RESET, _V_BAD_SEQ) = range(len(_CSV_FIELDS))
 # decoder state slots: carry length, discarding (oversize/unsynced), synced, have_last, last_seq
 _S_CARRY, _S_DISCARD, _S_SYNCED, _S_HAVE, _S_LAST = range(5)
+# CSV only: t_us of the last accepted line, the line period in ns (0: unknown, no check)
+_S_LAST_T, _S_PERIOD_NS = 5, 6
 
 
 # --------------------------------------------------------------------------- frame kernels
@@ -895,6 +901,15 @@ def _csv_line(buf, start, stop, channels, state, counters, hdr, o_seq, o_t, o_lo
         c += 1
     if ok and j != stop:  # too many fields or trailing characters
         ok = False
+    if ok and state[_S_HAVE] != 0 and state[_S_PERIOD_NS] > 0 and ((seq - state[_S_LAST]) & 0xFFFFFFFF) != 1:
+        # seq says a gap or a restart: a real one moves t_us by the lines lost, or starts a
+        # new device clock; t_us one period on from the last line says this is the next
+        # line and its seq is corrupt (no checksum: a flipped digit)
+        p = state[_S_PERIOD_NS]
+        dt = ((t - state[_S_LAST_T]) & 0xFFFFFFFF) * 1000
+        if 2 * dt > p and 2 * dt < 3 * p:
+            counters[_V_BAD_SEQ] += 1
+            ok = False
     if not ok:
         counters[_V_BAD] += 1
         counters[_V_RESYNC] += 1
@@ -903,6 +918,7 @@ def _csv_line(buf, start, stop, channels, state, counters, hdr, o_seq, o_t, o_lo
     o_seq[nr] = seq
     o_t[nr] = t
     o_lost[nr] = _seq_step(seq, state, counters, _V_GAPS, _V_LOST, _V_RESET)
+    state[_S_LAST_T] = t
     counters[_V_OK] += 1
     return nr + 1
 
@@ -985,10 +1001,17 @@ class CsvLineDecoder:
     :class:`DecodedBatch` (samples are int32). A header line
     ``seq,t_us,<names>`` sets :attr:`channel_names`. ``max_line`` bounds the
     bytes held for a line (default: the longest valid data line).
+
+    ``period_us``: the line period (1e6 / rate). When given, a line whose ``seq``
+    is not the last one's + 1 while its ``t_us`` is one period (± half) after the
+    last line's is a corrupt line (``bad_seq``, a bad line), not a gap and then a
+    restart: the lines have no checksum, and a flipped ``seq`` digit would else be
+    counted as a gap worth the digit. Real gaps move ``t_us`` on by the lines lost,
+    and a restarted device starts a new clock, so both are still counted.
     """
 
     def __init__(self, channels: int, *, max_line: int | None = None,
-                 synced: bool = True) -> None:
+                 synced: bool = True, period_us: float = 0.0) -> None:
         if not isinstance(channels, (int, np.integer)) or not 1 <= channels <= 0xFFFF:
             raise BadInput(f"CSV stream: channels must be 1..65535, got {channels!r}")
         self.channels = int(channels)
@@ -997,13 +1020,15 @@ class CsvLineDecoder:
         self.channel_names: tuple[str, ...] | None = None
         self._carry = np.empty(self.max_line + 1, dtype=np.uint8)
         self._hdr = np.zeros(self.max_line + 2, dtype=np.int64)
-        self._state = np.zeros(5, dtype=np.int64)
+        self._state = np.zeros(7, dtype=np.int64)
         self._counters = np.zeros(len(_CSV_FIELDS), dtype=np.int64)
+        self.period_ns = int(round(float(period_us) * 1000.0)) if period_us and period_us > 0 else 0
         self.reset(synced=synced)
 
     def reset(self, *, synced: bool = False) -> None:
         """Forget a partial line and the last sequence number (after a reopen)."""
         self._state[:] = 0
+        self._state[_S_PERIOD_NS] = self.period_ns
         self._state[_S_SYNCED] = 1 if synced else 0
         self._state[_S_DISCARD] = 0 if synced else 1
         if not synced:
