@@ -111,3 +111,43 @@ def test_real_gaps_and_a_real_restart_are_still_counted_exactly():
     assert (k.seq_gaps, k.frames_lost) == (3, 7) and 45 <= restart_rows <= 55
     assert seq.size == idx.size - 1
     assert np.array_equal(raw[:, 0], np.delete(seqs[idx], np.flatnonzero(idx == 1200)) % 1000)
+
+
+def test_bit_flips_through_the_emulated_device_are_counted_line_for_line():
+    """240 single-bit flips in CSV lines served on a pty and read with pyserial: every line the
+    device made between the first and the last one logged is either logged or counted lost,
+    and no flip is taken for a device restart."""
+    import time
+
+    from drivers.config import EmulationConf
+    from drivers.emulated_serial import EmulatedSerialDevice
+    from drivers.serial import SerialSource
+
+    cfg = SerialConfig.from_dict({"name": "s", "port": "unused", "mode": "csv", "format": "int32", "rows": 1,
+                                  "channels": 8, "rate": 2000.0, "scale": 1e-8, "units": "z"}, "t: [[serial]][0]")
+    cfg.warm_up()
+    emu = EmulationConf.from_dict({"scenario": "seed", "seed": 6, "errors": {"sigma": 0.0002},
+                                   "faults": [{"kind": "bitflip", "start": 1.2, "duration": 1.6, "rate": 150,
+                                               "bits": 1}]}, "t: [emulation]")
+    dev = EmulatedSerialDevice(cfg, emu, keep_samples=True)
+    rows = 0
+    with dev:
+        src = SerialSource(cfg, port=dev.path)
+        try:
+            t0 = time.monotonic_ns()
+            while time.monotonic_ns() - t0 < 5e9:
+                time.sleep(0.01)
+                got, _ = src.poll(time.monotonic_ns() - t0)
+                rows += sum(b.n for b in got)
+        finally:
+            src.close()
+    c = src.counters
+    led = dev.ledger.arrays()
+    first = int(np.flatnonzero(led["seq"] == src.stream.first_frame[0])[0])
+    last = int(np.flatnonzero(led["seq"] == src.stream._last_seq)[-1])
+    print(f"bit flips {dev.counters['bitflip']}: lines {last - first + 1}, logged {rows}, lost {c['rows_lost']} "
+          f"(bad lines {c['bad_lines']}, of them bad seq {c['bad_seq']}), early {c['rows_early']}, "
+          f"restarts {c['seq_resets']}")
+    assert dev.counters["bitflip"] >= 200
+    assert last - first + 1 == rows + c["rows_lost"] + c["rows_early"]
+    assert c["seq_resets"] == 0 and c["frames_lost"] == c["rows_lost"]
