@@ -35,7 +35,7 @@ import numba
 import numpy as np
 
 from hil.block import SampleBlock, Status
-from hil.cdr import SAMPLE_BLOCK_TYPE, decode_sample_block, encode_sample_block
+from hil.cdr import SAMPLE_BLOCK_TYPE, SampleDecoder, encode_sample_block
 from hil.errors import BadInput
 from hil.log import sample_topic
 from hil.mcap import Channel
@@ -522,8 +522,9 @@ class ImuBagReader:
 
     def stored_blocks(self, array: str | None = None, t0: int | None = None, t1: int | None = None):
         topics = None if array is None else [sample_topic(array)]
+        samples = SampleDecoder()
         for m in self.messages(topics, t0, t1):
-            yield decode_sample_block(m.data), m
+            yield samples.decode(m.data), m
 
     def decode(self, fn, m: RawMessage):
         return fn(m.data)
