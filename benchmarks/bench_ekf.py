@@ -141,7 +141,8 @@ def scaling(*fns, rounds: int = RUNS) -> list[dict]:
     res = []
     for r in rec:
         one, two = float(np.median(r["ones"])), float(np.median(r["twos"]))
-        res.append(dict(one=one, two=two, ratio=float(np.median(np.array(r["ones"]) / np.array(r["twos"]))),
+        res.append(dict(one=one, two=two, ones=r["ones"], twos=r["twos"], c1=r["c1"], c2=r["c2"],
+                        ratio=float(np.median(np.array(r["ones"]) / np.array(r["twos"]))),
                         pairs=" ".join(f"{x / y:.2f}" for x, y in zip(r["ones"], r["twos"])),
                         cpu=float(np.median(np.array(r["c2"]) / np.array(r["c1"])))))
     return res
@@ -272,8 +273,10 @@ def main() -> None:
         # latency-bound (a chain of square roots) and port-bound (12 multiply-add chains)
         spins = {f: int(c * t_serial / 2) for f, c in cal.items()}
         before = load()
+        # the former split runs on 2 threads only: its 1-thread run is the same code as the default's
         sc, old, sl, sf = scaling(lambda th: run_ekf_many(tk, zk, R, FS, threads=th, engine=engine),
-                                  lambda th: run_ekf_many(tk, zk, R, FS, threads=th, engine=engine, block=4096),
+                                  lambda th: th == 2 and run_ekf_many(tk, zk, R, FS, threads=2, engine=engine,
+                                                                      block=4096),
                                   lambda th: spin_threads(spin, spins[spin], th),
                                   lambda th: spin_threads(spin_fma, spins[spin_fma], th), rounds=PAIRS)
         print(f"{k} independent 20 kHz streams of {secs} s, engine {engine} (medians of {PAIRS} pairs, 1 and 2 "
@@ -281,8 +284,10 @@ def main() -> None:
               f"2 threads {sc['two']:.3f} s  ->  scaling {sc['ratio']:.2f}x on 2 cores, the median of the pairs "
               f"({sc['pairs']}; {k * secs / sc['two']:.1f}x real time for the {k} streams together); "
               f"CPU time of the process, 2 threads / 1 thread: {sc['cpu']:.2f}")
-        print(f"    the former split, pieces of 4096 samples: scaling {old['ratio']:.2f}x (pairs {old['pairs']}), "
-              f"CPU 2 threads / 1 thread (whole series) {old['cpu']:.2f}")
+        o_pairs = np.array(sc["ones"]) / np.array(old["twos"])  # against the same round's 1-thread run
+        print(f"    the former split, pieces of 4096 samples, against the same rounds' 1-thread runs: scaling "
+              f"{np.median(o_pairs):.2f}x (pairs {' '.join(f'{v:.2f}' for v in o_pairs)}), CPU 2 threads / "
+              f"1 thread {np.median(np.array(old['c2']) / np.array(sc['c1'])):.2f}")
         print(f"    the machine at the same moments, two threads of pure arithmetic of that length: latency-bound "
               f"{sl['ratio']:.2f}x (pairs {sl['pairs']}; CPU 2 / 1: {sl['cpu']:.2f}), port-bound {sf['ratio']:.2f}x "
               f"(pairs {sf['pairs']}; CPU 2 / 1: {sf['cpu']:.2f}); the EKF gets {sc['ratio'] / sl['ratio']:.0%} "
