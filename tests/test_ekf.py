@@ -240,6 +240,17 @@ def test_many_filters_are_cut_into_the_fewest_even_pieces(monkeypatch):
     for k in range(3):  # halves give the bits of whole series
         assert np.array_equal(three[k].omega_x6, out[k].omega_x6)
         assert np.array_equal(three[k].var_x8, out[k].var_x8)
+    # t_ns [F, n], R [F, n] and read-only inputs: the same bits; the caller's arrays are not written
+    t2 = np.broadcast_to(t_ns, (3, t_ns.size))  # read-only view
+    R2 = np.full((3, t_ns.size), SIGMA**2)
+    R2[1, 500:] *= 4.0
+    z3 = z[:3].copy()
+    z3.setflags(write=False)
+    full = run_ekf_many(t2, z3, R2, FS, threads=2)
+    assert np.array_equal(full[0].omega_x6, out[0].omega_x6) and np.array_equal(full[2].nis, out[2].nis)
+    assert np.array_equal(full[1].omega_x6, run_ekf(t_ns, z[1], R2[1], FS).omega_x6)
+    assert not np.array_equal(full[1].omega_x6, out[1].omega_x6)
+    assert np.all(R2[1, 500:] == 4.0 * SIGMA**2) and np.array_equal(z3, z[:3])
 
 
 def test_block_by_block_is_bit_identical():
