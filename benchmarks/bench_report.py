@@ -136,12 +136,14 @@ def cores(where: str | None, repeat: int) -> None:
                            stdout=subprocess.DEVNULL)
             os.replace(part, log)
 
-        def run(workers: int, out: str) -> tuple[float, float]:
-            t0, c0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
+        def run(workers: int, out: str) -> tuple[float, float, float]:
+            """Wall time, CPU of this process, CPU of the pool's processes (ended at its close)."""
+            t0, p0, c0 = time.perf_counter(), time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
             cli.cli.main(args=["report", str(log), "-o", str(Path(d) / out), "--force", "--workers", str(workers),
                                "--json"], standalone_mode=False)
             c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            return time.perf_counter() - t0, (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
+            return (time.perf_counter() - t0, time.process_time() - p0,
+                    (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime))
 
         import contextlib
         import io
@@ -149,12 +151,14 @@ def cores(where: str | None, repeat: int) -> None:
         with contextlib.redirect_stdout(io.StringIO()):
             run(1, "warm")   # kernels loaded, matplotlib imported: the timings are the report itself
             walls = {1: [], 2: []}
+            own_cpu = {1: [], 2: []}
             pool_cpu = []
             loads = []
             for _ in range(repeat):
                 for w in (1, 2):
-                    wall, child = run(w, f"w{w}")
+                    wall, own, child = run(w, f"w{w}")
                     walls[w].append(wall)
+                    own_cpu[w].append(own)
                     if w == 2:
                         pool_cpu.append(child)
                     loads.append(os.getloadavg()[0])
@@ -171,6 +175,10 @@ def cores(where: str | None, repeat: int) -> None:
           f"pool processes {statistics.median(pool_cpu):.2f} s CPU")
     print(f"two cores / one: {one / two:.2f}x faster (target >= 1.7); report.json equal: {docs[0] == docs[1]}; "
           f"load average {min(loads):.1f}-{max(loads):.1f} over the runs")
+    # CPU seconds do not depend on the load: they say what the split costs, not the speed
+    c1, c2p, c2w = (statistics.median(x) for x in (own_cpu[1], own_cpu[2], pool_cpu))
+    print(f"CPU: --workers 1 {c1:.2f} s; --workers 2 {c2p:.2f} s in this process + {c2w:.2f} s in the pool = "
+          f"{c2p + c2w:.2f} s ({(c2p + c2w) / c1:.2f}x the work of one process)")
 
 
 def main() -> None:

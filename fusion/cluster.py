@@ -76,6 +76,17 @@ class SerialMap:
         return out
 
 
+def _in_order(futures: list, as_completed, done) -> list:
+    """The futures' results in their order, waited for as they complete."""
+    where = {id(f): i for i, f in enumerate(futures)}
+    out: list = [None] * len(futures)
+    for f in as_completed(futures):
+        out[where[id(f)]] = f.result()
+        if done is not None:
+            done()
+    return out
+
+
 class _PoolMap:
     serial = False
 
@@ -85,13 +96,7 @@ class _PoolMap:
     def map(self, fn, jobs, done=None) -> list:
         from concurrent.futures import as_completed
 
-        futures = {self.pool.submit(fn, job): i for i, job in enumerate(jobs)}
-        out: list = [None] * len(futures)
-        for f in as_completed(futures):
-            out[futures[f]] = f.result()
-            if done is not None:
-                done()
-        return out
+        return _in_order([self.pool.submit(fn, job) for job in jobs], as_completed, done)
 
 
 class _DaskMap:
@@ -103,14 +108,7 @@ class _DaskMap:
     def map(self, fn, jobs, done=None) -> list:
         from distributed import as_completed
 
-        futures = self.client.map(fn, list(jobs), pure=False)
-        where = {f.key: i for i, f in enumerate(futures)}
-        out: list = [None] * len(futures)
-        for f in as_completed(futures):
-            out[where[f.key]] = f.result()
-            if done is not None:
-                done()
-        return out
+        return _in_order(self.client.map(fn, list(jobs), pure=False), as_completed, done)
 
 
 @contextmanager
