@@ -225,10 +225,13 @@ def slope_coefficients(res: AllanResult, tol: float = SLOPE_TOL, z: float = 1.0)
 
     - Q, N, R: a line of the nominal slope fitted (weights edf) over the
       region, read at τ = √3, 1, √2 s (N with the 1/τ² decay of shaping, _gls).
+      N without a −½ region: n_joint (N, the shaping's tail and the floor
+      fitted after the roll-off).
     - K: the +½ line at τ = 3 s with the floor's share taken out (k_readoff),
       from the minimum on.
     - B: σ_min / 0.6643 at the minimum of the curve, when the minimum is interior
-      and a step next to it is flat (slope 0 within z·se + tol).
+      and a resolved flat region surrounds it (_flat_around); a last, low-edf τ
+      below a floor the curve has risen from does not count as the minimum.
 
     Each term has a 68 % interval (``interval``), the τ-range used
     (``tau_range``), or NaN and a reason (``notes``). Short-τ shaping (filter

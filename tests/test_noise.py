@@ -407,6 +407,33 @@ def test_a_slow_lowpass_has_no_half_slope_run_and_n_comes_from_the_joint_fit():
             assert lo < co.N < hi and rel(co.N, n_out) < limit, (bi_tau, co.N / n_out)
 
 
+@functools.lru_cache(maxsize=1)
+def white_2_9h():
+    """An octave-grid OADEV of 2.9 h at 100 Hz (its τ and edf)."""
+    return allan.oadev(np.random.default_rng(1).standard_normal(1 << 20), 100.0)
+
+
+@pytest.mark.parametrize("k_dph", [250.0, 150.0])
+def test_a_last_tau_below_the_floor_hides_neither_b_nor_k(k_dph):
+    """The longest τ of an octave grid has edf ≈ 2: on a 2.9 h record it may fall
+    below a floor the curve has already risen from (one channel of 8 in the MPU-6050
+    and 2×-hold rows did). The exact N + B + K curve with the edf of such a record
+    and its last point put at 0.9 × the floor: B is still σ_min/0.6643 at the
+    interior minimum, and K is read on the rise before the last point."""
+    import dataclasses
+
+    k = noise.from_deg_per_hour_sqrt_hour(k_dph)
+    res = white_2_9h()
+    t = res.taus
+    dev = np.sqrt(REC_N ** 2 / t + (noise.B_FLOOR * REC_B) ** 2 + k ** 2 * t / 3.0)
+    dev[-1] = 0.9 * dev.min()
+    c = noise.slope_coefficients(dataclasses.replace(res, dev=dev))
+    i = int(np.argmin(dev[:-1]))
+    assert c.B == pytest.approx(dev[i] / noise.B_FLOOR, rel=1e-12) and c.tau_B == t[i] < t[-2]
+    assert rel(c.K, k) < 0.05 and c.tau_range["K"][1] < t[-1], (c.K / k, c.tau_range)
+    assert "B" in c.interval and "K" in c.interval
+
+
 def ieee952_k_readoff(taus, dev, n_phase, n_si, tau_end):
     """K by the read-off of docs/allan.md ("Reading K"), written here on allantools'
     OADEV: the floor σ_min² less N²/τ_min; from the minimum to ``tau_end``, the points
