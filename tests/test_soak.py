@@ -90,11 +90,13 @@ def test_soak_real_time_i2c_recording(tmp_path):
                 backwards += int(last is not None and t[0] <= last) + int((t[1:] <= t[:-1]).sum())
                 last = int(t[-1])
     growth = (max(w["rss"]) - w["rss"][0]) if w["rss"] else 0
+    tenths = [w["rss"][i * (len(w["rss"]) - 1) // 10] / 2**20 for i in range(11)]
     print(f"soak {SOAK_S:g} s: {arr['rows']} rows, RSS {w['rss'][0] / 2**20:.1f} MB after "
-          f"{settle:g} s, growth {growth / 2**20:.2f} MB (max {max(w['rss']) / 2**20:.1f} MB), "
+          f"{settle:g} s, growth {growth / 2**20:.2f} MB (max {max(w['rss']) / 2**20:.1f} MB, "
+          f"at each tenth of the rest: {' '.join(f'{x:.1f}' for x in tenths)} MB), "
           f"drops {arr['drops']}, missing chip-samples {lost['missing']}, gaps {lost['gaps']}, "
           f"non-monotonic {arr['non_monotonic']} (backwards {backwards}), "
-          f"max flush stall {w['max_stall_s']:.2f} s")
+          f"max flush stall {w['max_stall_s']:.2f} s; load average {os.getloadavg()[0]:.1f}")
     assert growth <= 10 * 2**20
     assert arr["drops"] == 0 and lost["missing"] == 0 and lost["gaps"] == 0
     assert arr["non_monotonic"] == 0 and backwards == 0
