@@ -953,15 +953,23 @@ class StreamingAllan:
             raise BadInput(f"record too short for any τ: {self._total} samples at "
                            f"{self.rate:g} Hz")
         long_k = np.flatnonzero(keep & (np.arange(self.m.size) >= self._n_ring))
-        if long_k.size:
+        if long_k.size and self._mask >= 0:  # after drop_ring the long sums are already in
             self._long_sums(long_k)
         return _result("oadev", self.rate, self.m[keep], ns[keep], self._sums[keep],
                        self._total, self.ci, self.noise, self.edf, z_of_m or self.block_sums, alphas)
 
     def drop_ring(self) -> None:
-        """Free the ring of recent samples after the last update (``result`` does not
-        need it), so a finished accumulator is small to keep or send; a later update
-        is refused."""
+        """Finish after the last update: the sums of the τ above the ring are taken
+        from the spilled phase now and the spill file and the ring are freed, so the
+        accumulator is small to keep, picklable to send to another process, and
+        ``result`` still gives the whole deviation; a later update is refused."""
+        if self._mask < 0:
+            return
+        keep = terms("oadev", self._total, self.m) >= 2
+        long_k = np.flatnonzero(keep & (np.arange(self.m.size) >= self._n_ring))
+        if long_k.size:
+            self._long_sums(long_k)
+        self.close()
         self._ring = np.zeros(0)
         self._mask = -1
 

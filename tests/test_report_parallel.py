@@ -142,6 +142,29 @@ def test_parts_in_any_split_assemble_to_the_bits_of_the_whole_report(n_tasks):
     assert [s["kind"] for s in whole["series"]].count("fused") == 2 and whole["rows_without_reference"] > 0
 
 
+def test_parts_whose_subsets_spill_to_disk_travel_to_another_process_and_assemble_alike():
+    """Subset accumulators keep their long τ in a spill file once 100 s of rows
+    exceed the ring (here 400 Hz × 140,000 rows); a part is pickled to reach the
+    parent, after its task has closed its accumulators."""
+    import pickle
+
+    from fusion.report import RING_M
+
+    settings = dict(SETTINGS, rate=400.0, total_rows=140_000)
+    assert 1 << int(math.log2(100 * settings["rate"])) > RING_M  # the subsets do spill
+    blocks = _blocks(rows=140_000, block=4096)
+    whole = build_report(iter(blocks), progress=False, **settings)
+    meta = {k: settings[k] for k in ("array", "channels", "rate", "total_rows", "has_reference", "settle_ns",
+                                     "fused_method", "fused_axes", "draws")}
+    empty = axis_builders(**meta, parts={})
+    plans = {axis: b.plan for axis, (_i, b) in empty.items()}
+    tasks = plan_tasks({"x": 5, "z": 5}, plans, ["x", "z"], 2)
+    results = [pickle.loads(pickle.dumps(build_report(iter(blocks), parts=parts, progress=False, **settings)))
+               for parts in tasks]
+    parts = {axis: [r[axis] for r in results if axis in r] for axis in ("x", "z")}
+    _same(assemble_report(empty, parts, "x.mcap", method="slope"), whole)
+
+
 def test_plan_tasks_deals_every_series_once_and_balances_the_cost():
     plan = subset_plan(64, 3)
     tasks = plan_tasks({"z": 64}, {"z": plan}, ["z"], 2)
