@@ -627,6 +627,32 @@ def _draw(job) -> str:
     return globals()[name](report, path)
 
 
+def _draw_png(job) -> bytes:
+    """One of the report's plots drawn wherever this runs (a pool process, a Dask
+    worker on another host): the PNG's bytes, for the caller to write at its path."""
+    import os
+    import tempfile
+
+    name, report, _path = job
+    fd, tmp = tempfile.mkstemp(suffix=".png", prefix="hil-plot-")
+    os.close(fd)
+    try:
+        globals()[name](report, tmp)
+        with open(tmp, "rb") as f:
+            return f.read()
+    finally:
+        os.unlink(tmp)
+
+
+def _write_png(path: str, data: bytes) -> str:
+    from hil.paths import writing
+
+    with writing(path):
+        with open(path, "wb") as f:
+            f.write(data)
+    return path
+
+
 def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | None = None, tasks=None) -> dict:
     """report.json, report.html (self-contained), coefficients.csv, allan.csv, improvement.csv,
     allan.png, improvement.png, timeseries.png and the Kalibr imu.yaml files (fusion.kalibr;
@@ -640,7 +666,10 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | No
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(fn, report, str(out / name)) for name, fn in _PLOTS.values()]
-    drawn = list(map(_draw, jobs)) if tasks is None or tasks.workers < 2 else tasks.map(_draw, jobs)
+    if tasks is None or tasks.workers < 2:
+        drawn = list(map(_draw, jobs))
+    else:  # drawn side by side; written here, so the plots land beside the other files
+        drawn = [_write_png(path, png) for (_fn, _r, path), png in zip(jobs, tasks.map(_draw_png, jobs))]
     files = dict(zip(_PLOTS, drawn))
     method = report["coefficient_method"]
     rows = ["series,axis,kind,method," + ",".join(k for k, _ in _TABLE_KEYS) + ",mse"]
