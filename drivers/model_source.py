@@ -42,7 +42,7 @@ class _Group:
         self.keep_truth = keep_truth
         self._truth: list[Truth] = []
         self.min_batch = max(1, int(round(0.25 * odr)))
-        self.max_batch = 4 * self.min_batch  # 1 s of rows per truth-model call
+        self.max_batch = max(1, int(round(odr)))  # at most 1 s of rows per truth-model call
 
     @property
     def end(self) -> int:

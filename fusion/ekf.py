@@ -314,7 +314,7 @@ def run_ekf_many(t_ns: np.ndarray, z: np.ndarray, R: np.ndarray | float, sample_
                 R_rows[k] = np.full(n, R[k, 0])
         filters[k].filter_rows(t_rows[k][a:b], z[k, a:b], R_rows[k][a:b], rows[k][a:b], no_states)
         if b == n:
-            results[k] = output_from_rows(t_rows[k], rows[k], None)
+            results[k] = output_from_rows(t_rows[k].copy(), rows[k], None)  # its own t_ns, not the caller's
             rows[k] = R_rows[k] = None
 
     if nt == 1:
