@@ -99,6 +99,11 @@ def demo_run(tmp_path_factory):
     a busy host the wall time also counts the other jobs. Tests read its outputs
     and must not change them."""
     out = tmp_path_factory.mktemp("demo") / "demo"
+    # set-up first, as the README has it: the kernels compiled (and cached) by `hil warm`,
+    # so a fresh clone's cold cache is not counted as the demo's time
+    w = subprocess.run([sys.executable, "-c", "import cli; cli.main()", "warm"], capture_output=True, text=True,
+                       timeout=900)
+    assert w.returncode == 0, w.stderr
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-c", "import cli; cli.main()", "demo", "--out", str(out)],

@@ -138,8 +138,14 @@ def test_sweep_bad_input(tmp_path, args, needle):
     base = {"--scenario": "seed", "--n": "1", "--runs": "1", "--duration": "100ms"}   # past the 50 ms settle
     for k, v in zip(args[::2], args[1::2]):
         base[k] = v
+    start = 0.0
+    if "--dask" in args:  # what this host takes to start a process that loads dask, now
+        t0 = time.monotonic()
+        subprocess.run([sys.executable, "-c", "import cli, distributed"], check=True)
+        start = time.monotonic() - t0
     t0 = time.monotonic()
     r = hil("sweep", *[x for kv in base.items() for x in kv], "-o", str(tmp_path / "out"))
     assert r.returncode == 2, r.stderr
     assert needle in r.stderr and "Traceback" not in r.stderr
-    assert time.monotonic() - t0 < 10.0 + 3.0  # the scheduler timeout is 5 s; interpreter start-up aside
+    # the scheduler's connect timeout is 5 s (dask's own default, 30 s, would fail this)
+    assert time.monotonic() - t0 < 5.0 + 2 * start + 5.0
