@@ -224,7 +224,6 @@ import io
 import zlib
 
 import zstandard
-from mcap.data_stream import ReadDataStream
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
@@ -246,20 +245,25 @@ def _top_records(data: bytes) -> list[tuple[int, int, int]]:
 def _chunk_messages(data: bytes, off: int, length: int):
     """Messages of the chunk record at ``off`` (``length`` bytes in the original layout) when
     its uncompressed data matches its CRC, else None. Independent of the project: the zstd
-    library, zlib and mcap-python's own chunk parser; the chunk's size and time fields,
-    which the CRC does not cover, are not trusted."""
+    library, zlib and mcap-python's own record parser; the chunk's size, time and records
+    length fields, which the CRC does not cover, are not trusted: the compressed records are
+    the rest of the record in the original layout (MCAP spec, Chunk: start, end, uncompressed
+    size, CRC, compression string, then the records' length and bytes)."""
     if off + length > len(data):
         return None
+    body = data[off + 9:off + length]
     try:
-        c = Chunk.read(ReadDataStream(io.BytesIO(data[off + 9:off + length])))
-        if c.compression != "zstd":
+        (ucrc, n_comp) = struct.unpack_from("<II", body, 24)
+        if body[32:32 + n_comp] != b"zstd":
             return None
-        raw = zstandard.ZstdDecompressor().decompressobj().decompress(c.data)
+        records = body[32 + n_comp + 8:]
+        raw = zstandard.ZstdDecompressor().decompressobj().decompress(records)
     except Exception:
         return None
+    c = Chunk(compression="zstd", data=records, message_start_time=0, message_end_time=0,
+              uncompressed_crc=ucrc, uncompressed_size=len(raw))
     if zlib.crc32(raw) != c.uncompressed_crc:
         return None
-    c.uncompressed_size = len(raw)
     try:
         recs = breakup_chunk(c, validate_crc=True)
     except Exception:
@@ -320,10 +324,19 @@ def _mutants(orig: bytes, recs, n_trunc=104, n_flip=104, n_head=104, seed=12):
         m = bytearray(orig)
         m[pos] ^= 1 << int(rng.integers(8))
         yield f"head@{pos}", bytes(m)
+    # every byte of two chunks' headers, whatever this run's layout: opcode, length, times,
+    # size, CRC, compression string and records length (the random flips above land on a
+    # header field only when the layout happens to put one there)
+    chunks = [o for o, op, _ in recs if op == 0x06]
+    for o in (chunks[1], chunks[-2]):
+        for i in range(9 + 8 * 3 + 4 + 4 + 4 + 8):
+            m = bytearray(orig)
+            m[o + i] ^= 1 << (i % 8)
+            yield f"chunk-head@{o + i}", bytes(m)
 
 
 def test_mutants_keep_every_chunk_whose_crc_verifies(multichunk, tmp_path):
-    """312 mutants (truncations, random bit flips, flips in record headers) of a finalized
+    """418 mutants (truncations, random bit flips, flips in record and chunk headers) of a finalized
     multi-chunk log: recover keeps every message of every chunk whose data still matches its
     CRC, invents none, names every other chunk present as lost with its true message count
     when it reports one, and never reports an intact chunk's bytes as lost."""
@@ -373,7 +386,7 @@ def test_mutants_keep_every_chunk_whose_crc_verifies(multichunk, tmp_path):
         if not damaged and len(mutant) == len(orig) and name.startswith("flip"):
             worst.append(name)
     print(f"\n{n_cases} mutants: kept {rows_kept} of {rows_intact} rows of CRC-intact chunks")
-    assert n_cases >= 300
+    assert n_cases >= 400
     assert rows_kept == rows_intact
 
 
