@@ -311,24 +311,35 @@ def assemble_parts(builder: ReportBuilder, parts: list[dict], *, method: str = "
     }
 
 
-def _subset_alphas(idx: np.ndarray, s: _Series, sums: dict) -> np.ndarray:
+def stack_block_sums(sums: dict) -> dict:
+    """{m: float64[columns, blocks] | None} from the channels' block sums ``sums``
+    {column: {m: block sums | None}}: one array per τ, stacked once for every subset
+    (a subset's rows ``[idx]`` are the same values in the same layout as stacking its
+    channels' sums, so their mean has the same bits)."""
+    if not sums:
+        return {}
+    cols = range(len(sums))   # row i is column i
+    return {m: (None if sums[0][m] is None else np.stack([sums[c][m] for c in cols])) for m in sums[0]}
+
+
+def _subset_alphas(idx: np.ndarray, s: _Series, stacked: dict) -> np.ndarray:
     """Noise exponents per τ of a subset average, identified from the mean of its
-    channels' block sums ``sums`` {column: {m: block sums | None}}."""
+    channels' block sums (``stacked``: :func:`stack_block_sums`)."""
     from fusion.allan import carry_alphas, identify_noise
 
     ident = []
     for m in s.allan.taus_m():
         m = int(m)
-        if sums[0].get(m) is None:
+        if stacked.get(m) is None:
             ident.append(None)
             continue
-        ident.append(identify_noise(np.stack([sums[int(c)][m] for c in idx]).mean(axis=0)))
+        ident.append(identify_noise(stacked[m][idx].mean(axis=0)))
     return carry_alphas(ident)
 
 
 def _subset_rows(job) -> list:
     """(k, MSE, ARW) of subsets: job = ([(k, channel indices, accumulator)], the channels'
-    block sums, has_reference)."""
+    block sums stacked by :func:`stack_block_sums`, has_reference)."""
     from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
     subsets, sums, has_reference = job
@@ -351,6 +362,7 @@ def _improvement(plan, subsets, order, sums, has_reference, tasks=None) -> dict:
     into ``plan``) and the channels' block sums; ``tasks``: a fusion.cluster task map
     the subsets' noise identification and fits are spread over (in order: the same rows)."""
     jobs = [(plan[j][0], plan[j][1], s) for j, s in zip(order, subsets) if s.count]
+    sums = stack_block_sums(sums)   # one array per τ: stacked once, pickled as one buffer
     w = 1 if tasks is None else max(1, tasks.workers)
     # dealt out in turn (the cost grows with k), put back in order
     groups = [(jobs[g::w], sums, has_reference) for g in range(w)]

@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from fusion.report import ReportPart, assemble_report, axis_builders, build_report, subset_plan
+from fusion.report import (ReportPart, assemble_report, axis_builders, build_report, stack_block_sums,
+                           subset_plan)
 from fusion.report_tasks import LogSource, parallel_report, plan_tasks, run_task
 from hil.block import SampleBlock
 from hil.errors import BadInput
@@ -140,6 +141,25 @@ def test_parts_in_any_split_assemble_to_the_bits_of_the_whole_report(n_tasks):
     parts = {axis: [r[axis] for r in results if axis in r] for axis in ("x", "z")}
     _same(assemble_report(empty, parts, "x.mcap", method="slope"), whole)
     assert [s["kind"] for s in whole["series"]].count("fused") == 2 and whole["rows_without_reference"] > 0
+
+
+def test_block_sums_stacked_once_give_each_subset_the_bits_of_stacking_its_own_channels():
+    """The subsets' noise identification reads the mean of their channels' block sums;
+    stacking every channel once must give each subset's rows the same mean, bit for bit,
+    as stacking that subset's channels (what each subset did before)."""
+    blocks = _blocks()
+    part = build_report(iter(blocks), parts={"x": ReportPart.whole(5, 0)}, progress=False, **SETTINGS)["x"]
+    sums = part["block_sums"]
+    stacked = stack_block_sums(sums)
+    assert sorted(stacked) == sorted(sums[0]) and any(v is None for v in stacked.values())
+    for k, idx in subset_plan(5, 3):
+        for m, rows in stacked.items():
+            if rows is None:
+                assert sums[0][m] is None
+                continue
+            own = np.stack([sums[int(c)][m] for c in idx]).mean(axis=0)
+            assert own.tobytes() == rows[idx].mean(axis=0).tobytes(), (k, m)
+    assert stack_block_sums({}) == {}
 
 
 def test_parts_whose_subsets_spill_to_disk_travel_to_another_process_and_assemble_alike():
