@@ -63,26 +63,45 @@ def run(emu, bl, method: str, fdi) -> tuple[float, float]:
 def split(emu, bl, repeats: int) -> dict[str, float]:
     """Median CPU times of this thread (ms; on a shared machine the wall time also counts the
     waits for a core) of the monitors' parts: calibration, and per block the per-row consensus,
-    the whole kernel and the average alone."""
+    the whole kernel, the average alone, the one-pass sub-block statistics (docs/fdi.md §7) and
+    the streaming average's whole step without and with FDI."""
     f = Fuser("average", emu.channels, sample_rate=FS, units="z", fdi=True)
     for b in bl[:4]:
         f.process(b)  # released and calibrated
+    f_off = Fuser("average", emu.channels, sample_rate=FS, units="z", fdi=None)
+    for b in bl[:4]:
+        f_off.process(b)
     mon, avg = f.fdi, f.avg
-    from fusion.fdi_kernel import consensus
+    from fusion.fdi import subblock_rows
+    from fusion.fdi_kernel import consensus, subblock_sums
+
+    rows = subblock_rows(FS)
+    c = len(mon.channels)
+    offset = mon.reg[0] / mon.thresholds.inv_sigma  # each channel's offset against the consensus
+    acc_n, acc = np.zeros(c, np.int64), np.zeros((4, c))
+    out_n = np.zeros((BLOCK // rows + 2, c), np.int64)
+    out_s = np.zeros((4, out_n.shape[0], c))
 
     held = [avg.prepare(b.values, b.status) for b in bl[:4]]
     y0, v0 = np.concatenate([h[0] for h in held]), np.concatenate([h[1] for h in held])
     w = avg.var_window
-    out = {k: [] for k in ("calibrate", "consensus", "kernel", "average")}
+    out = {k: [] for k in ("calibrate", "consensus", "kernel", "average", "subblock", "fuse_off", "fuse_on")}
     prepared = [(avg.prepare(b.values, b.status), b) for b in bl[4:]]
     for _ in range(repeats):
         t0 = time.thread_time()
         mon.calibrate(y0[:w], v0[:w])
         out["calibrate"].append(time.thread_time() - t0)
-        for key in ("consensus", "kernel", "average"):
+        for key in ("consensus", "kernel", "average", "subblock", "fuse_off", "fuse_on"):
+            acc_n[:], acc[:2], acc[2], acc[3] = 0, 0.0, np.inf, -np.inf
+            row = 0
             t0 = time.thread_time()
             for (y, v), b in prepared:
-                if key == "consensus":
+                if key == "subblock":
+                    subblock_sums(y, v, offset, row, rows, acc_n, acc, out_n, out_s)
+                    row += y.shape[0]
+                elif key in ("fuse_off", "fuse_on"):
+                    (f_off if key == "fuse_off" else f).process(b)
+                elif key == "consensus":
                     consensus(y, v, mon.gidx, mon.gstart)
                 elif key == "kernel":
                     mon.process(y, v, np.zeros_like(v), b.t_ns)
@@ -119,6 +138,13 @@ def main() -> None:
     print(f"  monitors (CPU time): calibration {p['calibrate']:.1f} ms once; per block of {BLOCK} rows the kernel "
           f"{p['kernel']:.2f} ms, of which the per-row median {p['consensus']:.2f} ms, the tests "
           f"{p['kernel'] - p['consensus']:.2f} ms; the average alone {p['average']:.2f} ms")
+    rest = p["fuse_on"] - p["fuse_off"] - p["kernel"]
+    print(f"  per block, the streaming average without FDI {p['fuse_off']:.2f} ms, with {p['fuse_on']:.2f} ms "
+          f"(+{(p['fuse_on'] / p['fuse_off'] - 1) * 100:.0f} %): the kernel {p['kernel']:.2f} ms and "
+          f"{rest:.2f} ms around it (copies, mask, summary)")
+    print(f"  one pass of sub-block statistics ({subblock_rows(FS)} rows; docs/fdi.md §7) {p['subblock']:.3f} ms "
+          f"per block: {p['subblock'] / p['fuse_off'] * 100:.1f} % of the streaming average, "
+          f"{p['subblock'] / p['kernel'] * 100:.1f} % of the per-row kernel")
 
 
 if __name__ == "__main__":

@@ -201,6 +201,13 @@ def ramp_delay(slope: float, nu: float, h: float) -> float:
     return nu / slope + math.sqrt(2.0 * (h + _OVERSHOOT) / slope)
 
 
+def subblock_rows(sample_rate: float, span: float = 0.005) -> int:
+    """Rows per sub-block of the one-pass statistics (docs/fdi.md §7): the largest power of two
+    of at most ``span`` seconds of rows (5 ms: 64 rows at 20 kHz, 3.2 ms), at least 1."""
+    rows = max(1, int(math.floor(span * sample_rate + 1e-9)))
+    return 1 << (rows.bit_length() - 1)
+
+
 def repeat_run(p_repeat: float, p_fa: float) -> int:
     """Repeats in a row that a healthy channel shows with probability ≤ p_fa (p_repeat per pair)."""
     p = min(max(p_repeat, 1e-300), 0.5)

@@ -400,3 +400,68 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                     out |= 32
                 mask[k, c] = out
     return changes
+
+
+@njit(cache=True)
+def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
+    """One pass of sub-block statistics (docs/fdi.md §7): per channel, over sub-blocks of ``rows``
+    rows aligned on the absolute row index (row ``row0`` is the block's first), the count of valid
+    samples and the sum, sum of squares, minimum and maximum of yᵢ − offsetᵢ over them (the offset
+    keeps the squares' precision). Read column by column, as the averager's prepared rows are
+    laid out (Fortran order); a column of a sub-block whose samples are all valid takes a loop
+    without selects. The sub-block still open at the block's end is carried in ``acc_n`` (int64[c])
+    and ``acc`` (float64[4, c]: sum, squares, min, max; an empty one holds 0, 0, +inf, −inf), so
+    blocks of any size give the same bits as one long block. Completed sub-blocks go to
+    ``out_n`` (int64[b, c]) and ``out`` (float64[4, b, c]) in order; returns their number."""
+    n, c = y.shape
+    first = rows - row0 % rows  # rows up to the first boundary
+    done = 0
+    for j in range(c):
+        o = offset[j]
+        a = 0
+        e = min(first, n)
+        b = 0
+        while a < n:
+            k_n = acc_n[j]
+            t1 = acc[0, j]
+            t2 = acc[1, j]
+            lo = acc[2, j]
+            hi = acc[3, j]
+            every = True
+            for k in range(a, e):
+                every &= valid[k, j]
+            if every:
+                for k in range(a, e):
+                    d = y[k, j] - o
+                    t1 += d
+                    t2 += d * d
+                    lo = min(lo, d)
+                    hi = max(hi, d)
+                k_n += e - a
+            else:
+                for k in range(a, e):
+                    v = valid[k, j]
+                    d = y[k, j] - o
+                    d0 = d if v else 0.0
+                    k_n += v
+                    t1 += d0
+                    t2 += d0 * d0
+                    lo = min(lo, d if v else np.inf)
+                    hi = max(hi, d if v else -np.inf)
+            if (row0 + e) % rows == 0:
+                out_n[b, j] = k_n
+                out[0, b, j] = t1
+                out[1, b, j] = t2
+                out[2, b, j] = lo
+                out[3, b, j] = hi
+                b += 1
+                k_n, t1, t2, lo, hi = 0, 0.0, 0.0, np.inf, -np.inf
+            acc_n[j] = k_n
+            acc[0, j] = t1
+            acc[1, j] = t2
+            acc[2, j] = lo
+            acc[3, j] = hi
+            a = e
+            e = min(a + rows, n)
+        done = b
+    return done
