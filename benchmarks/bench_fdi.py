@@ -9,7 +9,10 @@ each REPEATS times; the printed ratio (the median over the pairs of with /
 without − 1) is what FDI adds, over the
 whole stream and over the blocks after the first released rows (the monitors'
 calibration on the first 4000 rows is a one-time cost, in the first ratio
-only). The compiled kernels are loaded before the timing starts.
+only). The compiled kernels are loaded before the timing starts. Then, per block in CPU
+time of this thread: the monitors' parts, the streaming average's step without and with FDI
+(and what it costs around the kernel), and the one-pass sub-block statistics of docs/fdi.md §7
+against that step.
 
     python benchmarks/bench_fdi.py [SECONDS] [REPEATS]
 
@@ -28,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from fusion.api import Fuser  # noqa: E402
+from fusion.fdi import subblock_rows  # noqa: E402
 from hil.emulator import EmulatedArray  # noqa: E402
 from hil.scenario import load_scenario  # noqa: E402
 
@@ -64,7 +68,8 @@ def split(emu, bl, repeats: int) -> dict[str, float]:
     """Median CPU times of this thread (ms; on a shared machine the wall time also counts the
     waits for a core) of the monitors' parts: calibration, and per block the per-row consensus,
     the whole kernel, the average alone, the one-pass sub-block statistics (docs/fdi.md §7) and
-    the streaming average's whole step without and with FDI."""
+    the streaming average's step without and with FDI, alternating block by block, with the time
+    spent inside the monitor's ``process`` (the kernel and its input copies) counted apart."""
     f = Fuser("average", emu.channels, sample_rate=FS, units="z", fdi=True)
     for b in bl[:4]:
         f.process(b)  # released and calibrated
@@ -72,7 +77,16 @@ def split(emu, bl, repeats: int) -> dict[str, float]:
     for b in bl[:4]:
         f_off.process(b)
     mon, avg = f.fdi, f.avg
-    from fusion.fdi import subblock_rows
+    plain = mon.process
+    inside = [0.0]
+
+    def timed(*args):
+        t = time.thread_time()
+        r = plain(*args)
+        inside[0] += time.thread_time() - t
+        return r
+
+    mon.process = timed  # the fuser's calls are counted; this instance only
     from fusion.fdi_kernel import consensus, subblock_sums
 
     rows = subblock_rows(FS)
@@ -85,13 +99,25 @@ def split(emu, bl, repeats: int) -> dict[str, float]:
     held = [avg.prepare(b.values, b.status) for b in bl[:4]]
     y0, v0 = np.concatenate([h[0] for h in held]), np.concatenate([h[1] for h in held])
     w = avg.var_window
-    out = {k: [] for k in ("calibrate", "consensus", "kernel", "average", "subblock", "fuse_off", "fuse_on")}
+    out = {k: [] for k in ("calibrate", "consensus", "kernel", "average", "subblock", "fuse_off", "fuse_on",
+                                 "monitor")}
     prepared = [(avg.prepare(b.values, b.status), b) for b in bl[4:]]
     for _ in range(repeats):
         t0 = time.thread_time()
         mon.calibrate(y0[:w], v0[:w])
         out["calibrate"].append(time.thread_time() - t0)
-        for key in ("consensus", "kernel", "average", "subblock", "fuse_off", "fuse_on"):
+        on = off = 0.0
+        inside[0] = 0.0
+        for (y, v), b in prepared:
+            t0 = time.thread_time()
+            f_off.process(b)
+            t1 = time.thread_time()
+            f.process(b)
+            off += t1 - t0
+            on += time.thread_time() - t1
+        for key, t in (("fuse_off", off), ("fuse_on", on), ("monitor", inside[0])):
+            out[key].append(t / len(prepared))
+        for key in ("consensus", "kernel", "average", "subblock"):
             acc_n[:], acc[:2], acc[2], acc[3] = 0, 0.0, np.inf, -np.inf
             row = 0
             t0 = time.thread_time()
@@ -99,12 +125,10 @@ def split(emu, bl, repeats: int) -> dict[str, float]:
                 if key == "subblock":
                     subblock_sums(y, v, offset, row, rows, acc_n, acc, out_n, out_s)
                     row += y.shape[0]
-                elif key in ("fuse_off", "fuse_on"):
-                    (f_off if key == "fuse_off" else f).process(b)
                 elif key == "consensus":
                     consensus(y, v, mon.gidx, mon.gstart)
                 elif key == "kernel":
-                    mon.process(y, v, np.zeros_like(v), b.t_ns)
+                    plain(y, v, np.zeros_like(v), b.t_ns)
                 else:
                     avg.average(y, v)
             out[key].append((time.thread_time() - t0) / len(prepared))
@@ -138,10 +162,11 @@ def main() -> None:
     print(f"  monitors (CPU time): calibration {p['calibrate']:.1f} ms once; per block of {BLOCK} rows the kernel "
           f"{p['kernel']:.2f} ms, of which the per-row median {p['consensus']:.2f} ms, the tests "
           f"{p['kernel'] - p['consensus']:.2f} ms; the average alone {p['average']:.2f} ms")
-    rest = p["fuse_on"] - p["fuse_off"] - p["kernel"]
+    rest = p["fuse_on"] - p["fuse_off"] - p["monitor"]
     print(f"  per block, the streaming average without FDI {p['fuse_off']:.2f} ms, with {p['fuse_on']:.2f} ms "
-          f"(+{(p['fuse_on'] / p['fuse_off'] - 1) * 100:.0f} %): the kernel {p['kernel']:.2f} ms and "
-          f"{rest:.2f} ms around it (copies, mask, summary)")
+          f"(+{(p['fuse_on'] / p['fuse_off'] - 1) * 100:.0f} %): the monitor's process {p['monitor']:.2f} ms "
+          f"(the kernel and its input copies) and {rest:.2f} ms around it in the fuser (STALE flags, mask, "
+          f"masked valid flags, summary)")
     print(f"  one pass of sub-block statistics ({subblock_rows(FS)} rows; docs/fdi.md §7) {p['subblock']:.3f} ms "
           f"per block: {p['subblock'] / p['fuse_off'] * 100:.1f} % of the streaming average, "
           f"{p['subblock'] / p['kernel'] * 100:.1f} % of the per-row kernel")
