@@ -32,7 +32,8 @@ def data(n=5000, c=7, seed=3):
     y = 0.5 + 0.02 * rng.standard_normal((n, c)) + np.linspace(0, 0.1, n)[:, None]
     valid = rng.random((n, c)) > 0.05
     valid[1000:1200, 2] = False  # a column with whole sub-blocks of nothing valid
-    y[~valid] = np.nan  # invalid samples may hold anything: NaN must not leak into the sums
+    # invalid samples may hold anything: neither NaN nor a far value may leak into the statistics
+    y[~valid] = np.where(rng.random(int((~valid).sum())) < 0.5, np.nan, rng.choice([-1e3, 1e3], int((~valid).sum())))
     return np.asfortranarray(y), np.asfortranarray(valid), np.full(c, 0.5) + 0.001 * np.arange(c)
 
 
