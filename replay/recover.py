@@ -38,7 +38,8 @@ import numpy as np
 from hil.cdr import SAMPLE_BLOCK_TYPE, CdrError, SampleDecoder
 from hil.errors import BadInput
 from hil.mcap import (MAX_CHUNK_BYTES, Fields, McapError, McapFile, McapFileWriter, Op,
-                      parse_attachment, parse_channel, parse_message, parse_metadata, parse_schema)
+                      parse_attachment, parse_channel, parse_header, parse_message, parse_metadata,
+                      parse_schema)
 from hil.paths import check_output, input_file
 
 _WINDOW = 8 << 20
@@ -111,12 +112,15 @@ class RecoverStats:
 # -- opening ---------------------------------------------------------------------
 
 def _open(path: str) -> McapFile:
-    """The input as :class:`McapFile`; a damaged Header record (good magic) is scanned past."""
+    """The input as :class:`McapFile`; a damaged Header record (good magic) is scanned past,
+    or ended where its own two strings end when only its length field is damaged."""
     try:
-        return McapFile(path, verify_crc=True)
-    except McapError as e:
-        if e.offset != 8:
-            raise
+        src = McapFile(path, verify_crc=True)
+    except McapError:       # past the magic, only the Header record is read before the summary
+        pass
+    else:
+        _header_end(src)
+        return src
     src = McapFile.__new__(McapFile)    # magic good, header record damaged
     src.path, src.verify_crc = path, True
     src.size = os.path.getsize(path)
@@ -124,7 +128,38 @@ def _open(path: str) -> McapFile:
     src.profile, src.library = "", ""
     src.data_start = 8
     src.summary, src.finalized, src.not_finalized_reason = None, False, "damaged header"
+    if src.size >= 8 + 9 + 8:
+        src.f.seek(8)
+        op = src.f.read(1)[0]
+        b = src.body(8, min(src.size - 17, 1 << 16))       # the strings, whatever the length says
+        try:
+            profile, library = parse_header(b)
+        except (McapError, UnicodeError):
+            return src
+        own = 17 + b.o
+        if op == Op.HEADER and _printable(profile, library) and _record_at(src, own):
+            src.profile, src.library, src.data_start = profile, library, own
     return src
+
+
+def _header_end(src: McapFile) -> None:
+    """Where the data section starts when the Header's length field disagrees with its own
+    two strings (the length is outside every CRC): the end the strings give, unless a record
+    validates where the length says and none where the strings end."""
+    told = src.data_start
+    own = 8 + 9 + 8 + len(src.profile.encode()) + len(src.library.encode())
+    if told == own or _record_at(src, told) and not _record_at(src, own):
+        return
+    src.data_start = own
+
+
+def _record_at(src: McapFile, off: int) -> bool:
+    """Does a record that validates strictly start at ``off``?"""
+    if off + 9 > src.size:
+        return off == src.size - 8 and src.magic_at(off)
+    src.f.seek(off)
+    op, length = struct.unpack("<BQ", src.f.read(9))
+    return _valid(src, off, op, length, strict=True) is not None
 
 
 class _Footer:
@@ -517,6 +552,10 @@ def _recover(src: McapFile, in_path: str, out_path: str, quiet: bool) -> Recover
             value = _valid(src, off, op, length, strict=False) if op not in (Op.HEADER, Op.FOOTER) else None
             if op == Op.MESSAGE and (index or rec.kept_chunks or rec.lost):
                 # a chunked file has no top-level messages: this is a damaged opcode
+                value = None
+            if op in _INDEX_OPS and value is not None and _repair_chunk(src, off) is not None:
+                # an index record (weakly checked) whose body is a chunk with a good CRC: a
+                # chunk whose opcode was damaged (0x06 -> 0x0e is one bit)
                 value = None
             if value is None or isinstance(value, str):
                 fixed = _repair_chunk(src, off)

@@ -420,6 +420,38 @@ def test_chunk_opcode_flipped_to_footer_keeps_every_chunk(multichunk, tmp_path, 
     assert st.lost_chunks == [] and st.lost_ranges == [] and "lost: nothing" in st.line()
 
 
+@pytest.mark.parametrize("finalized", [True, False])
+def test_chunk_opcode_flipped_to_summary_offset_keeps_the_chunk(multichunk, tmp_path, finalized):
+    """0x06 -> 0x0e (one bit) made a chunk look like a Summary Offset record, which the data
+    section's scan skipped as an index: the chunk's rows were gone and nothing said so."""
+    orig = multichunk["data"]
+    off, n = multichunk["chunks"][1]
+    data = bytearray(orig)
+    data[off] ^= 0x08                                          # chunk 0x06 -> summary offset 0x0e
+    if not finalized:
+        last, ln = multichunk["chunks"][-1]
+        data = data[:last + ln]
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every
+    assert st.lost_chunks == [] and st.lost_ranges == []
+
+
+@pytest.mark.parametrize("extra", [1, 4096, 1 << 20, -4])
+def test_damaged_header_length_keeps_every_chunk(multichunk, tmp_path, extra):
+    """The Header's length field is outside every CRC: grown by a flipped bit it made the scan
+    start thousands of bytes into the data section, dropping every chunk before that without
+    naming a lost byte; the Header's own two strings say where it ends."""
+    orig = multichunk["data"]
+    data = bytearray(orig)
+    (n,) = struct.unpack_from("<Q", data, 9)
+    struct.pack_into("<Q", data, 9, n + extra)
+    st, out = _recover_bytes(tmp_path, bytes(data))
+    every = set().union(*map(set, multichunk["messages"].values()))
+    assert set(_messages_of(out)) == every
+    assert st.lost_chunks == [] and st.lost_ranges == [] and st.samples_kept == sum(multichunk["rows"].values())
+
+
 def test_damaged_schema_is_taken_from_the_summary(multichunk, tmp_path):
     orig = multichunk["data"]
     sample_schema = next((o, n) for o, op, n in multichunk["records"]
