@@ -766,10 +766,14 @@ class McapFile:
         if head != MAGIC:
             self.close()
             raise BadInput(f"{self.path}: byte 0: not an MCAP file (bad magic)")
-        op, length = self._record_head(8, "header")
-        if op != Op.HEADER:
-            raise McapError(self.path, 8, f"expected a Header record (opcode 0x01), found 0x{op:02x}")
-        self.profile, self.library = parse_header(self.body(8, length))
+        try:
+            op, length = self._record_head(8, "header")
+            if op != Op.HEADER:
+                raise McapError(self.path, 8, f"expected a Header record (opcode 0x01), found 0x{op:02x}")
+            self.profile, self.library = parse_header(self.body(8, length))
+        except BaseException:
+            self.close()   # the caller gets the error, not an open handle
+            raise
         self.data_start = 8 + 9 + length
         self.summary: Summary | None = None
         self.not_finalized_reason = ""

@@ -272,3 +272,25 @@ def test_a_chunk_too_large_to_hold_is_read_as_it_streams(tmp_path, monkeypatch):
         got, _ = _rows(r.row_blocks("arr", rows=1000))
     for k in ref:
         assert got[k].tobytes() == ref[k].astype(got[k].dtype).tobytes(), k
+
+
+@pytest.mark.parametrize("damage", ["opcode", "length"])
+def test_a_damaged_header_record_leaves_no_file_open(tmp_path, damage):
+    """The error reaches the caller; the handle opened to read it does not outlive it."""
+    import os
+    from hil.mcap import McapError
+    p = tmp_path / "a.mcap"
+    _write_100hz(p, 50)
+    b = bytearray(p.read_bytes())
+    if damage == "opcode":
+        b[8] = 0x02                                        # a Footer's opcode where the Header is
+    else:
+        b[9:17] = (len(b)).to_bytes(8, "little")           # longer than the file
+    p.write_bytes(bytes(b))
+    before = len(os.listdir("/proc/self/fd"))
+    errors = []                                            # held, as a caller's handler may
+    for _ in range(20):
+        with pytest.raises(McapError) as e:
+            McapFile(p)
+        errors.append(e)
+    assert len(os.listdir("/proc/self/fd")) == before

@@ -183,7 +183,7 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     time.sleep(3.0)
     kill_ns = time.time_ns()
     proc.send_signal(signal.SIGKILL)
-    proc.wait(10)
+    proc.communicate(timeout=10)                          # reaps it and closes its pipes
     rep = _reported(side)
     with LogReader(out) as r:
         assert not r.finalized
@@ -206,8 +206,9 @@ def test_sigint_sigterm_finalize(tmp_path, sig):
     proc, out, side = _start_writer(tmp_path)
     time.sleep(1.2)
     proc.send_signal(sig)
-    rc = proc.wait(15)
-    assert rc in (1, 130, 143, -sig), proc.stderr.read().decode()[-2000:]
+    _, err = proc.communicate(timeout=15)
+    rc = proc.returncode
+    assert rc in (1, 130, 143, -sig), err.decode()[-2000:]
     rep = _reported(side)
     assert_doctor_ok(out)
     with LogReader(out) as r:
