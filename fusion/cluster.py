@@ -61,6 +61,16 @@ def dask_client(address: str, workers: int | None = None):
             cluster.close()
 
 
+class _Done:
+    """A job run at once in this process, with a future's ``result()``."""
+
+    def __init__(self, fn, job) -> None:
+        self._value = fn(job)
+
+    def result(self):
+        return self._value
+
+
 class SerialMap:
     """``map(fn, jobs)`` in this process: the executor of one worker."""
 
@@ -75,6 +85,9 @@ class SerialMap:
                 done()
         return out
 
+    def submit(self, fn, job):
+        return _Done(fn, job)
+
 
 def _in_order(futures: list, as_completed, done) -> list:
     """The futures' results in their order, waited for as they complete."""
@@ -88,6 +101,10 @@ def _in_order(futures: list, as_completed, done) -> list:
 
 
 class _PoolMap:
+    """``workers`` processes: this one and a pool of ``workers - 1``. ``map`` runs its
+    first job here while the pool runs the others, so that job's result is not
+    copied between processes, and this process does not sit idle while it waits."""
+
     serial = False
 
     def __init__(self, pool, workers: int) -> None:
@@ -96,7 +113,18 @@ class _PoolMap:
     def map(self, fn, jobs, done=None) -> list:
         from concurrent.futures import as_completed
 
-        return _in_order([self.pool.submit(fn, job) for job in jobs], as_completed, done)
+        jobs = list(jobs)
+        if not jobs:
+            return []
+        rest = [self.pool.submit(fn, job) for job in jobs[1:]]
+        first = fn(jobs[0])
+        if done is not None:
+            done()
+        return [first, *_in_order(rest, as_completed, done)]
+
+    def submit(self, fn, job):
+        """A future of ``fn(job)`` on the pool."""
+        return self.pool.submit(fn, job)
 
 
 class _DaskMap:
@@ -110,12 +138,18 @@ class _DaskMap:
 
         return _in_order(self.client.map(fn, list(jobs), pure=False), as_completed, done)
 
+    def submit(self, fn, job):
+        """A future of ``fn(job)`` on the cluster."""
+        return self.client.submit(fn, job, pure=False)
+
 
 @contextmanager
 def task_map(workers: int | None = None, dask: str | None = None):
     """An object whose ``map(fn, jobs, done=None)`` returns [fn(job) for job in jobs] in
-    order, computed on a local pool of ``workers`` processes (this process for one)
-    or on the Dask cluster at ``dask``; ``done()`` is called as each job finishes;
+    order, computed on ``workers`` local processes (this one and a pool of
+    ``workers - 1``; this process alone for one) or on the Dask cluster at ``dask``;
+    ``done()`` is called as each job finishes; ``submit(fn, job)`` gives a future
+    (``result()``) of one job on the pool or cluster (at once, here, for one worker);
     ``workers``: how many run at once (to size the jobs); ``serial``: this process."""
     if dask is not None:
         with dask_client(dask, workers) as client:
@@ -126,7 +160,7 @@ def task_map(workers: int | None = None, dask: str | None = None):
     if n == 1:
         yield SerialMap()
         return
-    pool = process_pool(n)
+    pool = process_pool(n - 1)   # this process is the n-th
     try:
         yield _PoolMap(pool, n)
     finally:

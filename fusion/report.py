@@ -279,18 +279,17 @@ class ReportBuilder:
                 s.allan.close()
 
 
-def assemble_parts(builder: ReportBuilder, parts: list[dict], *, method: str = "slope", tasks=None) -> dict:
+def assemble_parts(builder: ReportBuilder, parts: list[dict], *, method: str = "slope", tasks=None,
+                   fits: bool = True, slots: int | None = None) -> dict:
     """One axis's report from the :meth:`ReportBuilder.part_result` of parts that
     together cover every series once (``builder``: a builder of that axis, for its
     settings; it need not have seen any data). The subsets' noise is identified and
     their ARW fitted here, from the channels' block sums (the fits on ``tasks``, a
-    fusion.cluster task map, when given)."""
+    fusion.cluster task map, when given, over ``slots`` of its workers); ``fits``
+    False leaves ``improvement`` None, for :func:`part_improvement` to fill in."""
     series = {}
-    sums, subsets = {}, {}
     for p in parts:
         series.update(p["series"])
-        sums.update(p["block_sums"])
-        subsets.update(p["subsets"])
     head = max(parts, key=lambda p: p["rows"])
     rows = head["rows"]
     b = builder
@@ -306,9 +305,19 @@ def assemble_parts(builder: ReportBuilder, parts: list[dict], *, method: str = "
         "rows_without_reference": head["rows_without_reference"],
         "coefficient_method": method,
         "series": [series[k] for k in sorted(series)],
-        "improvement": _improvement(b.plan, [subsets[j] for j in sorted(subsets)], sorted(subsets), sums,
-                                    b.has_reference, tasks),
+        "improvement": part_improvement(b, parts, tasks, slots) if fits else None,
     }
+
+
+def part_improvement(builder: ReportBuilder, parts: list[dict], tasks=None, slots: int | None = None) -> dict:
+    """One axis's improvement table from its parts' subsets and channels' block sums
+    (the fits spread over ``slots`` of ``tasks``' workers, default all of them)."""
+    sums, subsets = {}, {}
+    for p in parts:
+        sums.update(p["block_sums"])
+        subsets.update(p["subsets"])
+    return _improvement(builder.plan, [subsets[j] for j in sorted(subsets)], sorted(subsets), sums,
+                        builder.has_reference, tasks, slots)
 
 
 def stack_block_sums(sums: dict) -> dict:
@@ -357,13 +366,14 @@ def _subset_rows(job) -> list:
     return rows
 
 
-def _improvement(plan, subsets, order, sums, has_reference, tasks=None) -> dict:
+def _improvement(plan, subsets, order, sums, has_reference, tasks=None, slots: int | None = None) -> dict:
     """The improvement table from the subsets' accumulators (``order``: their indices
     into ``plan``) and the channels' block sums; ``tasks``: a fusion.cluster task map
-    the subsets' noise identification and fits are spread over (in order: the same rows)."""
+    the subsets' noise identification and fits are spread over, ``slots`` of its
+    workers (default all; in order: the same rows for any)."""
     jobs = [(plan[j][0], plan[j][1], s) for j, s in zip(order, subsets) if s.count]
     sums = stack_block_sums(sums)   # one array per τ: stacked once, pickled as one buffer
-    w = 1 if tasks is None else max(1, tasks.workers)
+    w = 1 if tasks is None else max(1, tasks.workers if slots is None else slots)
     # dealt out in turn (the cost grows with k), put back in order
     groups = [(jobs[g::w], sums, has_reference) for g in range(w)]
     rows: list = [None] * len(jobs)
@@ -656,6 +666,21 @@ def _draw_png(job) -> bytes:
         os.unlink(tmp)
 
 
+#: The plots drawn from the series alone (no improvement table): they can start
+#: while the subsets are still being fitted.
+SERIES_PLOTS = ("allan_png", "timeseries_png")
+#: What a plot function reads of the report.
+_PLOT_KEYS = ("array", "axes", "series", "analysed", "reference", "improvement")
+
+
+def start_plots(report: dict, tasks, keys=SERIES_PLOTS) -> dict:
+    """{key: future of the PNG bytes} of the plots ``keys`` (of ``_PLOTS``), each drawn
+    on one of ``tasks``' workers from what it reads of ``report`` (a copy taken now:
+    the report may still change here), for :func:`write_report` (``drawn=``)."""
+    view = {k: report[k] for k in _PLOT_KEYS if k in report}
+    return {key: tasks.submit(_draw_png, (_PLOTS[key][1], view, _PLOTS[key][0])) for key in keys}
+
+
 def _write_png(path: str, data: bytes) -> str:
     from hil.paths import writing
 
@@ -665,11 +690,14 @@ def _write_png(path: str, data: bytes) -> str:
     return path
 
 
-def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | None = None, tasks=None) -> dict:
+def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | None = None, tasks=None,
+                 drawn: dict | None = None) -> dict:
     """report.json, report.html (self-contained), coefficients.csv, allan.csv, improvement.csv,
     allan.png, improvement.png, timeseries.png and the Kalibr imu.yaml files (fusion.kalibr;
     ``accel``: its accelerometer keyword arguments) into ``out_dir``; ``tasks``: a
-    fusion.cluster task map the three plots are drawn on side by side."""
+    fusion.cluster task map the three plots are drawn on side by side; ``drawn``: plots
+    already being drawn ({key: future of PNG bytes}, :func:`start_plots`), written
+    once the other files are."""
     import base64
     import html
     import json
@@ -677,12 +705,14 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | No
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(fn, report, str(out / name)) for name, fn in _PLOTS.values()]
-    if tasks is None or tasks.workers < 2:
-        drawn = list(map(_draw, jobs))
+    drawn = dict(drawn or {})
+    jobs = [(fn, report, str(out / name)) for key, (name, fn) in _PLOTS.items() if key not in drawn]
+    if drawn or tasks is None or tasks.workers < 2:
+        here = list(map(_draw, jobs))
     else:  # drawn side by side; written here, so the plots land beside the other files
-        drawn = [_write_png(path, png) for (_fn, _r, path), png in zip(jobs, tasks.map(_draw_png, jobs))]
-    files = dict(zip(_PLOTS, drawn))
+        here = [_write_png(path, png) for (_fn, _r, path), png in zip(jobs, tasks.map(_draw_png, jobs))]
+    here = iter(here)
+    files = {key: str(out / name) if key in drawn else next(here) for key, (name, _fn) in _PLOTS.items()}
     method = report["coefficient_method"]
     rows = ["series,axis,kind,method," + ",".join(k for k, _ in _TABLE_KEYS) + ",mse"]
     for s in report["series"]:
@@ -717,6 +747,8 @@ def write_report(report: dict, out_dir, *, kalibr: bool = True, accel: dict | No
     public = {k: v for k, v in report.items()}
     public["series"] = [{k: v for k, v in s.items() if not k.startswith("_")} for s in report["series"]]
     write_text(out / "report.json", json.dumps(_clean(public), indent=1) + "\n")
+    for key, future in drawn.items():   # the plots drawn elsewhere meanwhile
+        _write_png(files[key], future.result())
 
     def img(key):
         data = base64.b64encode(Path(files[key]).read_bytes()).decode()
@@ -912,11 +944,21 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
             b.close()
 
 
-def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str = "slope", tasks=None) -> dict:
-    """The report from :func:`axis_builders`' builders and {axis: [part results]}."""
+def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str = "slope", tasks=None,
+                    before_fits=None) -> dict:
+    """The report from :func:`axis_builders`' builders and {axis: [part results]}.
+    ``before_fits(report)``: called with the report before its improvement tables are
+    filled in (they are None until then), e.g. to start drawing the plots that need
+    none; it returns how many of ``tasks``' workers it keeps busy (the fits take the rest)."""
     results = []
     for axis, (_idx, b) in builders.items():
-        r = assemble_parts(b, parts[axis], method=method, tasks=tasks)
+        r = assemble_parts(b, parts[axis], method=method, tasks=tasks, fits=before_fits is None)
         r["axis"] = axis
         results.append(r)
-    return merge(results, log_path)
+    report = merge(results, log_path)
+    if before_fits is not None:
+        busy = before_fits(report)
+        slots = None if tasks is None else max(1, tasks.workers - int(busy or 0))
+        for axis, (_idx, b) in builders.items():
+            report["improvement"][axis] = part_improvement(b, parts[axis], tasks, slots)
+    return report

@@ -86,11 +86,13 @@ def _report(run, out_dir, spec, spec_path, info, array, a, fused_method, fused_a
                         has_reference=info["truth"] is not None,
                         settle_ns=int(float(sim.get("settle_s", "0")) * 1e9),
                         fused_method=fused_method, fused_axes=fused_axes, draws=draws, seed=0, method=coeff_method)
+        drawn: dict = {}   # plots started on the workers while the rest is computed here
         if not tasks.serial:
             from fusion.report_tasks import LogSource, parallel_report
 
             source = LogSource(str(Path(run).resolve()), array, tuple(topics or ()), stamp, as_array, info["truth"] is not None)
-            rep = parallel_report(source, settings, tasks, log_path=run, method=coeff_method, progress=progress)
+            rep = parallel_report(source, settings, tasks, log_path=run, method=coeff_method, progress=progress,
+                                  drawn=drawn)
         else:
             rep = build_report(aligned(r, array, truth=info["truth"] is not None, method=fused_method),
                                progress=progress, **settings)
@@ -103,7 +105,7 @@ def _report(run, out_dir, spec, spec_path, info, array, a, fused_method, fused_a
     failures = check_spec(rep, spec, spec_path) if spec else []
     if spec:
         rep["spec"] = {"file": spec_path, "passed": not failures, "failures": failures}
-    files = write_report(rep, out_dir, accel=accel, tasks=tasks)
+    files = write_report(rep, out_dir, accel=accel, tasks=tasks, drawn=drawn)
     if mask_png:
         files["fdi_mask_png"] = mask_png
     if junit_path:

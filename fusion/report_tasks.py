@@ -98,13 +98,15 @@ def _call(job):
 
 
 def parallel_report(source: LogSource, settings: dict, tasks, *, log_path: str, method: str = "slope",
-                    n_tasks: int | None = None, progress: bool | None = None) -> dict:
+                    n_tasks: int | None = None, progress: bool | None = None, drawn: dict | None = None) -> dict:
     """The report of ``source`` from tasks run on ``tasks`` (a fusion.cluster task map:
     processes or Dask); the same dict as fusion.report.build_report on the whole
-    stream. ``n_tasks``: how many (default one per worker)."""
+    stream. ``n_tasks``: how many (default one per worker). ``drawn``: a dict that
+    gets the futures of the plots drawn from the series alone, started on the workers
+    before the subsets are fitted here (fusion.report.start_plots; for write_report)."""
     from hil.progress import Progress
 
-    from fusion.report import assemble_report, axis_builders
+    from fusion.report import assemble_report, axis_builders, start_plots
 
     meta = {k: settings[k] for k in ("array", "channels", "rate", "total_rows", "has_reference", "settle_ns",
                                      "fused_method", "fused_axes", "draws", "seed") if k in settings}
@@ -119,8 +121,13 @@ def parallel_report(source: LogSource, settings: dict, tasks, *, log_path: str, 
     finally:
         bar.close()
     parts = {axis: [r[axis] for r in results if axis in r] for axis in columns}
+    def plots(report: dict) -> int:
+        drawn.update(start_plots(report, tasks))
+        return len(drawn)
+
     try:
-        return assemble_report(empty, parts, log_path, method=method, tasks=tasks)
+        return assemble_report(empty, parts, log_path, method=method, tasks=tasks,
+                               before_fits=None if drawn is None else plots)
     finally:
         for _i, b in empty.values():
             b.close()

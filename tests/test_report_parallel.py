@@ -245,3 +245,48 @@ def test_a_worker_that_cannot_open_the_log_fails_the_report_with_one_line(small_
         with pytest.raises(BadInput, match=r"run.mcap: cannot be read on worker") as e:
             parallel_report(LogSource(str(missing), "a"), settings, tasks, log_path=str(missing))
     assert "\n" not in str(e.value)
+
+
+def _pid(job):
+    import os
+
+    return job, os.getpid()
+
+
+def test_a_pool_of_n_workers_is_this_process_and_n_minus_1_others():
+    """``map`` runs its first job here and the rest on the pool's processes, in order;
+    ``submit`` gives a future computed on the pool."""
+    import os
+
+    from fusion.cluster import task_map
+
+    with task_map(3) as tasks:
+        assert tasks.workers == 3 and not tasks.serial
+        got = tasks.map(_pid, list(range(6)))
+        assert [j for j, _p in got] == list(range(6))
+        assert got[0][1] == os.getpid()
+        others = {p for _j, p in got[1:]}
+        assert os.getpid() not in others and 1 <= len(others) <= 2
+        assert tasks.submit(_pid, "x").result()[1] != os.getpid()
+        assert tasks.map(_pid, []) == []
+    with task_map(1) as tasks:
+        assert tasks.serial and tasks.submit(_pid, "y").result() == ("y", os.getpid())
+
+
+@pytest.mark.parametrize("workers", ["2", "3"])
+def test_report_on_local_processes_writes_the_files_of_one_process(small_log, tmp_path, capsys, workers):
+    """--workers N: the stream split over this process and N − 1 others, the plots that
+    need no subset fits drawn on the pool while the fits run here; report.json, the CSV
+    files and the three plots are those of one process, byte for byte."""
+    import cli
+
+    for name, w in (("one", "1"), ("pool", workers)):
+        cli.cli.main(args=["report", str(small_log), "-o", str(tmp_path / name), "--json", "--workers", w],
+                     standalone_mode=False)
+        capsys.readouterr()
+    one, pool = tmp_path / "one", tmp_path / "pool"
+    assert _public(json.loads((one / "report.json").read_text())) == _public(json.loads((pool / "report.json").read_text()))
+    for f in ("allan.csv", "improvement.csv", "coefficients.csv", "allan.png", "improvement.png", "timeseries.png"):
+        assert (one / f).read_bytes() == (pool / f).read_bytes(), f
+    page = (pool / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 3
