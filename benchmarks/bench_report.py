@@ -25,8 +25,9 @@ Two cores (issue 18): ``--cores`` runs ``hil report --workers 1`` and
 ``--workers 2`` by turns on 64 channels × 10 min of the static scenario at
 100 Hz (3.84e6 samples, 255 series with the subsets: the parallel part
 dominates as on a real bench array), three times each in this process, and
-prints the median wall times, their ratio, the CPU time of the pool's processes
-and the load average; the report.json of the two must be equal:
+prints the median wall times, their ratio, the CPU time of this process and of
+the pool's processes, that CPU split by phase (the stream, the subsets' fits, the
+plots, the rest) and the load average; the report.json of the two must be equal:
 
     python benchmarks/bench_report.py --cores [--dir DIR] [--repeat 3]
 """
@@ -118,6 +119,60 @@ def memory(durations: str, channels: int, where: str | None) -> None:
             print(f"peak RSS ratio longest/shortest: {vals[-1] / vals[0]:.3f} (target within 10 %)")
 
 
+#: The report's phases the --cores benchmark times, by the functions that do them
+#: (module, function, phase): the stream (reading and the series' accumulators),
+#: the subsets' noise identification and fits, the plots.
+PHASES = (("fusion.report", "build_report", "stream"), ("fusion.report", "part_improvement", "fits"),
+          ("fusion.report", "_draw", "plots"), ("fusion.report", "_draw_png", "plots"))
+
+
+def phase_clock(path: Path):
+    """Wrap the functions of PHASES so that each call appends "pid phase cpu_s" to
+    ``path``, its CPU time in its own process less that of the phases it calls; the
+    pool's forked processes inherit the wrappers. Returns a function that undoes it."""
+    import functools
+    import importlib
+
+    stack: list[float] = []   # CPU of nested phases, per open call
+    undo = []
+    for mod_name, name, phase in PHASES:
+        mod = importlib.import_module(mod_name)
+        fn = getattr(mod, name)
+
+        def timed(*a, _fn=fn, _phase=phase, **k):
+            c0 = time.process_time()
+            stack.append(0.0)
+            try:
+                return _fn(*a, **k)
+            finally:
+                inner = stack.pop()
+                spent = time.process_time() - c0
+                if stack:
+                    stack[-1] += spent
+                with open(path, "a") as f:
+                    f.write(f"{os.getpid()} {_phase} {spent - inner:.6f}\n")
+
+        setattr(mod, name, functools.wraps(fn)(timed))
+        undo.append((mod, name, fn))
+
+    def restore() -> None:
+        for mod, name, fn in undo:
+            setattr(mod, name, fn)
+    return restore
+
+
+def phase_split(path: Path, total: float) -> dict:
+    """{phase: CPU s} summed over processes from a phase_clock file; "rest" is
+    ``total`` (the CPU of every process of the run) less the phases."""
+    out = {"stream": 0.0, "fits": 0.0, "plots": 0.0}
+    for line in path.read_text().split("\n") if path.exists() else []:
+        if line:
+            _pid, phase, cpu = line.split()
+            out[phase] += float(cpu)
+    out["rest"] = total - sum(out.values())
+    return out
+
+
 def cores(where: str | None, repeat: int) -> None:
     import json
     import resource
@@ -136,20 +191,28 @@ def cores(where: str | None, repeat: int) -> None:
                            stdout=subprocess.DEVNULL)
             os.replace(part, log)
 
+        clock = Path(d) / "phases.txt"
+        splits: dict = {1: [], 2: []}
+
         def run(workers: int, out: str) -> tuple[float, float, float]:
             """Wall time, CPU of this process, CPU of the pool's processes (ended at its close)."""
+            clock.unlink(missing_ok=True)
             t0, p0, c0 = time.perf_counter(), time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
             cli.cli.main(args=["report", str(log), "-o", str(Path(d) / out), "--force", "--workers", str(workers),
                                "--json"], standalone_mode=False)
             c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            return (time.perf_counter() - t0, time.process_time() - p0,
-                    (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime))
+            wall, own = time.perf_counter() - t0, time.process_time() - p0
+            pool = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
+            splits[workers].append(phase_split(clock, own + pool))
+            return wall, own, pool
 
         import contextlib
         import io
 
         with contextlib.redirect_stdout(io.StringIO()):
             run(1, "warm")   # kernels loaded, matplotlib imported: the timings are the report itself
+            splits[1].clear()
+            restore = phase_clock(clock)
             walls = {1: [], 2: []}
             own_cpu = {1: [], 2: []}
             pool_cpu = []
@@ -162,6 +225,7 @@ def cores(where: str | None, repeat: int) -> None:
                     if w == 2:
                         pool_cpu.append(child)
                     loads.append(os.getloadavg()[0])
+            restore()
         docs = []
         for w in (1, 2):
             doc = json.loads((Path(d) / f"w{w}" / "report.json").read_text())
@@ -179,6 +243,9 @@ def cores(where: str | None, repeat: int) -> None:
     c1, c2p, c2w = (statistics.median(x) for x in (own_cpu[1], own_cpu[2], pool_cpu))
     print(f"CPU: --workers 1 {c1:.2f} s; --workers 2 {c2p:.2f} s in this process + {c2w:.2f} s in the pool = "
           f"{c2p + c2w:.2f} s ({(c2p + c2w) / c1:.2f}x the work of one process)")
+    for w in (1, 2):   # CPU per phase, all processes, median over the runs
+        med = {k: statistics.median(x[k] for x in splits[w]) for k in splits[w][0]}
+        print(f"CPU per phase, --workers {w}: " + ", ".join(f"{k} {v:.2f} s" for k, v in med.items()))
 
 
 def main() -> None:
