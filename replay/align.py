@@ -33,14 +33,23 @@ class _Follower:
         self._done = False
 
     def rows_at(self, t: np.ndarray) -> np.ndarray:
-        while not self._done and (self._t.size == 0 or self._t[-1] < t[-1]):
+        # the blocks pulled are joined once: a long sample block spans many
+        # secondary blocks, and joining them one by one copied the rows again each time
+        ts, vs = [self._t], [self._v]
+        last = self._t[-1] if self._t.size else None
+        while not self._done and (last is None or last < t[-1]):
             try:
                 b = next(self._it)
             except StopIteration:
                 self._done = True
                 break
-            self._t = np.concatenate([self._t, b[0]])
-            self._v = np.concatenate([self._v, b[1]])
+            ts.append(b[0])
+            vs.append(b[1])
+            if len(b[0]):
+                last = b[0][-1]
+        if len(ts) > 1:
+            self._t = np.concatenate(ts)
+            self._v = np.concatenate(vs)
         out = np.full((t.size, self.width), np.nan)
         if self._t.size and self.interpolate:
             inside = (t >= self._t[0]) & (t <= self._t[-1])

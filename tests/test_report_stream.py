@@ -221,3 +221,25 @@ def test_fuse_plot_uses_the_states_of_the_one_ekf_run(tmp_path, monkeypatch):
     summary = fuse_log(str(tmp_path / "seed.mcap"), str(tmp_path / "out.mcap"), "ekf", plot_dir=str(tmp_path / "p"))
     assert sorted(Path(p).name for p in summary["plots"]) == ["seed-ekf-states.png", "seed-ekf.png"]
     assert (tmp_path / "p" / "seed-ekf-states.png").stat().st_size > 10_000
+
+
+def test_truth_rows_at_the_sample_times_from_blocks_of_any_split():
+    """The report's truth rows (replay.align.follow): one long sample block over many
+    short truth blocks, or the reverse, give np.interp of the whole truth at the
+    sample times, NaN outside it, and exact rows at equal times without interpolation."""
+    from replay.align import follow
+
+    rng = np.random.default_rng(3)
+    tt = np.cumsum(rng.integers(5, 15, 3000)).astype(np.int64)
+    tv = rng.normal(size=(tt.size, 3))
+    ts = np.sort(rng.integers(tt[0] - 50, tt[-1] + 50, 5000)).astype(np.int64)
+    want = np.column_stack([np.interp(ts, tt, tv[:, k]) for k in range(3)])
+    want[(ts < tt[0]) | (ts > tt[-1])] = np.nan
+    for truth_cut, sample_cut in ((7, 5000), (1500, 3), (1, 1), (3000, 5000)):
+        blocks = [(tt[a:a + truth_cut], tv[a:a + truth_cut]) for a in range(0, tt.size, truth_cut)]
+        f = follow(iter(blocks), 3, interpolate=True)
+        got = np.concatenate([f.rows_at(ts[a:a + sample_cut]) for a in range(0, ts.size, sample_cut)])
+        assert np.array_equal(got, want, equal_nan=True), (truth_cut, sample_cut)
+    exact = follow(iter([(tt[a:a + 9], tv[a:a + 9]) for a in range(0, tt.size, 9)]), 3)
+    got = np.concatenate([exact.rows_at(tt[a:a + 700]) for a in range(0, tt.size, 700)])
+    assert np.array_equal(got, tv)
