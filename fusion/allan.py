@@ -447,6 +447,27 @@ def _detrend(z):
     return out
 
 
+@numba.njit(cache=True)
+def _mean_rows(a, idx):
+    out = a[idx[0]].copy()
+    for r in range(1, idx.size):
+        row = a[idx[r]]
+        for j in range(out.size):
+            out[j] += row[j]
+    return out / idx.size
+
+
+def mean_rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """The mean of rows ``idx`` of the 2-D float64 array ``a``: the bits of
+    ``a[idx].mean(axis=0)`` (numpy sums such a column in row order, as this does), without
+    copying the rows out first. A subset average's block sums are the mean of its
+    channels' (fusion.report)."""
+    idx = np.asarray(idx, np.int64)
+    if idx.size == 0 or a.ndim != 2:
+        return a[idx].mean(axis=0)
+    return _mean_rows(np.ascontiguousarray(a, np.float64), idx)
+
+
 def identify_noise(z: np.ndarray, dmax: int = _ID_DMAX) -> int:
     """Power-law exponent α (S_y ∝ f^α) of frequency-like data z (already averaged
     over the τ of interest) by the lag-1 autocorrelation method (Riley & Greenhall

@@ -334,7 +334,7 @@ def stack_block_sums(sums: dict) -> dict:
 def _subset_alphas(idx: np.ndarray, s: _Series, stacked: dict) -> np.ndarray:
     """Noise exponents per τ of a subset average, identified from the mean of its
     channels' block sums (``stacked``: :func:`stack_block_sums`)."""
-    from fusion.allan import carry_alphas, identify_noise
+    from fusion.allan import carry_alphas, identify_noise, mean_rows
 
     ident = []
     for m in s.allan.taus_m():
@@ -342,7 +342,7 @@ def _subset_alphas(idx: np.ndarray, s: _Series, stacked: dict) -> np.ndarray:
         if stacked.get(m) is None:
             ident.append(None)
             continue
-        ident.append(identify_noise(stacked[m][idx].mean(axis=0)))
+        ident.append(identify_noise(mean_rows(stacked[m], idx)))
     return carry_alphas(ident)
 
 

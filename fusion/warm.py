@@ -44,7 +44,7 @@ def warm(methods=None, *, allan: bool = True, fdi: bool = True) -> None:
     if fdi:
         fuse(z, "average", fdi=True)
     if allan:
-        from fusion.allan import StreamingAllan, adev, mdev, oadev
+        from fusion.allan import StreamingAllan, adev, mdev, mean_rows, oadev
 
         y = np.ascontiguousarray(rate.values[:, 0])
         for f in (oadev, adev, mdev):
@@ -52,3 +52,4 @@ def warm(methods=None, *, allan: bool = True, fdi: bool = True) -> None:
         s = StreamingAllan(100.0)
         s.update(y)
         s.result()
+        mean_rows(np.ones((2, 4)), np.array([1, 0]))   # the report's subset block sums

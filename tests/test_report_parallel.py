@@ -290,3 +290,23 @@ def test_report_on_local_processes_writes_the_files_of_one_process(small_log, tm
         assert (one / f).read_bytes() == (pool / f).read_bytes(), f
     page = (pool / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 3
+
+
+def test_mean_rows_has_the_bits_of_numpy_mean_of_the_rows():
+    """fusion.allan.mean_rows (the subsets' block sums) sums rows in their given order
+    and divides once, as numpy's mean over axis 0 does; values over 16 decades, any
+    row count and order, one row, rows repeated."""
+    from fusion.allan import mean_rows
+
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        n = int(rng.integers(1, 5000))
+        a = rng.normal(size=(64, n)) * 10.0 ** rng.integers(-8, 8, size=(64, 1))
+        idx = rng.choice(64, size=int(rng.integers(1, 65)), replace=bool(rng.integers(0, 2)))
+        assert mean_rows(a, idx).tobytes() == a[idx].mean(axis=0).tobytes()
+    a = rng.normal(size=(5, 7))
+    assert mean_rows(a, np.array([3])).tobytes() == a[3].tobytes()
+    # a pairwise or reordered sum would differ: this sum depends on the order
+    b = np.array([[1e16], [1.0], [-1e16], [1.0]])
+    assert mean_rows(b, np.arange(4))[0] == b.mean(axis=0)[0] == 0.25
+    assert mean_rows(b, np.array([0, 2, 1, 3]))[0] == 0.5
