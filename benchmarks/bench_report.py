@@ -27,7 +27,10 @@ Two cores (issue 18): ``--cores`` runs ``hil report --workers 1`` and
 dominates as on a real bench array), three times each in this process, and
 prints the median wall times, their ratio, the CPU time of this process and of
 the pool's processes, that CPU split by phase (the stream, the subsets' fits, the
-plots, the rest) and the load average; the report.json of the two must be equal:
+plots, the rest), the load average, and the host's ceiling: two one-process
+reports at once against one alone, the most two cores give this work now (a
+busy or hyper-threaded pair of vCPUs gives less than 2); report.json of the two
+must be equal:
 
     python benchmarks/bench_report.py --cores [--dir DIR] [--repeat 3]
 """
@@ -173,6 +176,36 @@ def phase_split(path: Path, total: float) -> dict:
     return out
 
 
+def host_ceiling(report_once) -> float:
+    """What two cores give this work on this host now: the throughput of two
+    one-process reports run at once (two forked copies of this process) against one
+    alone, 2·t(one) / t(two at once). A shared or hyper-threaded pair of vCPUs gives
+    less than 2 even to perfectly parallel work; the --workers 2 ratio cannot exceed it."""
+    import contextlib
+    import io
+
+    def copies(n: int) -> float:
+        t0 = time.perf_counter()
+        pids = []
+        for i in range(n):
+            pid = os.fork()
+            if pid == 0:
+                code = 0
+                try:
+                    with contextlib.redirect_stdout(io.StringIO()):
+                        report_once(f"ceiling{i}")
+                except BaseException:
+                    code = 1
+                os._exit(code)
+            pids.append(pid)
+        for pid in pids:
+            if os.waitpid(pid, 0)[1] != 0:
+                raise SystemExit("a copy of the report failed")
+        return time.perf_counter() - t0
+
+    return 2 * copies(1) / copies(2)
+
+
 def cores(where: str | None, repeat: int) -> None:
     import json
     import resource
@@ -226,6 +259,7 @@ def cores(where: str | None, repeat: int) -> None:
                         pool_cpu.append(child)
                     loads.append(os.getloadavg()[0])
             restore()
+            ceiling = host_ceiling(lambda name: run(1, name))
         docs = []
         for w in (1, 2):
             doc = json.loads((Path(d) / f"w{w}" / "report.json").read_text())
@@ -243,6 +277,9 @@ def cores(where: str | None, repeat: int) -> None:
     c1, c2p, c2w = (statistics.median(x) for x in (own_cpu[1], own_cpu[2], pool_cpu))
     print(f"CPU: --workers 1 {c1:.2f} s; --workers 2 {c2p:.2f} s in this process + {c2w:.2f} s in the pool = "
           f"{c2p + c2w:.2f} s ({(c2p + c2w) / c1:.2f}x the work of one process)")
+    print(f"host ceiling now: two one-process reports at once ran {ceiling:.2f}x the throughput of one "
+          f"(perfectly parallel work gets no more from these two cores); --workers 2 reached "
+          f"{one / two / ceiling:.0%} of it")
     for w in (1, 2):   # CPU per phase, all processes, median over the runs
         med = {k: statistics.median(x[k] for x in splits[w]) for k in splits[w][0]}
         print(f"CPU per phase, --workers {w}: " + ", ".join(f"{k} {v:.2f} s" for k, v in med.items()))
