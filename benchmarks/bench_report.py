@@ -239,6 +239,11 @@ def cores(where: str | None, repeat: int) -> None:
             splits[workers].append(phase_split(clock, own + pool))
             return wall, own, pool
 
+        def report_alone(out: str) -> None:
+            """One report of one process, nothing else measured (the forked copies of host_ceiling)."""
+            cli.cli.main(args=["report", str(log), "-o", str(Path(d) / out), "--force", "--workers", "1",
+                               "--json"], standalone_mode=False)
+
         import contextlib
         import io
 
@@ -250,6 +255,7 @@ def cores(where: str | None, repeat: int) -> None:
             own_cpu = {1: [], 2: []}
             pool_cpu = []
             loads = []
+            ceilings = []
             for _ in range(repeat):
                 for w in (1, 2):
                     wall, own, child = run(w, f"w{w}")
@@ -258,8 +264,9 @@ def cores(where: str | None, repeat: int) -> None:
                     if w == 2:
                         pool_cpu.append(child)
                     loads.append(os.getloadavg()[0])
+                ceilings.append(host_ceiling(report_alone))   # under the same load as the pair above
             restore()
-            ceiling = host_ceiling(lambda name: run(1, name))
+            ceiling = statistics.median(ceilings)
         docs = []
         for w in (1, 2):
             doc = json.loads((Path(d) / f"w{w}" / "report.json").read_text())
@@ -278,8 +285,8 @@ def cores(where: str | None, repeat: int) -> None:
     print(f"CPU: --workers 1 {c1:.2f} s; --workers 2 {c2p:.2f} s in this process + {c2w:.2f} s in the pool = "
           f"{c2p + c2w:.2f} s ({(c2p + c2w) / c1:.2f}x the work of one process)")
     print(f"host ceiling now: two one-process reports at once ran {ceiling:.2f}x the throughput of one "
-          f"(perfectly parallel work gets no more from these two cores); --workers 2 reached "
-          f"{one / two / ceiling:.0%} of it")
+          f"({', '.join(f'{x:.2f}' for x in ceilings)}: perfectly parallel work gets no more from these two "
+          f"cores); --workers 2 reached {one / two / ceiling:.0%} of it")
     for w in (1, 2):   # CPU per phase, all processes, median over the runs
         med = {k: statistics.median(x[k] for x in splits[w]) for k in splits[w][0]}
         print(f"CPU per phase, --workers {w}: " + ", ".join(f"{k} {v:.2f} s" for k, v in med.items()))
