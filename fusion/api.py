@@ -86,6 +86,7 @@ class Fuser:
         self.sample_rate = float(sample_rate)
         avg = {k: settings.pop(k) for k in list(settings) if k in _AVG_KEYS}
         fdi = settings.pop("fdi", None)
+        fdi_path = settings.pop("fdi_path", "row")
         if method == "ivw":
             avg["weights"] = "ivw"
         elif method in ("average", "raw"):
@@ -106,7 +107,8 @@ class Fuser:
         self.fdi = None
         fdi_settings = settings_from(fdi)
         if fdi_settings is not None:
-            self.fdi = FDIMonitor(self.avg.channels, self.avg.groups, self.sample_rate, fdi_settings)
+            self.fdi = FDIMonitor(self.avg.channels, self.avg.groups, self.sample_rate, fdi_settings, fdi_path)
+        self._tail: SampleBlock | None = None  # rows of an open sub-block (fusion.fdi: sub-block path)
         self.filters = []
         #: store_states (ekf): the posterior states of every row, per axis, in ``states``
         #: ([n, 9] arrays, one per block) at the times in ``states_t``
@@ -148,9 +150,13 @@ class Fuser:
 
     def flush(self) -> FusionResult:
         """Fuse the rows still held back (fewer than ``var_window`` in all)."""
-        if not self._held:
+        parts = [self._release()] if self._held else []
+        if self._tail is not None:  # the stream's last sub-block, shorter than the others
+            tail, self._tail = self._tail, None
+            parts.append(self._monitored(tail))
+        if not parts:
             return self._empty()
-        return self._release()
+        return parts[0] if len(parts) == 1 else concat_results(parts)
 
     def _release(self) -> FusionResult:
         from hil.block import concat
@@ -166,9 +172,26 @@ class Fuser:
     # -- one ready block -------------------------------------------------------------
 
     def _run(self, block: SampleBlock) -> FusionResult:
-        y, valid = self.avg.prepare(block.values, block.status)
         if self.fdi is None:
+            y, valid = self.avg.prepare(block.values, block.status)
             return self._fuse(block.t_ns, y, valid)
+        sub = self.fdi.subblock
+        if sub > 1:  # the monitor takes whole sub-blocks: the rows of an open one wait for the next block
+            from hil.block import concat
+
+            if self._tail is not None:
+                block = concat([self._tail, block])
+                self._tail = None
+            cut = (self.fdi.row + block.n) // sub * sub - self.fdi.row
+            if cut < block.n:
+                self._tail = block.slice(cut, block.n)
+                block = block.slice(0, cut)
+                if cut == 0:
+                    return self._empty()
+        return self._monitored(block)
+
+    def _monitored(self, block: SampleBlock) -> FusionResult:
+        y, valid = self.avg.prepare(block.values, block.status)
         stale = (block.status[:, self.avg.keep] & Status.STALE) != 0
         m, decisions = self.fdi.process(y, valid, stale, block.t_ns)
         res = self._fuse(block.t_ns, y, valid & (m == 0))

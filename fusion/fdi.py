@@ -233,6 +233,7 @@ class Thresholds:
     readmit_rows: int
     ref_rows: int
     arm_rows: int
+    dof_cal: np.ndarray | None = None  # float64[c] degrees of freedom of the calibrated variance
 
     def as_dict(self, channels) -> dict:
         return {"nu": self.nu, "h": self.h, "noise_rows": self.noise_rows, "spike_rows": self.spike_rows,
@@ -304,7 +305,39 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
                       max(1, int(round(settings.dead_time * fs))),
                       max(1, int(round(settings.readmit * fs))),
                       max(1, int(round(settings.step_ref * fs))),
-                      max(0, int(round(settings.step_arm * fs))))
+                      max(0, int(round(settings.step_arm * fs))), dof_cal)
+
+
+#: Margin (σ) below ``spike_k`` at which a sub-block's extreme residual sends its axis to the
+#: per-row tests (beside the consensus' movement over the sub-block; docs/fdi.md §3.5).
+SUBBLOCK_MARGIN = 1.0
+#: Monitor paths: today's per-row tests, or the tests on sub-block statistics (docs/fdi.md §7).
+PATHS = ("row", "subblock")
+
+
+@dataclass(frozen=True)
+class SubblockThresholds:
+    """The thresholds of the sub-block path (docs/fdi.md §3.5): the CUSUM on sub-block means in row
+    units (Σ(xₖ − ν) over a sub-block's rows, clipped at 0 between sub-blocks), the variance test over
+    windows of whole sub-blocks."""
+
+    rows: int  # rows per sub-block
+    h: float  # CUSUM threshold, row units: √rows × the h of a unit-variance step per sub-block
+    noise_blocks: int  # sub-blocks per variance window
+    noise_hi: np.ndarray
+    noise_lo: np.ndarray
+    offset: np.ndarray  # float64[c] raw offset subtracted in the one pass (precision of the sums)
+
+
+def subblock_thresholds(th: Thresholds, sample_rate: float, settings: FDISettings) -> SubblockThresholds:
+    """§3.1 for the mean of R rows: x̄·√R ~ N(0, 1) on a healthy channel, reference ν·√R, and an
+    in-control run length of 1/(R·p_step) sub-blocks keeps p_step per row and side."""
+    R = subblock_rows(sample_rate)
+    h = cusum_threshold(th.nu * math.sqrt(R), 1.0 / (R * settings.p_step)) * math.sqrt(R)
+    nb = max(4, int(round(th.noise_rows / R)))
+    dof_cal = th.dof_cal if th.dof_cal is not None else np.full(th.inv_sigma.shape, 1e6)
+    hi, lo = f_quantiles(settings.p_noise, np.full(dof_cal.shape, nb - 1.0), dof_cal)
+    return SubblockThresholds(R, h, nb, hi, lo, th.regression[0] / th.inv_sigma)
 
 
 # -- the kernel -------------------------------------------------------------------------
@@ -345,7 +378,12 @@ class FDIMonitor:
     their column indices per axis. :meth:`calibrate` on the first rows, then
     :meth:`process` each block: a uint8 mask [rows, channels] (0: in use)."""
 
-    def __init__(self, channels, groups, sample_rate: float, settings: FDISettings | None = None) -> None:
+    def __init__(self, channels, groups, sample_rate: float, settings: FDISettings | None = None,
+                 path: str = "row") -> None:
+        if path not in PATHS:
+            raise BadInput(f"fdi path {path!r}: expected one of {', '.join(PATHS)}")
+        self.path = path
+        self.sub: SubblockThresholds | None = None
         self.channels = tuple(channels)
         self.settings = settings or FDISettings()
         self.sample_rate = float(sample_rate)
@@ -374,6 +412,14 @@ class FDIMonitor:
         self.wn = np.zeros(c, np.int64)
         self.noise_flag = np.zeros(c, np.int64)
         self.stats = np.zeros((c, _N_STATS), np.int64)
+        self.mlag = np.full(c, np.nan)  # the last sub-block's consensus mean (σ units), sub-block path
+        self.gprev = np.full((2, len(self.groups)), np.nan)  # each axis' last two sub-block consensus means
+
+    @property
+    def subblock(self) -> int:
+        """Rows per sub-block the caller must hand over whole (1 on the per-row path): blocks end
+        on a multiple of it except at the end of the stream."""
+        return subblock_rows(self.sample_rate) if self.path == "subblock" else 1
 
     @property
     def ready(self) -> bool:
@@ -384,6 +430,8 @@ class FDIMonitor:
         self.thresholds_dict = th.as_dict(self.channels)  # fixed from here on: built once
         self.reg = th.regression.copy()
         self.offn = th.offset_rows.copy()
+        if self.path == "subblock":
+            self.sub = subblock_thresholds(th, self.sample_rate, self.settings)
 
     def process(self, y: np.ndarray, valid: np.ndarray, stale: np.ndarray, t_ns: np.ndarray
                 ) -> tuple[np.ndarray, list[Decision]]:
@@ -396,6 +444,21 @@ class FDIMonitor:
         if n == 0:
             return mask, []
         before = self.excl.copy()
+        if self.path == "subblock":
+            from fusion.fdi_kernel import fdi_run_subblocks
+
+            sb = self.sub
+            mask = np.zeros((n, c), np.uint8, order="F")
+            valid, stale = np.asfortranarray(valid, np.bool_), np.asfortranarray(stale, np.bool_)
+            changes = fdi_run_subblocks(
+                np.asfortranarray(y, np.float64), valid, stale, valid.view(np.uint8), stale.view(np.uint8), self.gidx, self.gstart, th.inv_sigma, 1.0 / np.sqrt(th.kappa),
+                th.stuck_run, sb.noise_hi, sb.noise_lo, th.nu, sb.h, float(self.settings.spike_k),
+                SUBBLOCK_MARGIN, int(self.settings.spike_count), th.spike_rows, sb.noise_blocks, th.dead_rows,
+                th.readmit_rows, th.ref_rows, th.arm_rows, sb.rows, sb.offset, self.row, self.excl, self.reason,
+                self.healthy, self.cp, self.cn, self.reg, self.offn, self.mlag, self.gprev, self.rep, self.last,
+                self.dead, self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
+            self.row += n
+            return mask, (self._decisions(mask, before, t_ns) if changes else [])
         changes = fdi_kernel()(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_),
                      np.ascontiguousarray(stale, np.bool_), self.gidx, self.gstart, th.inv_sigma,
                      1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,

@@ -465,3 +465,375 @@ def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
             e = min(a + rows, n)
         done = b
     return done
+
+
+@njit(cache=True, fastmath=True)
+def _column_pass(y, valid, stale, j, a, e, o, sl, cen, last):
+    """Over rows [a, e) of column j: the samples not valid or STALE (``valid``, ``stale``: uint8), and
+    as if all were valid the sum of yᵢ − o, the extremes of yᵢ − o less the trend sl·(k − cen), and
+    how many values repeat their predecessor (``last`` before row a). Compiled with fastmath: the
+    sums may be reassociated (vectorised), but the rows and their order are those of the sub-block,
+    so every block split gives the same bits; the caller discards the sums of a column with an
+    invalid sample (NaN or inf may be among them) and recounts any repeats row by row (a NaN
+    ``last`` may be counted as one)."""
+    t1 = 0.0
+    mn = np.inf
+    mx = -np.inf
+    nrep = 0
+    bad = 0
+    prev = last
+    for k in range(a, e):
+        v = y[k, j]
+        bad += (valid[k, j] ^ 1) | stale[k, j]
+        nrep += v == prev
+        prev = v
+        dv = v - o
+        t1 += dv
+        dd = dv - sl * (k - cen)
+        mn = min(mn, dd)
+        mx = max(mx, dd)
+    return bad, t1, mn, mx, nrep
+
+
+@njit(cache=True)
+def _decide(c, alarm, outlier, ok, excl, reason, healthy, cp, cn, h, readmit_rows, rows, ring, spike_count, stats):
+    """One decision step of channel c over ``rows`` rows (1 on the per-row path, a sub-block's
+    rows otherwise): exclusion at an alarm, re-admission after ``readmit_rows`` healthy rows
+    (hysteresis: no alarm, no outlier, no invalid sample, both CUSUM sums below h/2). Returns
+    1 when the channel's state changed."""
+    if not excl[c]:
+        stats[c, 0] += rows
+        if alarm != 0:
+            excl[c] = True
+            reason[c] = alarm
+            healthy[c] = 0
+            for b in range(5):
+                if alarm & (1 << b):
+                    stats[c, 3 + b] += 1
+            return 1
+        return 0
+    reason[c] |= alarm
+    if cp[c] > h:
+        cp[c] = h
+    if cn[c] > h:
+        cn[c] = h
+    if alarm != 0 or outlier or not ok or cp[c] > 0.5 * h or cn[c] > 0.5 * h:
+        healthy[c] = 0
+    else:
+        healthy[c] += rows
+    if healthy[c] >= readmit_rows:
+        excl[c] = False
+        reason[c] = 0
+        cp[c] = 0.0
+        cn[c] = 0.0
+        for r in range(spike_count):
+            ring[c, r] = -1
+        return 1
+    return 0
+
+
+@njit(cache=True)
+def fdi_run_subblocks(y, valid, stale, valid8, stale8, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi, noise_lo,
+                      nu, h, spike_k, margin, spike_count, spike_rows, noise_blocks, dead_rows, readmit_rows,
+                      ref_rows, arm_rows, sub, offset, row0, excl, reason, healthy, cp, cn, reg, offn, mlag, gprev,
+                      rep, last, dead, ring, ringpos, ws, ws2, wn, noise_flag, stats, mask):
+    """The monitor on sub-block statistics (docs/fdi.md §3, §7): rows [0, n) of a block whose first
+    row ``row0`` starts a sub-block of ``sub`` rows (the last one may be shorter only at the end of
+    the stream); ``valid8``, ``stale8``: ``valid`` and ``stale`` seen as uint8. Per sub-block, one pass per channel over its column (Fortran order) gives the
+    count, sum and extremes of yᵢ − offsetᵢ and runs the dead and stuck counters row by row; per
+    axis, the consensus is the leave-one-out median of the channels' sub-block means. A sub-block
+    in which an admitted channel's extreme residual lies within ``margin`` + the consensus'
+    movement of ``spike_k``, or its stuck or dead counter fires, runs the per-row tests of
+    :func:`fdi_run` for that axis (per-sample outliers, spikes, the exact row of a stuck or dead
+    exclusion); the others never compute a per-row median. The CUSUM (in row units: Σ(xₖ − ν),
+    threshold ``h``) and the variance test (the variance of √n·x̄ over ``noise_blocks`` sub-blocks)
+    run on sub-block means in both cases. Returns the number of exclusions and re-admissions."""
+    n, c = y.shape
+    ng = gstart.shape[0] - 1
+    scratch = np.empty(c)
+    cons = np.empty(c)
+    mean = np.empty(c)
+    cnt = np.zeros(c, np.int64)
+    lo = np.empty(c)
+    hi = np.empty(c)
+    hit = np.zeros(c, np.int64)
+    rep0 = np.empty(c, np.int64)
+    last0 = np.empty(c)
+    dead0 = np.empty(c, np.int64)
+    sbar = np.zeros(c)
+    mbar = np.zeros(c)
+    nsb = np.zeros(c, np.int64)
+    outl = np.zeros(c, np.bool_)
+    inv_ref = 1.0 / ref_rows
+    keep_ref = 1.0 - inv_ref
+    w_sub = 1.0 - keep_ref ** sub  # the weight of a whole sub-block in the exponential means
+    sqrt_sub = np.sqrt(sub)
+    epsj = np.zeros(c)
+    grp = np.empty(c, np.int64)
+    slope = np.empty(ng)
+    for g in range(ng):
+        for q in range(gstart[g], gstart[g + 1]):
+            grp[gidx[q]] = g
+    changes = 0
+    a = 0
+    while a < n:
+        e = min(a + sub, n)
+        rows = e - a
+        sb = (row0 + a) // sub
+        window_end = (sb + 1) % noise_blocks == 0
+        # pass 1: per channel, down its column. The extremes are taken of yᵢ less the axis' rate
+        # extrapolated linearly from the last two sub-blocks' consensus, so the common signal's
+        # movement inside the sub-block (up to 1 σ in 64 rows at the seed's 10 Hz, 0.1 rad/s) does not
+        # widen them
+        cen = 0.5 * (a + e - 1)
+        for g in range(ng):
+            slope[g] = (gprev[0, g] - gprev[1, g]) / sub  # NaN without two sub-blocks of consensus
+        for j in range(c):
+            sl = slope[grp[j]]
+            sl = sl if sl == sl else 0.0
+            rep0[j] = rep[j]
+            last0[j] = last[j]
+            dead0[j] = dead[j]
+            o = offset[j]
+            k_n = 0
+            t1 = 0.0
+            tk = 0.0
+            mn = np.inf
+            mx = -np.inf
+            fire = 0
+            r_ = rep[j]
+            l_ = last[j]
+            d_ = dead[j]
+            L = stuck_run[j]
+            bad, t1, mn, mx, nrep = _column_pass(y, valid8, stale8, j, a, e, o, sl, cen, l_)
+            if bad == 0:  # every sample valid, none STALE: the common case
+                k_n = e - a
+                d_ = 0
+                if nrep == 0:  # no value repeats its predecessor: the run ends at the first row
+                    r_ = 0
+                else:  # the runs, row by row (rare on a healthy channel)
+                    for k in range(a, e):
+                        r_ = r_ + 1 if y[k, j] == l_ else 0
+                        l_ = y[k, j]
+                        if r_ + 1 >= L:
+                            fire |= 2
+                l_ = y[e - 1, j]
+            else:
+                t1 = 0.0
+                mn = np.inf
+                mx = -np.inf
+                for k in range(a, e):
+                    v = y[k, j]
+                    if valid[k, j] != 0:
+                        d_ = 0
+                        if v == l_ or stale[k, j] != 0:
+                            r_ += 1
+                        else:
+                            r_ = 0
+                        l_ = v
+                        dv = v - o
+                        t1 += dv
+                        tk += k - cen
+                        dd = dv - sl * (k - cen)
+                        mn = min(mn, dd)
+                        mx = max(mx, dd)
+                        k_n += 1
+                    else:
+                        d_ += 1
+                        if d_ >= dead_rows:
+                            fire |= 1
+                    if r_ + 1 >= L:
+                        fire |= 2
+            rep[j] = r_
+            last[j] = l_
+            dead[j] = d_
+            cnt[j] = k_n
+            mean[j] = o + t1 / k_n if k_n > 0 else np.nan
+            dmean = (t1 - sl * tk) / k_n if k_n > 0 else 0.0
+            lo[j] = mn - dmean
+            hi[j] = mx - dmean
+            hit[j] = fire
+        for g in range(ng):
+            g0, g1 = gstart[g], gstart[g + 1]
+            # the consensus of the sub-block means (leave-one-out median of the valid channels in use)
+            m = 0
+            for q in range(g0, g1):
+                j = gidx[q]
+                if cnt[j] > 0 and not excl[j]:
+                    scratch[m] = mean[j]
+                    m += 1
+            every = m < 3
+            if every:
+                m = 0
+                for q in range(g0, g1):
+                    j = gidx[q]
+                    if cnt[j] > 0:
+                        scratch[m] = mean[j]
+                        m += 1
+            have = m >= 3
+            if have:
+                below, mid, above = _middle(scratch, m)
+                gprev[1, g] = gprev[0, g]
+                gprev[0, g] = mid if m % 2 == 1 else 0.5 * (below + mid)
+            else:
+                gprev[0, g] = np.nan
+                gprev[1, g] = np.nan
+            flagged = False
+            for q in range(g0, g1):
+                j = gidx[q]
+                outl[j] = False
+                nsb[j] = 0
+                if have and cnt[j] > 0:
+                    member = every or not excl[j]
+                    cons[j] = _leave_one_out(mean[j], member, m, below, mid, above)
+                    sr = (mean[j] - cons[j]) * inv_sigma[j]
+                    ms = cons[j] * inv_sigma[j]
+                    eps = scale_difference(reg[3, j] - reg[0, j] * reg[1, j], reg[2, j] - reg[1, j] * reg[1, j],
+                                           reg[4, j] - reg[1, j] * reg[1, j], min(offn[j], ref_rows))
+                    s = sr - reg[0, j] - eps * (ms - reg[1, j])
+                    epsj[j] = eps
+                    sbar[j] = s
+                    mbar[j] = ms
+                    nsb[j] = cnt[j]
+                    # a per-row residual differs from s + (y − trend − mean)/σ by the rate's
+                    # curvature against the extrapolated trend and the row median's own noise: the
+                    # margin; without a trend (the first sub-blocks, after a gap) the rows are tested
+                    ext = max(hi[j] * inv_sigma[j] + s, -lo[j] * inv_sigma[j] - s)
+                    outl[j] = ext > spike_k - margin or not slope[g] == slope[g]
+                else:
+                    cons[j] = np.nan
+                if not excl[j] and (hit[j] != 0 or outl[j]):
+                    flagged = True
+            if flagged:
+                # the per-row tests of fdi_run on this sub-block's rows, for this axis
+                for q in range(g0, g1):
+                    j = gidx[q]
+                    rep[j] = rep0[j]
+                    last[j] = last0[j]
+                    dead[j] = dead0[j]
+                    sbar[j] = 0.0
+                    mbar[j] = 0.0
+                    nsb[j] = 0
+                    outl[j] = False
+                for k in range(a, e):
+                    row = row0 + k
+                    hv = row_consensus(y, k, valid, excl, gidx, g0, g1, scratch, cons)
+                    for q in range(g0, g1):
+                        j = gidx[q]
+                        alarm = 0
+                        outlier = False
+                        ok = valid[k, j] != 0
+                        if ok:
+                            dead[j] = 0
+                        else:
+                            dead[j] += 1
+                            if dead[j] >= dead_rows:
+                                alarm |= 1
+                        if ok and (y[k, j] == last[j] or stale[k, j] != 0):
+                            rep[j] += 1
+                        elif ok:
+                            rep[j] = 0
+                        if ok:
+                            last[j] = y[k, j]
+                        if rep[j] + 1 >= stuck_run[j]:
+                            alarm |= 2
+                        if ok and hv:
+                            sr = (y[k, j] - cons[j]) * inv_sigma[j]
+                            ms = cons[j] * inv_sigma[j]
+                            eps = scale_difference(reg[3, j] - reg[0, j] * reg[1, j],
+                                                   reg[2, j] - reg[1, j] * reg[1, j],
+                                                   reg[4, j] - reg[1, j] * reg[1, j], min(offn[j], ref_rows))
+                            epsj[j] = eps
+                            s = sr - reg[0, j] - eps * (ms - reg[1, j])
+                            if abs(s) > spike_k:
+                                outlier = True
+                                outl[j] = True
+                                stats[j, 1] += 1
+                                ring[j, ringpos[j]] = row
+                                ringpos[j] = (ringpos[j] + 1) % spike_count
+                                oldest = ring[j, ringpos[j]]
+                                if oldest >= 0 and row - oldest < spike_rows:
+                                    alarm |= 4
+                            else:
+                                sbar[j] += s
+                                mbar[j] += ms
+                                nsb[j] += 1
+                        if k < e - 1:  # (the last row's decision waits for the sub-block tests below)
+                            changes += _decide(j, alarm, outlier, ok, excl, reason, healthy, cp, cn, h,
+                                               readmit_rows, 1, ring, spike_count, stats)
+                            mask[k, j] = (128 | reason[j]) if excl[j] else 0
+                            if outlier:
+                                mask[k, j] |= 32
+                        if k == e - 1:
+                            hit[j] = alarm
+                            outl[j] = outlier
+                            cnt[j] = ok
+                for q in range(g0, g1):
+                    j = gidx[q]
+                    if nsb[j] > 0:
+                        sbar[j] /= nsb[j]
+                        mbar[j] /= nsb[j]
+            # the sub-block tests (CUSUM, variance, offset learning) and the decision in its last row
+            for q in range(g0, g1):
+                j = gidx[q]
+                alarm = hit[j]
+                nj = nsb[j]
+                if nj > 0:
+                    if offn[j] >= arm_rows:
+                        x = sbar[j] * inv_sqrt_kappa[j]
+                        cp[j] = max(0.0, cp[j] + nj * (x - nu))
+                        cn[j] = max(0.0, cn[j] - nj * (x + nu))
+                        if not excl[j]:
+                            stats[j, 8] += nj
+                    ml = mlag[j]
+                    if not excl[j] and cp[j] < 0.25 * h and cn[j] < 0.25 * h and ml == ml:
+                        # back to the raw residual: s + a + ε(m − b), ε as it was in this sub-block
+                        sr = sbar[j] + reg[0, j] + epsj[j] * (mbar[j] - reg[1, j])
+                        ms = mbar[j]
+                        offn[j] += nj
+                        if offn[j] < ref_rows:
+                            w = nj / offn[j]
+                        else:
+                            w = w_sub if nj == sub else 1.0 - keep_ref ** nj
+                        reg[0, j] += w * (sr - reg[0, j])
+                        reg[1, j] += w * (ml - reg[1, j])
+                        reg[2, j] += w * (ms * ml - reg[2, j])
+                        reg[3, j] += w * (sr * ml - reg[3, j])
+                        reg[4, j] += w * (ml * ml - reg[4, j])
+                    z = sbar[j] * inv_sqrt_kappa[j] * (sqrt_sub if nj == sub else np.sqrt(nj))
+                    ws[j] += z
+                    ws2[j] += z * z
+                    wn[j] += 1
+                    mlag[j] = mbar[j]
+                else:
+                    mlag[j] = np.nan
+                if cp[j] > h or cn[j] > h:
+                    alarm |= 8
+                if window_end:
+                    if wn[j] >= noise_blocks // 2 and wn[j] >= 2:
+                        v = (ws2[j] - ws[j] * ws[j] / wn[j]) / (wn[j] - 1)
+                        noise_flag[j] = 0
+                        if v > noise_hi[j]:
+                            noise_flag[j] = 16
+                        elif v < noise_lo[j]:
+                            noise_flag[j] = 2
+                        if not excl[j]:
+                            stats[j, 2] += 1
+                    ws[j] = 0.0
+                    ws2[j] = 0.0
+                    wn[j] = 0
+                alarm |= noise_flag[j]
+                if flagged:
+                    changes += _decide(j, alarm, outl[j], cnt[j] > 0, excl, reason, healthy, cp, cn, h,
+                                       readmit_rows, 1, ring, spike_count, stats)
+                    out = (128 | reason[j]) if excl[j] else 0
+                    mask[e - 1, j] = out | (32 if outl[j] else 0)
+                else:
+                    was = (128 | reason[j]) if excl[j] else 0
+                    changes += _decide(j, alarm, outl[j], cnt[j] == rows, excl, reason, healthy, cp, cn, h,
+                                       readmit_rows, rows, ring, spike_count, stats)
+                    for k in range(a, e - 1):  # the decision takes effect in the sub-block's last row
+                        mask[k, j] = was
+                    mask[e - 1, j] = (128 | reason[j]) if excl[j] else 0
+        a = e
+    return changes
