@@ -47,7 +47,8 @@ from hil.block import EstimateBlock, SampleBlock, Status
 from hil.errors import BadInput
 
 from fusion.average import DEFAULT_EXCLUDE, Averager, AverageOutput
-from fusion.fdi import MASKED, REASONS, ST_ADMITTED, ST_ONSET, ST_OUTLIERS, ST_WINDOWS, FDIMonitor, settings_from
+from fusion.fdi import (MASKED, REASONS, ST_ADMITTED, ST_ONSET, ST_OUTLIERS, ST_WINDOWS, FDIMonitor, FDISummary,
+                        settings_from)
 
 METHODS = ("raw", "average", "ivw", "ekf", "ratekf")
 
@@ -108,7 +109,7 @@ class Fuser:
         fdi_settings = settings_from(fdi)
         if fdi_settings is not None:
             self.fdi = FDIMonitor(self.avg.channels, self.avg.groups, self.sample_rate, fdi_settings, fdi_path)
-        self._tail: SampleBlock | None = None  # rows of an open sub-block (fusion.fdi: sub-block path)
+        self._tail: tuple | None = None  # t_ns, values, status of an open sub-block (fusion.fdi: sub-block path)
         self.filters = []
         #: store_states (ekf): the posterior states of every row, per axis, in ``states``
         #: ([n, 9] arrays, one per block) at the times in ``states_t``
@@ -153,7 +154,7 @@ class Fuser:
         parts = [self._release()] if self._held else []
         if self._tail is not None:  # the stream's last sub-block, shorter than the others
             tail, self._tail = self._tail, None
-            parts.append(self._monitored(tail))
+            parts.append(self._monitored(*tail))
         if not parts:
             return self._empty()
         return parts[0] if len(parts) == 1 else concat_results(parts)
@@ -176,38 +177,48 @@ class Fuser:
             y, valid = self.avg.prepare(block.values, block.status)
             return self._fuse(block.t_ns, y, valid)
         sub = self.fdi.subblock
+        t, values, status = block.t_ns, block.values, block.status
         if sub > 1:  # the monitor takes whole sub-blocks: the rows of an open one wait for the next block
-            from hil.block import concat
-
             if self._tail is not None:
-                block = concat([self._tail, block])
+                t, values, status = (np.concatenate([a, b]) for a, b in zip(self._tail, (t, values, status)))
                 self._tail = None
-            cut = (self.fdi.row + block.n) // sub * sub - self.fdi.row
-            if cut < block.n:
-                self._tail = block.slice(cut, block.n)
-                block = block.slice(0, cut)
+            cut = (self.fdi.row + t.shape[0]) // sub * sub - self.fdi.row
+            if cut < t.shape[0]:  # a copy: the caller may reuse its buffers
+                self._tail = (t[cut:].copy(), values[cut:].copy(), status[cut:].copy())
+                t, values, status = t[:cut], values[:cut], status[:cut]
                 if cut == 0:
                     return self._empty()
-        return self._monitored(block)
+        return self._monitored(t, values, status)
 
-    def _monitored(self, block: SampleBlock) -> FusionResult:
-        y, valid = self.avg.prepare(block.values, block.status)
-        stale = (block.status[:, self.avg.keep] & Status.STALE) != 0
-        m, decisions = self.fdi.process(y, valid, stale, block.t_ns)
-        res = self._fuse(block.t_ns, y, valid & (m == 0))
-        mask = np.full((block.n, len(self.avg.all_channels)), MASKED, np.uint8)
-        mask[:, self.avg.keep] = m
-        diag = dict(res.diagnostics, fdi=self.fdi_summary())
+    def _monitored(self, t, values, status) -> FusionResult:
+        y, valid = self.avg.prepare(values, status)
+        if self.fdi.path == "subblock":  # the kernel reads STALE and clears valid where it masks
+            m, decisions = self.fdi.process_status(y, valid, status, self.avg.keep, t, int(Status.STALE))
+            res = self._fuse(t, y, valid)
+        else:
+            stale = (status[:, self.avg.keep] & Status.STALE) != 0
+            m, decisions = self.fdi.process(y, valid, stale, t)
+            res = self._fuse(t, y, valid & (m == 0))
+        if len(self.avg.keep) == len(self.avg.all_channels):
+            mask = np.ascontiguousarray(m)
+        else:
+            mask = np.full((t.shape[0], len(self.avg.all_channels)), MASKED, np.uint8)
+            mask[:, self.avg.keep] = m
+        st, ex = self.fdi.stats.copy(), self.fdi.excl.copy()  # this block's counters, summarised when read
+        diag = dict(res.diagnostics, fdi=FDISummary(lambda: self.fdi_summary(st, ex)))
         return FusionResult(res.estimates, res.flags, res.extra, diag, mask, tuple(decisions))
 
-    def fdi_summary(self) -> dict:
-        """The monitor's thresholds and counters (exclusions per test, outliers, rows at risk)."""
+    def fdi_summary(self, stats=None, excl=None) -> dict:
+        """The monitor's thresholds and counters (exclusions per test, outliers, rows at risk), now
+        or as ``stats`` and ``excl`` held them."""
         f = self.fdi
         if f is None or f.thresholds is None:
             return {}
         per = {}
         onsets = [(name, ST_ONSET[bit]) for bit, name in REASONS.items()]
-        for ch, st, ex in zip(f.channels, f.stats.tolist(), f.excl.tolist()):
+        stats = f.stats if stats is None else stats
+        excl = f.excl if excl is None else excl
+        for ch, st, ex in zip(f.channels, stats.tolist(), excl.tolist()):
             per[ch] = {"admitted_rows": st[ST_ADMITTED], "outliers": st[ST_OUTLIERS], "windows": st[ST_WINDOWS],
                        "exclusions": {name: st[col] for name, col in onsets}, "excluded": ex}
         return {"thresholds": f.thresholds_dict, "channels": per}

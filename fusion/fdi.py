@@ -327,6 +327,7 @@ class SubblockThresholds:
     noise_hi: np.ndarray
     noise_lo: np.ndarray
     offset: np.ndarray  # float64[c] raw offset subtracted in the one pass (precision of the sums)
+    inv_sqrt_kappa: np.ndarray  # float64[c]
 
 
 def subblock_thresholds(th: Thresholds, sample_rate: float, settings: FDISettings) -> SubblockThresholds:
@@ -337,7 +338,7 @@ def subblock_thresholds(th: Thresholds, sample_rate: float, settings: FDISetting
     nb = max(4, int(round(th.noise_rows / R)))
     dof_cal = th.dof_cal if th.dof_cal is not None else np.full(th.inv_sigma.shape, 1e6)
     hi, lo = f_quantiles(settings.p_noise, np.full(dof_cal.shape, nb - 1.0), dof_cal)
-    return SubblockThresholds(R, h, nb, hi, lo, th.regression[0] / th.inv_sigma)
+    return SubblockThresholds(R, h, nb, hi, lo, th.regression[0] / th.inv_sigma, 1.0 / np.sqrt(th.kappa))
 
 
 # -- the kernel -------------------------------------------------------------------------
@@ -445,20 +446,10 @@ class FDIMonitor:
             return mask, []
         before = self.excl.copy()
         if self.path == "subblock":
-            from fusion.fdi_kernel import fdi_run_subblocks
-
-            sb = self.sub
-            mask = np.zeros((n, c), np.uint8, order="F")
-            valid, stale = np.asfortranarray(valid, np.bool_), np.asfortranarray(stale, np.bool_)
-            changes = fdi_run_subblocks(
-                np.asfortranarray(y, np.float64), valid, stale, valid.view(np.uint8), stale.view(np.uint8), self.gidx, self.gstart, th.inv_sigma, 1.0 / np.sqrt(th.kappa),
-                th.stuck_run, sb.noise_hi, sb.noise_lo, th.nu, sb.h, float(self.settings.spike_k),
-                SUBBLOCK_MARGIN, int(self.settings.spike_count), th.spike_rows, sb.noise_blocks, th.dead_rows,
-                th.readmit_rows, th.ref_rows, th.arm_rows, sb.rows, sb.offset, self.row, self.excl, self.reason,
-                self.healthy, self.cp, self.cn, self.reg, self.offn, self.mlag, self.gprev, self.rep, self.last,
-                self.dead, self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
-            self.row += n
-            return mask, (self._decisions(mask, before, t_ns) if changes else [])
+            # the caller's valid flags stay as they were; the stale flags as a status column of bit 1
+            st = np.ascontiguousarray(stale, np.bool_).view(np.uint8)
+            mask = self._subblocks(y, np.array(valid, np.bool_, order="F"), st, np.arange(c, dtype=np.int64), 1)
+            return mask, (self._decisions(mask, before, t_ns) if self._changes else [])
         changes = fdi_kernel()(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_),
                      np.ascontiguousarray(stale, np.bool_), self.gidx, self.gstart, th.inv_sigma,
                      1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,
@@ -469,6 +460,43 @@ class FDIMonitor:
                      self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
         self.row += n
         return mask, (self._decisions(mask, before, t_ns) if changes else [])
+
+    def process_status(self, y: np.ndarray, valid: np.ndarray, status: np.ndarray, keep: np.ndarray, t_ns: np.ndarray,
+                       stale_bit: int) -> tuple[np.ndarray, list[Decision]]:
+        """The sub-block path on a block as the fuser holds it: ``y``, ``valid`` in the averager's
+        Fortran order, the block's ``status`` (uint8 [rows, all channels]; STALE read from the columns
+        ``keep``). ``valid`` is cleared where the mask is set (it is then what the fusion uses):
+        no copies of the inputs, no per-block array but the mask."""
+        if self.thresholds is None:
+            raise RuntimeError("FDIMonitor.process before calibrate")
+        if self.path != "subblock":
+            raise RuntimeError("FDIMonitor.process_status is the sub-block path's")
+        before = self.excl.copy()
+        vf = np.asfortranarray(valid, np.bool_)
+        mask = self._subblocks(y, vf, status, keep, stale_bit)
+        if vf is not valid:
+            valid[...] = vf
+        return mask, (self._decisions(mask, before, t_ns) if self._changes else [])
+
+    def _subblocks(self, y, valid, status, keep, stale_bit) -> np.ndarray:
+        from fusion.fdi_kernel import fdi_run_subblocks
+
+        th, sb = self.thresholds, self.sub
+        n, c = y.shape
+        mask = np.zeros((n, c), np.uint8, order="F")
+        if n == 0:
+            self._changes = 0
+            return mask
+        self._changes = fdi_run_subblocks(
+            np.asfortranarray(y, np.float64), valid, valid.view(np.uint8), status, keep, int(stale_bit), self.gidx,
+            self.gstart, th.inv_sigma, sb.inv_sqrt_kappa, th.stuck_run, sb.noise_hi, sb.noise_lo, th.nu, sb.h,
+            float(self.settings.spike_k), SUBBLOCK_MARGIN, int(self.settings.spike_count), th.spike_rows,
+            sb.noise_blocks, th.dead_rows, th.readmit_rows, th.ref_rows, th.arm_rows, sb.rows, sb.offset, self.row,
+            self.excl, self.reason, self.healthy, self.cp, self.cn, self.reg, self.offn, self.mlag, self.gprev,
+            self.rep, self.last, self.dead, self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag,
+            self.stats, mask)
+        self.row += n
+        return mask
 
     def scale_differences(self) -> np.ndarray:
         """Each channel's scale difference ε against the consensus as the step test uses it now
@@ -492,6 +520,66 @@ class FDIMonitor:
             else:
                 out.append(Decision(int(t_ns[k]), self.channels[j], "readmit", ()))
         return out
+
+
+class FDISummary(dict):
+    """A dict built on first use from ``build()`` (the monitor's per-block summary: most blocks'
+    summaries are never read)."""
+
+    def __init__(self, build) -> None:
+        super().__init__()
+        self._build = build
+
+    def _fill(self) -> None:
+        if self._build is not None:
+            build, self._build = self._build, None
+            dict.update(self, build())
+
+    def __getitem__(self, key):
+        self._fill()
+        return dict.__getitem__(self, key)
+
+    def __iter__(self):
+        self._fill()
+        return dict.__iter__(self)
+
+    def __len__(self) -> int:
+        self._fill()
+        return dict.__len__(self)
+
+    def __contains__(self, key) -> bool:
+        self._fill()
+        return dict.__contains__(self, key)
+
+    def __eq__(self, other) -> bool:
+        self._fill()
+        return dict.__eq__(self, other)
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        self._fill()
+        return dict.__repr__(self)
+
+    def get(self, key, default=None):
+        self._fill()
+        return dict.get(self, key, default)
+
+    def keys(self):
+        self._fill()
+        return dict.keys(self)
+
+    def values(self):
+        self._fill()
+        return dict.values(self)
+
+    def items(self):
+        self._fill()
+        return dict.items(self)
+
+    def copy(self) -> dict:
+        self._fill()
+        return dict(self)
 
 
 # -- reading the result back: intervals, delays ---------------------------------------------
@@ -656,7 +744,7 @@ def scenario_faults(scenario, channels) -> list[tuple[str, int, str]]:
     return out
 
 
-__all__ = ["FDISettings", "FDIMonitor", "Decision", "Thresholds", "calibrate", "settings_from", "cusum_arl",
+__all__ = ["FDISettings", "FDIMonitor", "FDISummary", "Decision", "Thresholds", "calibrate", "settings_from", "cusum_arl",
            "cusum_threshold", "ramp_delay", "repeat_run", "excluded_intervals", "detection_delays",
            "scenario_faults", "config_faults", "channel_health", "health_lines", "plot_mask",
            "log_health", "consensus_residuals", "MASK_METHOD",

@@ -468,8 +468,9 @@ def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
 
 
 @njit(cache=True, fastmath=True)
-def _column_pass(y, valid, stale, j, a, e, o, sl, cen, last):
-    """Over rows [a, e) of column j: the samples not valid or STALE (``valid``, ``stale``: uint8), and
+def _column_pass(y, valid, status, kj, stale_bit, j, a, e, o, sl, cen, last):
+    """Over rows [a, e) of column j: the samples not valid (``valid``: uint8) or whose status (column
+    ``kj`` of ``status``) has ``stale_bit``, and
     as if all were valid the sum of yᵢ − o, the extremes of yᵢ − o less the trend sl·(k − cen), and
     how many values repeat their predecessor (``last`` before row a). Compiled with fastmath: the
     sums may be reassociated (vectorised), but the rows and their order are those of the sub-block,
@@ -484,7 +485,7 @@ def _column_pass(y, valid, stale, j, a, e, o, sl, cen, last):
     prev = last
     for k in range(a, e):
         v = y[k, j]
-        bad += (valid[k, j] ^ 1) | stale[k, j]
+        bad += (valid[k, j] ^ 1) | ((status[k, kj] & stale_bit) != 0)
         nrep += v == prev
         prev = v
         dv = v - o
@@ -533,13 +534,14 @@ def _decide(c, alarm, outlier, ok, excl, reason, healthy, cp, cn, h, readmit_row
 
 
 @njit(cache=True)
-def fdi_run_subblocks(y, valid, stale, valid8, stale8, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi, noise_lo,
+def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi, noise_lo,
                       nu, h, spike_k, margin, spike_count, spike_rows, noise_blocks, dead_rows, readmit_rows,
                       ref_rows, arm_rows, sub, offset, row0, excl, reason, healthy, cp, cn, reg, offn, mlag, gprev,
                       rep, last, dead, ring, ringpos, ws, ws2, wn, noise_flag, stats, mask):
     """The monitor on sub-block statistics (docs/fdi.md §3, §7): rows [0, n) of a block whose first
     row ``row0`` starts a sub-block of ``sub`` rows (the last one may be shorter only at the end of
-    the stream); ``valid8``, ``stale8``: ``valid`` and ``stale`` seen as uint8. Per sub-block, one pass per channel over its column (Fortran order) gives the
+    the stream). ``valid`` (bool, ``valid8`` the same memory as uint8) is cleared where the mask is
+    set, so it is what the fusion uses; STALE is read from the block's ``status`` (columns ``keep``). Per sub-block, one pass per channel over its column (Fortran order) gives the
     count, sum and extremes of yᵢ − offsetᵢ and runs the dead and stuck counters row by row; per
     axis, the consensus is the leave-one-out median of the channels' sub-block means. A sub-block
     in which an admitted channel's extreme residual lies within ``margin`` + the consensus'
@@ -605,7 +607,7 @@ def fdi_run_subblocks(y, valid, stale, valid8, stale8, gidx, gstart, inv_sigma, 
             l_ = last[j]
             d_ = dead[j]
             L = stuck_run[j]
-            bad, t1, mn, mx, nrep = _column_pass(y, valid8, stale8, j, a, e, o, sl, cen, l_)
+            bad, t1, mn, mx, nrep = _column_pass(y, valid8, status, keep[j], stale_bit, j, a, e, o, sl, cen, l_)
             if bad == 0:  # every sample valid, none STALE: the common case
                 k_n = e - a
                 d_ = 0
@@ -626,7 +628,7 @@ def fdi_run_subblocks(y, valid, stale, valid8, stale8, gidx, gstart, inv_sigma, 
                     v = y[k, j]
                     if valid[k, j] != 0:
                         d_ = 0
-                        if v == l_ or stale[k, j] != 0:
+                        if v == l_ or (status[k, keep[j]] & stale_bit) != 0:
                             r_ += 1
                         else:
                             r_ = 0
@@ -729,7 +731,7 @@ def fdi_run_subblocks(y, valid, stale, valid8, stale8, gidx, gstart, inv_sigma, 
                             dead[j] += 1
                             if dead[j] >= dead_rows:
                                 alarm |= 1
-                        if ok and (y[k, j] == last[j] or stale[k, j] != 0):
+                        if ok and (y[k, j] == last[j] or (status[k, keep[j]] & stale_bit) != 0):
                             rep[j] += 1
                         elif ok:
                             rep[j] = 0
@@ -761,9 +763,12 @@ def fdi_run_subblocks(y, valid, stale, valid8, stale8, gidx, gstart, inv_sigma, 
                         if k < e - 1:  # (the last row's decision waits for the sub-block tests below)
                             changes += _decide(j, alarm, outlier, ok, excl, reason, healthy, cp, cn, h,
                                                readmit_rows, 1, ring, spike_count, stats)
-                            mask[k, j] = (128 | reason[j]) if excl[j] else 0
+                            out = (128 | reason[j]) if excl[j] else 0
                             if outlier:
-                                mask[k, j] |= 32
+                                out |= 32
+                            mask[k, j] = out
+                            if out != 0:
+                                valid[k, j] = False
                         if k == e - 1:
                             hit[j] = alarm
                             outl[j] = outlier
@@ -826,14 +831,21 @@ def fdi_run_subblocks(y, valid, stale, valid8, stale8, gidx, gstart, inv_sigma, 
                 if flagged:
                     changes += _decide(j, alarm, outl[j], cnt[j] > 0, excl, reason, healthy, cp, cn, h,
                                        readmit_rows, 1, ring, spike_count, stats)
-                    out = (128 | reason[j]) if excl[j] else 0
-                    mask[e - 1, j] = out | (32 if outl[j] else 0)
+                    out = ((128 | reason[j]) if excl[j] else 0) | (32 if outl[j] else 0)
+                    mask[e - 1, j] = out
+                    if out != 0:
+                        valid[e - 1, j] = False
                 else:
                     was = (128 | reason[j]) if excl[j] else 0
                     changes += _decide(j, alarm, outl[j], cnt[j] == rows, excl, reason, healthy, cp, cn, h,
                                        readmit_rows, rows, ring, spike_count, stats)
-                    for k in range(a, e - 1):  # the decision takes effect in the sub-block's last row
-                        mask[k, j] = was
-                    mask[e - 1, j] = (128 | reason[j]) if excl[j] else 0
+                    if was != 0:  # the decision takes effect in the sub-block's last row
+                        for k in range(a, e - 1):
+                            mask[k, j] = was
+                            valid[k, j] = False
+                    out = (128 | reason[j]) if excl[j] else 0
+                    mask[e - 1, j] = out
+                    if out != 0:
+                        valid[e - 1, j] = False
         a = e
     return changes
