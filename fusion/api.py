@@ -87,7 +87,7 @@ class Fuser:
         self.sample_rate = float(sample_rate)
         avg = {k: settings.pop(k) for k in list(settings) if k in _AVG_KEYS}
         fdi = settings.pop("fdi", None)
-        fdi_path = settings.pop("fdi_path", "row")
+        fdi_path = settings.pop("fdi_path", "subblock")
         if method == "ivw":
             avg["weights"] = "ivw"
         elif method in ("average", "raw"):

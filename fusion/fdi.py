@@ -234,6 +234,8 @@ class Thresholds:
     ref_rows: int
     arm_rows: int
     dof_cal: np.ndarray | None = None  # float64[c] degrees of freedom of the calibrated variance
+    excess: np.ndarray | None = None  # float64[c] excess kurtosis of the residual (pooled over the axis, ≥ 0)
+    kappa_sub: np.ndarray | None = None  # float64[c] variance factor of sub-block means (§3.5; pooled, ≥ 1/R)
 
     def as_dict(self, channels) -> dict:
         return {"nu": self.nu, "h": self.h, "noise_rows": self.noise_rows, "spike_rows": self.spike_rows,
@@ -255,6 +257,26 @@ def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.nd
     cons = consensus(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_), gidx, gstart)
     cons[~valid] = np.nan
     return y - cons, cons
+
+
+def subblock_kappa(r: np.ndarray, groups, sigma: np.ndarray, rows: int) -> np.ndarray:
+    """R·var(means of R rows)/σ² of each channel's calibration residuals r (NaN where invalid), the
+    median over its axis: the variance of a sub-block mean is κ_R·σ²/R. κ (32 rows) is the long-run
+    factor; a chip's low-pass filter correlates its samples over more rows than a sub-block at low
+    rates, where κ_R < κ (e.g. 2 rows at 500 Hz)."""
+    c = r.shape[1]
+    out = np.ones(c)
+    nb = r.shape[0] // rows
+    if rows == 1 or nb < 8:
+        return out
+    with np.errstate(invalid="ignore"):
+        means = np.nanmean(r[: nb * rows].reshape(nb, rows, c), axis=1)
+        k = rows * np.nanvar(means, axis=0, ddof=1) / (sigma * sigma)
+    for g in groups:
+        kg = k[g][np.isfinite(k[g])]
+        if kg.size:
+            out[g] = max(float(np.median(kg)), 1.0 / rows)
+    return out
 
 
 def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, settings: FDISettings) -> Thresholds:
@@ -305,7 +327,8 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
                       max(1, int(round(settings.dead_time * fs))),
                       max(1, int(round(settings.readmit * fs))),
                       max(1, int(round(settings.step_ref * fs))),
-                      max(0, int(round(settings.step_arm * fs))), dof_cal)
+                      max(0, int(round(settings.step_arm * fs))), dof_cal, excess,
+                      subblock_kappa(r, groups, sigma, subblock_rows(fs)))
 
 
 #: Margin (σ) below ``spike_k`` at which a sub-block's extreme residual sends its axis to the
@@ -327,7 +350,8 @@ class SubblockThresholds:
     noise_hi: np.ndarray
     noise_lo: np.ndarray
     offset: np.ndarray  # float64[c] raw offset subtracted in the one pass (precision of the sums)
-    inv_sqrt_kappa: np.ndarray  # float64[c]
+    inv_sqrt_kappa: np.ndarray  # float64[c] 1/√κ: the CUSUM's scale (long-run)
+    inv_sqrt_kappa_sub: np.ndarray  # float64[c] 1/√κ_R: the variance test's scale
 
 
 def subblock_thresholds(th: Thresholds, sample_rate: float, settings: FDISettings) -> SubblockThresholds:
@@ -337,8 +361,14 @@ def subblock_thresholds(th: Thresholds, sample_rate: float, settings: FDISetting
     h = cusum_threshold(th.nu * math.sqrt(R), 1.0 / (R * settings.p_step)) * math.sqrt(R)
     nb = max(4, int(round(th.noise_rows / R)))
     dof_cal = th.dof_cal if th.dof_cal is not None else np.full(th.inv_sigma.shape, 1e6)
-    hi, lo = f_quantiles(settings.p_noise, np.full(dof_cal.shape, nb - 1.0), dof_cal)
-    return SubblockThresholds(R, h, nb, hi, lo, th.regression[0] / th.inv_sigma, 1.0 / np.sqrt(th.kappa))
+    excess = th.excess if th.excess is not None else np.zeros(th.inv_sigma.shape)
+    kr = th.kappa_sub if th.kappa_sub is not None else np.ones(th.inv_sigma.shape)
+    # Satterthwaite as in §3.2 on the sub-block means √n·x̄/√κ_R (unit variance): their long-run
+    # factor is κ/κ_R, and the mean of R samples has the excess kurtosis e/R
+    dof = np.maximum(2.0 / (2.0 * np.maximum(th.kappa / kr, 1.0) / (nb - 1) + excess / R / nb), 2.0)
+    hi, lo = f_quantiles(settings.p_noise, dof, dof_cal)
+    return SubblockThresholds(R, h, nb, hi, lo, th.regression[0] / th.inv_sigma, 1.0 / np.sqrt(th.kappa),
+                              1.0 / np.sqrt(kr))
 
 
 # -- the kernel -------------------------------------------------------------------------
@@ -489,7 +519,7 @@ class FDIMonitor:
             return mask
         self._changes = fdi_run_subblocks(
             np.asfortranarray(y, np.float64), valid, valid.view(np.uint8), status, keep, int(stale_bit), self.gidx,
-            self.gstart, th.inv_sigma, sb.inv_sqrt_kappa, th.stuck_run, sb.noise_hi, sb.noise_lo, th.nu, sb.h,
+            self.gstart, th.inv_sigma, sb.inv_sqrt_kappa, sb.inv_sqrt_kappa_sub, th.stuck_run, sb.noise_hi, sb.noise_lo, th.nu, sb.h,
             float(self.settings.spike_k), SUBBLOCK_MARGIN, int(self.settings.spike_count), th.spike_rows,
             sb.noise_blocks, th.dead_rows, th.readmit_rows, th.ref_rows, th.arm_rows, sb.rows, sb.offset, self.row,
             self.excl, self.reason, self.healthy, self.cp, self.cn, self.reg, self.offn, self.mlag, self.gprev,

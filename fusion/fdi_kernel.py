@@ -534,7 +534,8 @@ def _decide(c, alarm, outlier, ok, excl, reason, healthy, cp, cn, h, readmit_row
 
 
 @njit(cache=True)
-def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi, noise_lo,
+def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, inv_sigma, inv_sqrt_kappa,
+                      inv_sqrt_kappa_sub, stuck_run, noise_hi, noise_lo,
                       nu, h, spike_k, margin, spike_count, spike_rows, noise_blocks, dead_rows, readmit_rows,
                       ref_rows, arm_rows, sub, offset, row0, excl, reason, healthy, cp, cn, reg, offn, mlag, gprev,
                       rep, last, dead, ring, ringpos, ws, ws2, wn, noise_flag, stats, mask):
@@ -571,6 +572,8 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
     w_sub = 1.0 - keep_ref ** sub  # the weight of a whole sub-block in the exponential means
     sqrt_sub = np.sqrt(sub)
     epsj = np.zeros(c)
+    dm = np.zeros(c)
+    lastout = np.full(c, -1, np.int64)
     grp = np.empty(c, np.int64)
     slope = np.empty(ng)
     for g in range(ng):
@@ -652,6 +655,7 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
             cnt[j] = k_n
             mean[j] = o + t1 / k_n if k_n > 0 else np.nan
             dmean = (t1 - sl * tk) / k_n if k_n > 0 else 0.0
+            dm[j] = dmean
             lo[j] = mn - dmean
             hi[j] = mx - dmean
             hit[j] = fire
@@ -782,6 +786,26 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
             for q in range(g0, g1):
                 j = gidx[q]
                 alarm = hit[j]
+                lastout[j] = -1
+                if not flagged and excl[j] and outl[j] and nsb[j] > 0:
+                    # an excluded channel's extremes near spike_k: its rows against the consensus'
+                    # trend find its outliers, which leave the sub-block's mean (as on the per-row
+                    # path), and the last of them, after which its healthy time runs
+                    sl = slope[g] if slope[g] == slope[g] else 0.0
+                    ssum = 0.0
+                    ns = 0
+                    for k in range(a, e):
+                        if valid[k, j]:
+                            dk = (y[k, j] - offset[j] - sl * (k - cen) - dm[j]) * inv_sigma[j] + sbar[j]
+                            if abs(dk) > spike_k:
+                                lastout[j] = k
+                            else:
+                                ssum += dk
+                                ns += 1
+                    outl[j] = lastout[j] >= 0
+                    if ns > 0:
+                        sbar[j] = ssum / ns
+                    nsb[j] = ns
                 nj = nsb[j]
                 if nj > 0:
                     if offn[j] >= arm_rows:
@@ -805,7 +829,7 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
                         reg[2, j] += w * (ms * ml - reg[2, j])
                         reg[3, j] += w * (sr * ml - reg[3, j])
                         reg[4, j] += w * (ml * ml - reg[4, j])
-                    z = sbar[j] * inv_sqrt_kappa[j] * (sqrt_sub if nj == sub else np.sqrt(nj))
+                    z = sbar[j] * inv_sqrt_kappa_sub[j] * (sqrt_sub if nj == sub else np.sqrt(nj))
                     ws[j] += z
                     ws2[j] += z * z
                     wn[j] += 1
@@ -835,6 +859,35 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
                     mask[e - 1, j] = out
                     if out != 0:
                         valid[e - 1, j] = False
+                if lastout[j] >= 0:
+                    changes += _decide(j, alarm, True, cnt[j] == rows, excl, reason, healthy, cp, cn, h,
+                                       readmit_rows, rows, ring, spike_count, stats)
+                    if healthy[j] == 0 and excl[j] and alarm == 0:
+                        healthy[j] = e - 1 - lastout[j]
+                    was = (128 | reason[j]) if excl[j] else 0
+                    for k in range(a, e):
+                        mask[k, j] = was
+                        valid[k, j] = False
+                    continue
+                if flagged:
+                    continue
+                if excl[j] and alarm == 0 and not outl[j] and cnt[j] == rows and min(cp[j], h) <= 0.5 * h \
+                        and min(cn[j], h) <= 0.5 * h and healthy[j] + rows >= readmit_rows:
+                    # re-admitted inside this sub-block, in the row its healthy time is complete
+                    kr = a + max(readmit_rows - healthy[j], 1) - 1
+                    was = 128 | reason[j]
+                    for k in range(a, kr):
+                        mask[k, j] = was
+                        valid[k, j] = False
+                    cp[j] = 0.0
+                    cn[j] = 0.0
+                    excl[j] = False
+                    reason[j] = 0
+                    healthy[j] += rows
+                    for r in range(spike_count):
+                        ring[j, r] = -1
+                    stats[j, 0] += e - kr
+                    changes += 1
                 else:
                     was = (128 | reason[j]) if excl[j] else 0
                     changes += _decide(j, alarm, outl[j], cnt[j] == rows, excl, reason, healthy, cp, cn, h,

@@ -178,14 +178,16 @@ def test_false_alarm_rates_at_lowered_thresholds_match_the_documented_probabilit
     # CUSUM: two sides, each with in-control run length 1/p_step samples (Siegmund); counted
     # over the rows in which the test ran on an admitted channel (the kernel counts them: the
     # offset learning starts from the calibration rows, so it arms before step_arm of
-    # processed rows). The documented rate must lie within the measured interval.
-    f, *_ = stream("seed", 3.0, seed=9, fdi=lowered(p_step=1e-3, step_min=50.0, step_arm=1.0))
+    # processed rows). The documented rate must lie within the measured interval. The test runs
+    # on sub-block means (docs/fdi.md §3.5): p_step·R per sub-block must stay small for Siegmund's
+    # approximation (at 1e-3 per row, 0.064 per sub-block, it overstates the rate: 0.64×)
+    f, *_ = stream("seed", 3.0, seed=9, fdi=lowered(p_step=1e-4, step_min=50.0, step_arm=1.0))
     st = f.fdi.stats
     rows, k = st[:, ST_STEP_ROWS].sum(), st[:, 6].sum()
     lo, hi = poisson_ci(k)
-    print(f"step: {k} alarms in {rows} armed channel-rows, documented {2e-3 * rows:.0f}, "
-          f"99.9 % interval of the measured mean {lo:.0f}–{hi:.0f}: ratio {k / (2e-3 * rows):.3f}")
-    assert lo <= 2e-3 * rows <= hi
+    print(f"step: {k} alarms in {rows} armed channel-rows, documented {2e-4 * rows:.0f}, "
+          f"99.9 % interval of the measured mean {lo:.0f}–{hi:.0f}: ratio {k / (2e-4 * rows):.3f}")
+    assert lo <= 2e-4 * rows <= hi
 
 
 def test_scale_difference_is_learnt_without_the_consensus_noise_bias():

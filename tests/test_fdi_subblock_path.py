@@ -1,7 +1,8 @@
-"""The monitor on sub-block statistics (fusion.fdi, path "subblock"; docs/fdi.md §3.5, §7) against
-the same acceptance as the per-row path: each fault isolated on its channel within its delay, the
-ramp after the documented delay, the documented false-alarm rates at lowered thresholds, the same
-mask and estimates whatever the block sizes, and the array's accuracy with a failed channel."""
+"""The monitor on sub-block statistics (fusion.fdi path "subblock", the default; docs/fdi.md §3.5,
+§7). tests/test_fdi.py holds the acceptance (delays, false alarms, online = replay) on it; here:
+its thresholds against their formulas, the sub-block variance factor against an AR(1) process's
+exact one, the ramp delay, and the same decisions as the per-row path on a stream with every
+fault type."""
 
 import math
 
@@ -9,59 +10,65 @@ import numpy as np
 import pytest
 
 from fusion.api import Fuser
-from fusion.fdi import (EXCLUDED, ST_STEP_ROWS, FDISettings, SubblockThresholds, cusum_arl, detection_delays,
-                        excluded_intervals, ramp_delay, scenario_faults, subblock_rows)
-from hil.block import concat_estimates
+from fusion.fdi import (EXCLUDED, FDISettings, SubblockThresholds, cusum_arl, detection_delays, excluded_intervals,
+                        ramp_delay, scenario_faults, subblock_kappa, subblock_rows, subblock_thresholds)
 from hil.emulator import EmulatedArray
 from hil.scenario import load_scenario
-from scipy import stats
 
 FS = 20_000.0
 
 
-def stream(scenario, seconds, *, seed=0, gyros=16, fdi=True, method="average", block=20_000, path="subblock"):
-    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+def stream(scenario, seconds, *, seed=0, gyros=16, path="subblock", block=20_000):
+    sc = load_scenario(scenario)
     emu = EmulatedArray(sc, gyros=gyros, seed=seed)
-    f = Fuser(method, emu.channels, sample_rate=emu.sample_rate, units=emu.units, fdi=fdi, fdi_path=path,
-              **({"scale_factor": emu.nominal_S} if method in ("average", "ivw") else {}))
-    parts, ts, truths = [], [], []
+    f = Fuser("average", emu.channels, sample_rate=emu.sample_rate, units=emu.units, fdi=True, fdi_path=path,
+              scale_factor=emu.nominal_S)
+    parts, ts = [], []
     left = int(round(seconds * emu.sample_rate))
     while left > 0:
-        b, truth = emu.read(min(block, left))
+        b, _ = emu.read(min(block, left))
         left -= b.n
         parts.append(f.process(b))
         ts.append(b.t_ns)
-        truths.append(truth.omega[:, 2])
     parts.append(f.flush())
-    masks = [p.mask for p in parts if p.mask is not None and p.mask.shape[0]]
-    est = concat_estimates([p.estimates for p in parts if p.estimates.n])
-    return f, sc, emu, np.concatenate(ts), np.concatenate(masks), est, np.concatenate(truths)
+    mask = np.concatenate([p.mask for p in parts if p.mask is not None and p.mask.shape[0]])
+    rows = sum(p.estimates.n for p in parts)
+    decisions = [d for p in parts for d in p.decisions]
+    return f, sc, emu, np.concatenate(ts), mask, rows, decisions
 
 
-def poisson_ci(k, level=0.999):
-    a = 1 - level
-    lo = 0.0 if k == 0 else stats.chi2.ppf(a / 2, 2 * k) / 2
-    return lo, stats.chi2.ppf(1 - a / 2, 2 * k + 2) / 2
+def test_the_sub_block_cusum_keeps_p_step_per_row():
+    """§3.5: h for the mean of R rows (√R·x̄ ~ N(0, 1), reference √R·ν) with an in-control run
+    length of 1/(R·p_step) sub-blocks, in row units √R·h′."""
+    f, *_ = stream("seed", 0.25)
+    th, sb = f.fdi.thresholds, f.fdi.sub
+    assert isinstance(sb, SubblockThresholds) and sb.rows == subblock_rows(FS) == 64
+    R = sb.rows
+    assert cusum_arl(-th.nu * math.sqrt(R), sb.h / math.sqrt(R)) == pytest.approx(1.0 / (R * 1e-11), rel=1e-6)
+    assert subblock_thresholds(th, FS, FDISettings()).h == sb.h
+    assert sb.noise_blocks == round(th.noise_rows / R)
 
 
-@pytest.mark.parametrize("scenario, seconds, limit", [
-    ("stuck", 1.0, 0.050),
-    ("spikes", 1.0, 0.010),
-    ("noisy", 1.5, 1.0),
-    ("bias-step", 14.2, 2.0),
-])
-def test_each_fault_isolated_on_its_channel_within_its_delay(scenario, seconds, limit):
-    f, sc, emu, t, mask, est, _ = stream(scenario, seconds)
-    assert mask.shape == (t.size, 16) and est.n == t.size  # every row fused, the open sub-block at the end too
-    iv = excluded_intervals(t, mask, emu.channels)
-    (d,) = detection_delays(iv, scenario_faults(sc, emu.channels))
-    print(f"{scenario}: {d['channel']} excluded after {d['delay_s'] * 1e3:.2f} ms ({', '.join(d['reasons'])})")
-    assert d["detected"] and d["delay_s"] <= limit
-    assert set(iv) == {d["channel"]}
-    assert iv[d["channel"]][0]["start_ns"] >= d["onset_s"] * 1e9
+def test_sub_block_variance_factor_is_that_of_an_ar1_process():
+    """κ_R = R·var(mean of R rows)/σ² = 1 + 2 Σ_{k<R} (1 − k/R) φᵏ for an AR(1) residual of
+    coefficient φ (a first-order low-pass filter), against the calibration's estimate."""
+    rng = np.random.default_rng(4)
+    n, c, R, phi = 200_000, 6, 4, 0.6
+    e = rng.standard_normal((n, c))
+    r = np.empty_like(e)
+    r[0] = e[0]
+    for k in range(1, n):  # the reference process, built plainly
+        r[k] = phi * r[k - 1] + e[k]
+    sigma = np.full(c, 1.0 / math.sqrt(1 - phi * phi))
+    exact = 1 + 2 * sum((1 - k / R) * phi ** k for k in range(1, R))
+    got = subblock_kappa(r, [np.arange(c)], sigma, R)
+    print(f"κ_R: {got[0]:.3f}, exact {exact:.3f}")
+    assert got == pytest.approx(np.full(c, exact), rel=0.03)
+    assert np.all(subblock_kappa(r, [np.arange(c)], sigma, 1) == 1.0)
 
 
 def test_ramp_detected_after_the_documented_delay():
+    """docs/fdi.md §4 with the sub-block CUSUM's h (row units)."""
     f, sc, emu, t, mask, _, _ = stream("drift", 15.0)
     iv = excluded_intervals(t, mask, emu.channels)
     (d,) = detection_delays(iv, scenario_faults(sc, emu.channels))
@@ -74,53 +81,18 @@ def test_ramp_detected_after_the_documented_delay():
     assert 0.75 * predicted <= d["delay_s"] <= 1.25 * predicted
 
 
-def test_the_sub_block_cusum_keeps_p_step_per_row():
-    """§3.5: h for the mean of R rows (x̄·√R ~ N(0, 1), reference ν·√R) with an in-control run
-    length of 1/(R·p_step) sub-blocks, in row units √R·h′."""
-    from fusion.fdi import subblock_thresholds
-
-    f, *_ = stream("seed", 0.25)
-    th, sb = f.fdi.thresholds, f.fdi.sub
-    assert isinstance(sb, SubblockThresholds) and sb.rows == subblock_rows(FS) == 64
-    R = sb.rows
-    assert cusum_arl(-th.nu * math.sqrt(R), sb.h / math.sqrt(R)) == pytest.approx(1.0 / (R * 1e-11), rel=1e-6)
-    assert subblock_thresholds(th, FS, FDISettings()).h == sb.h
-
-
-def lowered(**changes):
-    base = dict(p_stuck=1e-30, p_noise=1e-30, p_step=1e-30, spike_k=60.0, spike_count=100_000, readmit=1e-4,
-                step_arm=1e-4, dead_time=1.0)
-    return FDISettings(**{**base, **changes})
-
-
-def test_false_alarm_rates_at_lowered_thresholds_match_the_documented_probabilities():
-    # variance test over windows of whole sub-blocks: upper-tail alarms per window
-    f, *_ = stream("seed", 4.0, seed=8, fdi=lowered(p_noise=0.01, noise_window=0.05))
-    st = f.fdi.stats
-    windows, k = st[:, 2].sum(), st[:, 7].sum()
-    lo, hi = poisson_ci(k)
-    print(f"noise: {k} alarms in {windows} windows, expected {0.01 * windows:.1f}")
-    assert lo <= 0.01 * windows <= hi
-    # CUSUM on sub-block means: both sides at p_step per row
-    f, *_ = stream("seed", 3.0, seed=9, fdi=lowered(p_step=1e-4, step_min=50.0, step_arm=1.0))
-    st = f.fdi.stats
-    rows, k = st[:, ST_STEP_ROWS].sum(), st[:, 6].sum()
-    lo, hi = poisson_ci(k)
-    print(f"step: {k} alarms in {rows} armed channel-rows, documented {2e-4 * rows:.0f}, "
-          f"99.9 % interval of the measured mean {lo:.0f}–{hi:.0f}: ratio {k / (2e-4 * rows):.3f}")
-    assert lo <= 2e-4 * rows <= hi
-
-
-def test_same_mask_and_estimates_whatever_the_block_sizes():
-    sc = load_scenario("mixed-faults")
-    ref = stream(sc, 1.2, seed=2, method="ekf", block=24_000)
-    other = stream(sc, 1.2, seed=2, method="ekf", block=777)
-    assert np.array_equal(ref[4], other[4])
-    assert np.array_equal(ref[5].value, other[5].value) and np.array_equal(ref[5].var, other[5].var)
-    assert np.any(ref[4] & EXCLUDED)
-
-
-def test_healthy_array_has_no_false_exclusion():
-    f, _, _, _, mask, _, _ = stream("seed", 12.0, seed=21)
-    assert not np.any(mask & EXCLUDED)
-    assert not f.fdi.stats[:, 3:ST_STEP_ROWS].any()
+def test_same_decisions_as_the_per_row_path():
+    """Every fault type of mixed-faults: the sub-block path excludes and re-admits the channels the
+    per-row tests do, within a sub-block of their rows; every row is fused (the open sub-block at
+    the end too)."""
+    runs = {p: stream("mixed-faults", 2.5, seed=3, path=p, block=777) for p in ("row", "subblock")}
+    out = {}
+    for p, (f, sc, emu, t, mask, rows, decisions) in runs.items():
+        assert rows == t.size and mask.shape == (t.size, 16)
+        out[p] = [(d.channel, d.action, d.t_ns) for d in decisions]
+    print(out)
+    assert [(c, a) for c, a, _ in out["row"]] == [(c, a) for c, a, _ in out["subblock"]]
+    R = subblock_rows(FS)
+    for (_, _, t0), (_, _, t1) in zip(out["row"], out["subblock"]):
+        assert abs(t1 - t0) <= R * 1e9 / FS
+    assert np.any(runs["subblock"][4] & EXCLUDED)
