@@ -189,7 +189,8 @@ def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
                 acc += t * t
             kappa[j] = b * (acc / nb) / (sigma[j] * sigma[j])
             z = inner / sigma[j]
-            excess[j] = np.mean(z ** 4) - 3.0
+            z2 = z * z
+            excess[j] = np.mean(z2 * z2) - 3.0
     return rows, sigma, moments, kappa, excess
 
 
