@@ -260,58 +260,6 @@ def consensus(y, valid, gidx, gstart):
 
 
 @njit(cache=True)
-def _dead_stuck(c, ok, v, stale, dead, rep, last, dead_rows, stuck_run):
-    """One row of channel c's dead and stuck counters: DEAD (1) after ``dead_rows`` flagged or
-    non-finite samples in a row, STUCK (2) after ``stuck_run[c]`` equal values (or STALE ones)."""
-    alarm = 0
-    if ok:
-        dead[c] = 0
-    else:
-        dead[c] += 1
-        if dead[c] >= dead_rows:
-            alarm |= 1
-    if ok and (v == last[c] or stale):
-        rep[c] += 1
-    elif ok:
-        rep[c] = 0
-    if ok:
-        last[c] = v
-    if rep[c] + 1 >= stuck_run[c]:
-        alarm |= 2
-    return alarm
-
-
-@njit(cache=True)
-def _outlier_seen(c, row, stats, ring, ringpos, spike_count, spike_rows):
-    """An outlier of channel c in ``row``: counted, and SPIKES (4) when ``spike_count`` of them fall
-    within ``spike_rows`` rows."""
-    stats[c, 1] += 1
-    ring[c, ringpos[c]] = row
-    ringpos[c] = (ringpos[c] + 1) % spike_count
-    oldest = ring[c, ringpos[c]]
-    return 4 if oldest >= 0 and row - oldest < spike_rows else 0
-
-
-@njit(cache=True)
-def _window_test(c, least, ws, ws2, wn, noise_hi, noise_lo, noise_flag, excl, stats):
-    """The variance test at the end of a window of channel c (sums ws, ws2 of wn values): NOISE
-    above noise_hi, STUCK (collapsed) below noise_lo, kept in noise_flag until the next window;
-    a window with fewer than ``least`` (or 2) values keeps the last verdict. The sums restart."""
-    if wn[c] >= least and wn[c] >= 2:
-        v = (ws2[c] - ws[c] * ws[c] / wn[c]) / (wn[c] - 1)
-        noise_flag[c] = 0
-        if v > noise_hi[c]:
-            noise_flag[c] = 16
-        elif v < noise_lo[c]:
-            noise_flag[c] = 2
-        if not excl[c]:
-            stats[c, 2] += 1
-    ws[c] = 0.0
-    ws2[c] = 0.0
-    wn[c] = 0
-
-
-@njit(cache=True)
 def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run, noise_hi,
             noise_lo, nu, h, spike_k, spike_count, spike_rows, noise_rows, dead_rows, readmit_rows,
             ref_rows, arm_rows, row0, excl, reason, healthy, cp, cn, reg, offn, lagbuf, rep, last, dead,
@@ -334,7 +282,22 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                 alarm = 0
                 outlier = False
                 ok = valid[k, c]
-                alarm |= _dead_stuck(c, ok, y[k, c], stale[k, c], dead, rep, last, dead_rows, stuck_run)
+                # DEAD: flagged or non-finite samples in a row
+                if ok:
+                    dead[c] = 0
+                else:
+                    dead[c] += 1
+                    if dead[c] >= dead_rows:
+                        alarm |= 1
+                # STUCK: the same value again (or the driver says so)
+                if ok and (y[k, c] == last[c] or stale[k, c]):
+                    rep[c] += 1
+                elif ok:
+                    rep[c] = 0
+                if ok:
+                    last[c] = y[k, c]
+                if rep[c] + 1 >= stuck_run[c]:
+                    alarm |= 2
                 ml = lagbuf[c, lagpos]  # the consensus of this channel lag rows ago (σ units), or NaN
                 lagbuf[c, lagpos] = np.nan
                 if ok and have:  # (a valid sample of a row with a consensus has one)
@@ -352,7 +315,12 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                     s = sr - reg[0, c] - eps * (ms - reg[1, c])
                     if abs(s) > spike_k:
                         outlier = True
-                        alarm |= _outlier_seen(c, row, stats, ring, ringpos, spike_count, spike_rows)
+                        stats[c, 1] += 1
+                        ring[c, ringpos[c]] = row
+                        ringpos[c] = (ringpos[c] + 1) % spike_count
+                        oldest = ring[c, ringpos[c]]
+                        if oldest >= 0 and row - oldest < spike_rows:
+                            alarm |= 4
                     else:
                         if offn[c] >= arm_rows:
                             x = s * inv_sqrt_kappa[c]
@@ -377,11 +345,55 @@ def fdi_run(y, valid, stale, gidx, gstart, inv_sigma, inv_sqrt_kappa, stuck_run,
                 if cp[c] > h or cn[c] > h:
                     alarm |= 8
                 if window_end:
-                    _window_test(c, noise_rows // 2, ws, ws2, wn, noise_hi, noise_lo, noise_flag, excl, stats)
+                    if wn[c] >= noise_rows // 2 and wn[c] >= 2:
+                        v = (ws2[c] - ws[c] * ws[c] / wn[c]) / (wn[c] - 1)
+                        noise_flag[c] = 0
+                        if v > noise_hi[c]:
+                            noise_flag[c] = 16
+                        elif v < noise_lo[c]:
+                            noise_flag[c] = 2
+                        if not excl[c]:
+                            stats[c, 2] += 1
+                    ws[c] = 0.0
+                    ws2[c] = 0.0
+                    wn[c] = 0
                 alarm |= noise_flag[c]
                 # decisions, with hysteresis on the way back
-                changes += _decide(c, alarm, outlier, ok, excl, reason, healthy, cp, cn, h, readmit_rows, 1, ring,
-                                   spike_count, stats)
+                if not excl[c]:
+                    stats[c, 0] += 1
+                    if alarm != 0:
+                        changes += 1
+                        excl[c] = True
+                        reason[c] = alarm
+                        healthy[c] = 0
+                        if alarm & 1:
+                            stats[c, 3] += 1
+                        if alarm & 2:
+                            stats[c, 4] += 1
+                        if alarm & 4:
+                            stats[c, 5] += 1
+                        if alarm & 8:
+                            stats[c, 6] += 1
+                        if alarm & 16:
+                            stats[c, 7] += 1
+                else:
+                    reason[c] |= alarm
+                    if cp[c] > h:
+                        cp[c] = h
+                    if cn[c] > h:
+                        cn[c] = h
+                    if alarm != 0 or outlier or not ok or cp[c] > 0.5 * h or cn[c] > 0.5 * h:
+                        healthy[c] = 0
+                    else:
+                        healthy[c] += 1
+                    if healthy[c] >= readmit_rows:
+                        changes += 1
+                        excl[c] = False
+                        reason[c] = 0
+                        cp[c] = 0.0
+                        cn[c] = 0.0
+                        for r in range(spike_count):
+                            ring[c, r] = -1
                 out = 0
                 if excl[c]:
                     out = 128 | reason[c]
@@ -718,8 +730,20 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
                         alarm = 0
                         outlier = False
                         ok = valid[k, j] != 0
-                        alarm |= _dead_stuck(j, ok, y[k, j], (status[k, keep[j]] & stale_bit) != 0, dead, rep,
-                                             last, dead_rows, stuck_run)
+                        if ok:
+                            dead[j] = 0
+                        else:
+                            dead[j] += 1
+                            if dead[j] >= dead_rows:
+                                alarm |= 1
+                        if ok and (y[k, j] == last[j] or (status[k, keep[j]] & stale_bit) != 0):
+                            rep[j] += 1
+                        elif ok:
+                            rep[j] = 0
+                        if ok:
+                            last[j] = y[k, j]
+                        if rep[j] + 1 >= stuck_run[j]:
+                            alarm |= 2
                         if ok and hv:
                             sr = (y[k, j] - cons[j]) * inv_sigma[j]
                             ms = cons[j] * inv_sigma[j]
@@ -731,7 +755,12 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
                             if abs(s) > spike_k:
                                 outlier = True
                                 outl[j] = True
-                                alarm |= _outlier_seen(j, row, stats, ring, ringpos, spike_count, spike_rows)
+                                stats[j, 1] += 1
+                                ring[j, ringpos[j]] = row
+                                ringpos[j] = (ringpos[j] + 1) % spike_count
+                                oldest = ring[j, ringpos[j]]
+                                if oldest >= 0 and row - oldest < spike_rows:
+                                    alarm |= 4
                             else:
                                 sbar[j] += s
                                 mbar[j] += ms
@@ -811,7 +840,18 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
                 if cp[j] > h or cn[j] > h:
                     alarm |= 8
                 if window_end:
-                    _window_test(j, noise_blocks // 2, ws, ws2, wn, noise_hi, noise_lo, noise_flag, excl, stats)
+                    if wn[j] >= noise_blocks // 2 and wn[j] >= 2:
+                        v = (ws2[j] - ws[j] * ws[j] / wn[j]) / (wn[j] - 1)
+                        noise_flag[j] = 0
+                        if v > noise_hi[j]:
+                            noise_flag[j] = 16
+                        elif v < noise_lo[j]:
+                            noise_flag[j] = 2
+                        if not excl[j]:
+                            stats[j, 2] += 1
+                    ws[j] = 0.0
+                    ws2[j] = 0.0
+                    wn[j] = 0
                 alarm |= noise_flag[j]
                 if flagged:
                     changes += _decide(j, alarm, outl[j], cnt[j] > 0, excl, reason, healthy, cp, cn, h,
