@@ -233,6 +233,9 @@ class Thresholds:
     readmit_rows: int
     ref_rows: int
     arm_rows: int
+    dof_cal: np.ndarray | None = None  # float64[c] degrees of freedom of the calibrated variance
+    excess: np.ndarray | None = None  # float64[c] excess kurtosis of the residual (pooled over the axis, ≥ 0)
+    kappa_sub: np.ndarray | None = None  # float64[c] variance factor of sub-block means (§3.5; pooled, ≥ 1/R)
 
     def as_dict(self, channels) -> dict:
         return {"nu": self.nu, "h": self.h, "noise_rows": self.noise_rows, "spike_rows": self.spike_rows,
@@ -254,6 +257,26 @@ def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.nd
     cons = consensus(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_), gidx, gstart)
     cons[~valid] = np.nan
     return y - cons, cons
+
+
+def subblock_kappa(r: np.ndarray, groups, sigma: np.ndarray, rows: int) -> np.ndarray:
+    """R·var(means of R rows)/σ² of each channel's calibration residuals r (NaN where invalid), the
+    median over its axis: the variance of a sub-block mean is κ_R·σ²/R. κ (32 rows) is the long-run
+    factor; a chip's low-pass filter correlates its samples over more rows than a sub-block at low
+    rates, where κ_R < κ (e.g. 2 rows at 500 Hz)."""
+    c = r.shape[1]
+    out = np.ones(c)
+    nb = r.shape[0] // rows
+    if rows == 1 or nb < 8:
+        return out
+    with np.errstate(invalid="ignore"):
+        means = np.nanmean(r[: nb * rows].reshape(nb, rows, c), axis=1)
+        k = rows * np.nanvar(means, axis=0, ddof=1) / (sigma * sigma)
+    for g in groups:
+        kg = k[g][np.isfinite(k[g])]
+        if kg.size:
+            out[g] = max(float(np.median(kg)), 1.0 / rows)
+    return out
 
 
 def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, settings: FDISettings) -> Thresholds:
@@ -304,7 +327,48 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
                       max(1, int(round(settings.dead_time * fs))),
                       max(1, int(round(settings.readmit * fs))),
                       max(1, int(round(settings.step_ref * fs))),
-                      max(0, int(round(settings.step_arm * fs))))
+                      max(0, int(round(settings.step_arm * fs))), dof_cal, excess,
+                      subblock_kappa(r, groups, sigma, subblock_rows(fs)))
+
+
+#: Margin (σ) below ``spike_k`` at which a sub-block's extreme residual sends its axis to the
+#: per-row tests (beside the consensus' movement over the sub-block; docs/fdi.md §3.5).
+SUBBLOCK_MARGIN = 1.0
+#: Monitor paths: today's per-row tests, or the tests on sub-block statistics (docs/fdi.md §7).
+PATHS = ("row", "subblock")
+
+
+@dataclass(frozen=True)
+class SubblockThresholds:
+    """The thresholds of the sub-block path (docs/fdi.md §3.5): the CUSUM on sub-block means in row
+    units (Σ(xₖ − ν) over a sub-block's rows, clipped at 0 between sub-blocks), the variance test over
+    windows of whole sub-blocks."""
+
+    rows: int  # rows per sub-block
+    h: float  # CUSUM threshold, row units: √rows × the h of a unit-variance step per sub-block
+    noise_blocks: int  # sub-blocks per variance window
+    noise_hi: np.ndarray
+    noise_lo: np.ndarray
+    offset: np.ndarray  # float64[c] raw offset subtracted in the one pass (precision of the sums)
+    inv_sqrt_kappa: np.ndarray  # float64[c] 1/√κ: the CUSUM's scale (long-run)
+    inv_sqrt_kappa_sub: np.ndarray  # float64[c] 1/√κ_R: the variance test's scale
+
+
+def subblock_thresholds(th: Thresholds, sample_rate: float, settings: FDISettings) -> SubblockThresholds:
+    """§3.1 for the mean of R rows: x̄·√R ~ N(0, 1) on a healthy channel, reference ν·√R, and an
+    in-control run length of 1/(R·p_step) sub-blocks keeps p_step per row and side."""
+    R = subblock_rows(sample_rate)
+    h = cusum_threshold(th.nu * math.sqrt(R), 1.0 / (R * settings.p_step)) * math.sqrt(R)
+    nb = max(4, int(round(th.noise_rows / R)))
+    dof_cal = th.dof_cal if th.dof_cal is not None else np.full(th.inv_sigma.shape, 1e6)
+    excess = th.excess if th.excess is not None else np.zeros(th.inv_sigma.shape)
+    kr = th.kappa_sub if th.kappa_sub is not None else np.ones(th.inv_sigma.shape)
+    # Satterthwaite as in §3.2 on the sub-block means √n·x̄/√κ_R (unit variance): their long-run
+    # factor is κ/κ_R, and the mean of R samples has the excess kurtosis e/R
+    dof = np.maximum(2.0 / (2.0 * np.maximum(th.kappa / kr, 1.0) / (nb - 1) + excess / R / nb), 2.0)
+    hi, lo = f_quantiles(settings.p_noise, dof, dof_cal)
+    return SubblockThresholds(R, h, nb, hi, lo, th.regression[0] / th.inv_sigma, 1.0 / np.sqrt(th.kappa),
+                              1.0 / np.sqrt(kr))
 
 
 # -- the kernel -------------------------------------------------------------------------
@@ -345,7 +409,12 @@ class FDIMonitor:
     their column indices per axis. :meth:`calibrate` on the first rows, then
     :meth:`process` each block: a uint8 mask [rows, channels] (0: in use)."""
 
-    def __init__(self, channels, groups, sample_rate: float, settings: FDISettings | None = None) -> None:
+    def __init__(self, channels, groups, sample_rate: float, settings: FDISettings | None = None,
+                 path: str = "row") -> None:
+        if path not in PATHS:
+            raise BadInput(f"fdi path {path!r}: expected one of {', '.join(PATHS)}")
+        self.path = path
+        self.sub: SubblockThresholds | None = None
         self.channels = tuple(channels)
         self.settings = settings or FDISettings()
         self.sample_rate = float(sample_rate)
@@ -374,6 +443,14 @@ class FDIMonitor:
         self.wn = np.zeros(c, np.int64)
         self.noise_flag = np.zeros(c, np.int64)
         self.stats = np.zeros((c, _N_STATS), np.int64)
+        self.mlag = np.full(c, np.nan)  # the last sub-block's consensus mean (σ units), sub-block path
+        self.gprev = np.full((2, len(self.groups)), np.nan)  # each axis' last two sub-block consensus means
+
+    @property
+    def subblock(self) -> int:
+        """Rows per sub-block the caller must hand over whole (1 on the per-row path): blocks end
+        on a multiple of it except at the end of the stream."""
+        return subblock_rows(self.sample_rate) if self.path == "subblock" else 1
 
     @property
     def ready(self) -> bool:
@@ -384,6 +461,8 @@ class FDIMonitor:
         self.thresholds_dict = th.as_dict(self.channels)  # fixed from here on: built once
         self.reg = th.regression.copy()
         self.offn = th.offset_rows.copy()
+        if self.path == "subblock":
+            self.sub = subblock_thresholds(th, self.sample_rate, self.settings)
 
     def process(self, y: np.ndarray, valid: np.ndarray, stale: np.ndarray, t_ns: np.ndarray
                 ) -> tuple[np.ndarray, list[Decision]]:
@@ -396,6 +475,11 @@ class FDIMonitor:
         if n == 0:
             return mask, []
         before = self.excl.copy()
+        if self.path == "subblock":
+            # the caller's valid flags stay as they were; the stale flags as a status column of bit 1
+            st = np.ascontiguousarray(stale, np.bool_).view(np.uint8)
+            mask = self._subblocks(y, np.array(valid, np.bool_, order="F"), st, np.arange(c, dtype=np.int64), 1)
+            return mask, (self._decisions(mask, before, t_ns) if self._changes else [])
         changes = fdi_kernel()(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_),
                      np.ascontiguousarray(stale, np.bool_), self.gidx, self.gstart, th.inv_sigma,
                      1.0 / np.sqrt(th.kappa), th.stuck_run, th.noise_hi, th.noise_lo, th.nu, th.h,
@@ -406,6 +490,43 @@ class FDIMonitor:
                      self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag, self.stats, mask)
         self.row += n
         return mask, (self._decisions(mask, before, t_ns) if changes else [])
+
+    def process_status(self, y: np.ndarray, valid: np.ndarray, status: np.ndarray, keep: np.ndarray, t_ns: np.ndarray,
+                       stale_bit: int) -> tuple[np.ndarray, list[Decision]]:
+        """The sub-block path on a block as the fuser holds it: ``y``, ``valid`` in the averager's
+        Fortran order, the block's ``status`` (uint8 [rows, all channels]; STALE read from the columns
+        ``keep``). ``valid`` is cleared where the mask is set (it is then what the fusion uses):
+        no copies of the inputs, no per-block array but the mask."""
+        if self.thresholds is None:
+            raise RuntimeError("FDIMonitor.process before calibrate")
+        if self.path != "subblock":
+            raise RuntimeError("FDIMonitor.process_status is the sub-block path's")
+        before = self.excl.copy()
+        vf = np.asfortranarray(valid, np.bool_)
+        mask = self._subblocks(y, vf, status, keep, stale_bit)
+        if vf is not valid:
+            valid[...] = vf
+        return mask, (self._decisions(mask, before, t_ns) if self._changes else [])
+
+    def _subblocks(self, y, valid, status, keep, stale_bit) -> np.ndarray:
+        from fusion.fdi_kernel import fdi_run_subblocks
+
+        th, sb = self.thresholds, self.sub
+        n, c = y.shape
+        mask = np.zeros((n, c), np.uint8, order="F")
+        if n == 0:
+            self._changes = 0
+            return mask
+        self._changes = fdi_run_subblocks(
+            np.asfortranarray(y, np.float64), valid, valid.view(np.uint8), status, keep, int(stale_bit), self.gidx,
+            self.gstart, th.inv_sigma, sb.inv_sqrt_kappa, sb.inv_sqrt_kappa_sub, th.stuck_run, sb.noise_hi, sb.noise_lo, th.nu, sb.h,
+            float(self.settings.spike_k), SUBBLOCK_MARGIN, int(self.settings.spike_count), th.spike_rows,
+            sb.noise_blocks, th.dead_rows, th.readmit_rows, th.ref_rows, th.arm_rows, sb.rows, sb.offset, self.row,
+            self.excl, self.reason, self.healthy, self.cp, self.cn, self.reg, self.offn, self.mlag, self.gprev,
+            self.rep, self.last, self.dead, self.ring, self.ringpos, self.ws, self.ws2, self.wn, self.noise_flag,
+            self.stats, mask)
+        self.row += n
+        return mask
 
     def scale_differences(self) -> np.ndarray:
         """Each channel's scale difference ε against the consensus as the step test uses it now
@@ -429,6 +550,66 @@ class FDIMonitor:
             else:
                 out.append(Decision(int(t_ns[k]), self.channels[j], "readmit", ()))
         return out
+
+
+class FDISummary(dict):
+    """A dict built on first use from ``build()`` (the monitor's per-block summary: most blocks'
+    summaries are never read)."""
+
+    def __init__(self, build) -> None:
+        super().__init__()
+        self._build = build
+
+    def _fill(self) -> None:
+        if self._build is not None:
+            build, self._build = self._build, None
+            dict.update(self, build())
+
+    def __getitem__(self, key):
+        self._fill()
+        return dict.__getitem__(self, key)
+
+    def __iter__(self):
+        self._fill()
+        return dict.__iter__(self)
+
+    def __len__(self) -> int:
+        self._fill()
+        return dict.__len__(self)
+
+    def __contains__(self, key) -> bool:
+        self._fill()
+        return dict.__contains__(self, key)
+
+    def __eq__(self, other) -> bool:
+        self._fill()
+        return dict.__eq__(self, other)
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        self._fill()
+        return dict.__repr__(self)
+
+    def get(self, key, default=None):
+        self._fill()
+        return dict.get(self, key, default)
+
+    def keys(self):
+        self._fill()
+        return dict.keys(self)
+
+    def values(self):
+        self._fill()
+        return dict.values(self)
+
+    def items(self):
+        self._fill()
+        return dict.items(self)
+
+    def copy(self) -> dict:
+        self._fill()
+        return dict(self)
 
 
 # -- reading the result back: intervals, delays ---------------------------------------------
@@ -593,7 +774,7 @@ def scenario_faults(scenario, channels) -> list[tuple[str, int, str]]:
     return out
 
 
-__all__ = ["FDISettings", "FDIMonitor", "Decision", "Thresholds", "calibrate", "settings_from", "cusum_arl",
+__all__ = ["FDISettings", "FDIMonitor", "FDISummary", "Decision", "Thresholds", "calibrate", "settings_from", "cusum_arl",
            "cusum_threshold", "ramp_delay", "repeat_run", "excluded_intervals", "detection_delays",
            "scenario_faults", "config_faults", "channel_health", "health_lines", "plot_mask",
            "log_health", "consensus_residuals", "MASK_METHOD",
