@@ -247,7 +247,9 @@ def cores(where: str | None, repeat: int) -> None:
         import contextlib
         import io
 
-        with contextlib.redirect_stdout(io.StringIO()):
+        # the reports' own lines (the JSON, the note that a gyro-only log gets no Kalibr
+        # imu.yaml) would bury the figures; an error still ends the benchmark
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             run(1, "warm")   # kernels loaded, matplotlib imported: the timings are the report itself
             splits[1].clear()
             restore = phase_clock(clock)
