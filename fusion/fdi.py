@@ -38,6 +38,7 @@ the same mask whatever the block boundaries (online recording = replay).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -269,7 +270,8 @@ def subblock_kappa(r: np.ndarray, groups, sigma: np.ndarray, rows: int) -> np.nd
     nb = r.shape[0] // rows
     if rows == 1 or nb < 8:
         return out
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # a channel with no valid rows: NaN, skipped below
         means = np.nanmean(r[: nb * rows].reshape(nb, rows, c), axis=1)
         k = rows * np.nanvar(means, axis=0, ddof=1) / (sigma * sigma)
     for g in groups:

@@ -67,6 +67,19 @@ def test_sub_block_variance_factor_is_that_of_an_ar1_process():
     assert np.all(subblock_kappa(r, [np.arange(c)], sigma, 1) == 1.0)
 
 
+def test_a_channel_with_no_valid_calibration_rows_takes_its_axis_factor_quietly():
+    """A channel dead through the whole calibration (all NaN) gets its axis's κ_R, and the
+    calibration says nothing on stderr about it (no numpy warning reaches a user)."""
+    import warnings
+    rng = np.random.default_rng(5)
+    r = rng.standard_normal((4096, 4))
+    r[:, 2] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = subblock_kappa(r, [np.arange(4)], np.ones(4), 8)
+    assert np.isfinite(got).all() and got[2] == np.median(got[[0, 1, 3]])
+
+
 def test_ramp_detected_after_the_documented_delay():
     """docs/fdi.md §4 with the sub-block CUSUM's h (row units)."""
     f, sc, emu, t, mask, _, _ = stream("drift", 15.0)
