@@ -469,35 +469,61 @@ def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
 
 
 @njit(cache=True, fastmath=True)
-def _column_pass(y, valid, status, kj, stale_bit, j, a, e, o, sl, cen, last):
-    """Over rows [a, e) of column j: the samples not valid (``valid``: uint8) or whose status (column
-    ``kj`` of ``status``) has ``stale_bit``, and
-    as if all were valid the sum of yᵢ − o, the extremes of yᵢ − o less the trend sl·(k − cen), and
-    how many values repeat their predecessor (``last`` before row a). Compiled with fastmath: the
-    sums may be reassociated (vectorised), but the rows and their order are those of the sub-block,
-    so every block split gives the same bits; the caller discards the sums of a column with an
-    invalid sample (NaN or inf may be among them) and recounts any repeats row by row (a NaN
-    ``last`` may be counted as one)."""
-    t1 = 0.0
-    mn = np.inf
-    mx = -np.inf
-    nrep = 0
-    bad = 0
-    prev = last
+def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, bad, t1, lo, hi, nrep):
+    """Over rows [a, e) of every column j: the samples not valid (``valid8``: uint8) or whose status
+    (column ``keep[j]`` of ``status``) has ``stale_bit``, and as if all were valid the sum of yᵢ − oᵢ,
+    the extremes of yᵢ − oᵢ less the axis' trend slope·(k − centre), and how many values repeat
+    their predecessor (``last[j]`` before row a); into ``bad``, ``t1``, ``lo``, ``hi``, ``nrep``.
+    Each column's rows are read through a 1-D view (a contiguous slice of the Fortran-ordered
+    block), which lets the loops vectorise; the status bytes are read per column only when some
+    byte of the sub-block's rows (contiguous in the C-ordered status) has ``stale_bit``. Compiled
+    with fastmath: the sums may be reassociated, but the rows and their order are those of the
+    sub-block, so every block split gives the same bits; the caller discards the sums of a column
+    with an invalid sample (NaN or inf may be among them) and recounts any repeats row by row (a
+    NaN ``last`` may be counted as one)."""
+    c = y.shape[1]
+    m = e - a
+    cen = 0.5 * (m - 1)
+    stale = 0
     for k in range(a, e):
-        v = y[k, j]
-        bad += (valid[k, j] ^ 1) | ((status[k, kj] & stale_bit) != 0)
-        nrep += v == prev
-        prev = v
-        dv = v - o
-        t1 += dv
-        dd = dv - sl * (k - cen)
-        mn = min(mn, dd)
-        mx = max(mx, dd)
-    return bad, t1, mn, mx, nrep
+        row = status[k]
+        for q in range(row.shape[0]):
+            stale |= row[q]
+    stale &= stale_bit
+    for j in range(c):
+        col = y[a:e, j]
+        vc = valid8[a:e, j]
+        sl = slope[grp[j]]
+        sl = sl if sl == sl else 0.0
+        o = offset[j]
+        s = 0.0
+        mn = np.inf
+        mx = -np.inf
+        for i in range(m):
+            dv = col[i] - o
+            s += dv
+            dd = dv - sl * (i - cen)
+            mn = dd if dd < mn else mn
+            mx = dd if dd > mx else mx
+        ok = 0
+        for i in range(m):
+            ok += vc[i]
+        b = m - ok
+        if stale != 0:
+            kj = keep[j]
+            for k in range(a, e):
+                b += (status[k, kj] & stale_bit) != 0
+        r = 1 if col[0] == last[j] else 0
+        for i in range(1, m):
+            r += col[i] == col[i - 1]
+        bad[j] = b
+        t1[j] = s
+        lo[j] = mn
+        hi[j] = mx
+        nrep[j] = r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _decide(c, alarm, outlier, ok, excl, reason, healthy, cp, cn, h, readmit_rows, rows, ring, spike_count, stats):
     """One decision step of channel c over ``rows`` rows (1 on the per-row path, a sub-block's
     rows otherwise): exclusion at an alarm, re-admission after ``readmit_rows`` healthy rows
@@ -580,6 +606,11 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
     for g in range(ng):
         for q in range(gstart[g], gstart[g + 1]):
             grp[gidx[q]] = g
+    pbad = np.empty(c, np.int64)  # the one pass' statistics of a sub-block, per channel
+    psum = np.empty(c)
+    plo = np.empty(c)
+    phi = np.empty(c)
+    prep = np.empty(c, np.int64)
     changes = 0
     a = 0
     while a < n:
@@ -594,6 +625,8 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
         cen = 0.5 * (a + e - 1)
         for g in range(ng):
             slope[g] = (gprev[0, g] - gprev[1, g]) / sub  # NaN without two sub-blocks of consensus
+        _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, pbad, psum, plo, phi,
+                       prep)
         for j in range(c):
             sl = slope[grp[j]]
             sl = sl if sl == sl else 0.0
@@ -611,7 +644,7 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
             l_ = last[j]
             d_ = dead[j]
             L = stuck_run[j]
-            bad, t1, mn, mx, nrep = _column_pass(y, valid8, status, keep[j], stale_bit, j, a, e, o, sl, cen, l_)
+            bad, t1, mn, mx, nrep = pbad[j], psum[j], plo[j], phi[j], prep[j]
             if bad == 0:  # every sample valid, none STALE: the common case
                 k_n = e - a
                 d_ = 0
