@@ -178,20 +178,29 @@ class Fuser:
             return self._fuse(block.t_ns, y, valid)
         sub = self.fdi.subblock
         t, values, status = block.t_ns, block.values, block.status
+        head = None
         if sub > 1:  # the monitor takes whole sub-blocks: the rows of an open one wait for the next block
-            if self._tail is not None:
-                t, values, status = (np.concatenate([a, b]) for a, b in zip(self._tail, (t, values, status)))
-                self._tail = None
-            cut = (self.fdi.row + t.shape[0]) // sub * sub - self.fdi.row
+            head, self._tail = self._tail, None
+            nh = 0 if head is None else head[0].shape[0]
+            cut = (self.fdi.row + nh + t.shape[0]) // sub * sub - self.fdi.row - nh  # this block's rows now
+            if cut < 0:  # still inside the open sub-block (its rows are fewer than one sub-block's)
+                self._tail = tuple(np.concatenate([a, b]) for a, b in zip(head, (t, values, status)))
+                return self._empty()
             if cut < t.shape[0]:  # a copy: the caller may reuse its buffers
                 self._tail = (t[cut:].copy(), values[cut:].copy(), status[cut:].copy())
                 t, values, status = t[:cut], values[:cut], status[:cut]
-                if cut == 0:
+                if cut == 0 and head is None:
                     return self._empty()
-        return self._monitored(t, values, status)
+        return self._monitored(t, values, status, head)
 
-    def _monitored(self, t, values, status) -> FusionResult:
-        y, valid = self.avg.prepare(values, status)
+    def _monitored(self, t, values, status, head=None) -> FusionResult:
+        """The monitor and the fusion on a block's rows; ``head``: the held rows (t, values, status)
+        of the open sub-block they complete, joined ahead of them."""
+        before = None
+        if head is not None:
+            t, status = np.concatenate([head[0], t]), np.concatenate([head[2], status])
+            before = head[1]
+        y, valid = self.avg.prepare(values, status, before)
         if self.fdi.path == "subblock":  # the kernel reads STALE and clears valid where it masks
             m, decisions = self.fdi.process_status(y, valid, status, self.avg.keep, t, int(Status.STALE))
             res = self._fuse(t, y, valid)

@@ -241,13 +241,27 @@ class Averager:
     def ready(self) -> bool:
         return self.sigma2 is not None
 
-    def prepare(self, values: np.ndarray, status: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Calibrated values of the kept channels [rows, kept] and whether each sample is valid."""
+    def prepare(self, values: np.ndarray, status: np.ndarray | None, before: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated values of the kept channels [rows, kept] and whether each sample is valid.
+
+        ``before``: raw rows put ahead of ``values`` (the rows of a sub-block still open at the end
+        of the last block; ``status`` then covers both). They are written into one array with the
+        others, so the block's rows are not copied once more to join them; the bits are those of
+        the joined rows."""
         values = np.asarray(values, np.float64)
         if values.ndim != 2 or values.shape[1] != len(self.all_channels):
             raise BadInput(f"array {self.array!r}: expected values [rows, {len(self.all_channels)}], "
                            f"got {list(values.shape)}")
-        y = (values[:, self.keep] - self.bias) / self.scale
+        if before is None or before.shape[0] == 0:
+            y = (values[:, self.keep] - self.bias) / self.scale
+        else:
+            nb = before.shape[0]
+            y = np.empty((nb + values.shape[0], len(self.keep)), order="F")
+            y[:nb] = (np.asarray(before, np.float64)[:, self.keep] - self.bias) / self.scale
+            rest = y[nb:]
+            np.subtract(values[:, self.keep], self.bias, out=rest)
+            np.divide(rest, self.scale, out=rest)
         valid = np.isfinite(y)
         if status is not None:
             valid &= (np.asarray(status)[:, self.keep] & self.exclude_status) == 0

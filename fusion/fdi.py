@@ -515,7 +515,7 @@ class FDIMonitor:
 
         th, sb = self.thresholds, self.sub
         n, c = y.shape
-        mask = np.zeros((n, c), np.uint8, order="F")
+        mask = np.zeros((n, c), np.uint8)  # C order: the log's and the fuser's (no copy to make)
         if n == 0:
             self._changes = 0
             return mask
