@@ -109,3 +109,53 @@ def test_same_decisions_as_the_per_row_path():
     for (_, _, t0), (_, _, t1) in zip(out["row"], out["subblock"]):
         assert abs(t1 - t0) <= R * 1e9 / FS
     assert np.any(runs["subblock"][4] & EXCLUDED)
+
+
+def test_prepare_with_held_rows_equals_prepare_of_the_joined_rows():
+    """The fuser's open sub-block: Averager.prepare(values, status, before) gives the bits of the
+    rows joined first (NaN, status bits, a masked channel and a calibration included)."""
+    from fusion.average import Averager, Calibration
+
+    rng = np.random.default_rng(7)
+    ch = [f"g{i:02d}.z" for i in range(6)]
+    cal = Calibration({ch[1]: 0.3, ch[4]: -1.25}, {ch[2]: 1.1, ch[5]: 0.97})
+    avg = Averager(ch, mask=[ch[3]], calibration=cal, sigma=0.1)
+    values = rng.standard_normal((300, 6))
+    values[[5, 17, 250], [0, 2, 5]] = np.nan
+    status = rng.integers(0, 4, (300, 6)).astype(np.uint8) * (rng.random((300, 6)) < 0.05)
+    for nb in (1, 40, 63):
+        y, v = avg.prepare(values[nb:], status, values[:nb])
+        y0, v0 = avg.prepare(values, status)
+        assert y.flags.f_contiguous and y.shape == y0.shape
+        assert np.array_equal(y, y0, equal_nan=True) and np.array_equal(v, v0)
+    assert np.array_equal(avg.prepare(values, status, values[:0])[0], avg.prepare(values, status)[0],
+                          equal_nan=True)
+
+
+def test_blocks_shorter_than_a_sub_block_give_the_bits_of_one_block():
+    """Blocks of 1 to 1000 rows, many shorter than a sub-block (their rows wait, joined to the next
+    ones), against the whole stream in one block: the same mask, estimates and decisions."""
+    sc = load_scenario("mixed-faults")
+    ref = EmulatedArray(sc, gyros=16, seed=3)
+    whole, _ = ref.read(int(0.6 * FS))
+    sizes = [1, 3, 61, 200, 17, 64, 1000, 5, 127]
+
+    def run(blocks):
+        f = Fuser("average", ref.channels, sample_rate=FS, units=ref.units, fdi=True, scale_factor=ref.nominal_S)
+        parts = [f.process(b) for b in blocks] + [f.flush()]
+        parts = [p for p in parts if p.estimates.n]
+        return (np.concatenate([p.mask for p in parts]), np.concatenate([p.estimates.value for p in parts]),
+                np.concatenate([p.estimates.t_ns for p in parts]), [d for p in parts for d in p.decisions])
+
+    cuts, k, i = [], 0, 0
+    while k < whole.n:
+        cuts.append(k)
+        k += sizes[i % len(sizes)]
+        i += 1
+    pieces = [whole.slice(a, b) for a, b in zip(cuts, cuts[1:] + [whole.n])]
+    m0, v0, t0, d0 = run([whole])
+    m1, v1, t1, d1 = run(pieces)
+    assert len(pieces) > 60 and m0.shape[0] == whole.n
+    assert np.array_equal(t0, t1) and np.array_equal(m0, m1)
+    assert np.array_equal(v0, v1, equal_nan=True) and d0 == d1
+    assert (m0 & EXCLUDED).any()  # the faults were seen: the comparison covers decisions
