@@ -125,7 +125,8 @@ def memory(durations: str, channels: int, where: str | None) -> None:
 #: The report's phases the --cores benchmark times, by the functions that do them
 #: (module, function, phase): the stream (reading and the series' accumulators),
 #: the subsets' noise identification and fits, the plots.
-PHASES = (("fusion.report", "build_report", "stream"), ("fusion.report", "part_improvement", "fits"),
+PHASES = (("fusion.report", "build_report", "stream"), ("fusion.report", "build_shares", "stream"),
+          ("fusion.report", "part_improvement", "fits"),
           ("fusion.report", "_draw", "plots"), ("fusion.report", "_draw_png", "plots"))
 
 

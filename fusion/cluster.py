@@ -76,6 +76,7 @@ class SerialMap:
 
     workers = 1
     serial = True
+    local = True
 
     def map(self, fn, jobs, done=None) -> list:
         out = []
@@ -106,6 +107,7 @@ class _PoolMap:
     copied between processes, and this process does not sit idle while it waits."""
 
     serial = False
+    local = True   # its processes are on this host, beside this one
 
     def __init__(self, pool, workers: int) -> None:
         self.pool, self.workers = pool, workers
@@ -129,6 +131,7 @@ class _PoolMap:
 
 class _DaskMap:
     serial = False
+    local = False
 
     def __init__(self, client, workers: int) -> None:
         self.client, self.workers = client, workers

@@ -911,37 +911,83 @@ def build_report(stream, *, log_path: str, array: str, channels, rate: float, to
     (``replay.align.aligned`` gives exactly that). ``parts``: {axis: ReportPart}: only
     those series are accumulated and {axis: part result} is returned (a task of
     fusion.report_tasks) instead of the report."""
+    settings = dict(log_path=log_path, array=array, channels=channels, rate=rate, total_rows=total_rows,
+                    units=units, scale_factor=scale_factor, has_reference=has_reference, settle_ns=settle_ns,
+                    fused_method=fused_method, fused_axes=fused_axes, draws=draws, seed=seed, progress=progress)
+    if parts is not None:
+        return build_shares(stream, [parts], **settings)[0]
+    return build_shares(stream, None, method=method, **settings)
+
+
+def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str, array: str, channels,
+                 rate: float, total_rows: int, units: str, scale_factor: float | None = None,
+                 has_reference: bool = False, settle_ns: int = 0, fused_method: str | None = None,
+                 fused_axes=None, draws: int = 3, seed: int = 0, method: str = "slope",
+                 progress: bool | None = None):
+    """The parts ``shares`` (a list of {axis: ReportPart}) of one report, accumulated
+    from one pass over ``stream`` (as :func:`build_report`): [{axis: part result}], one
+    per share. With ``threads`` > 1 the shares' builders are updated side by side on
+    that many threads (their kernels release the GIL) while the next piece is read
+    and decoded here; every builder still sees the same pieces in the same order, so
+    the bits do not depend on ``threads``. ``shares`` None: the whole report."""
     from hil.progress import Progress
 
     if units == "z" and not scale_factor:
         raise BadInput(f"{log_path}: array {array!r} holds demodulator output z; a scale factor is needed")
     k = 1.0 / scale_factor if units == "z" else 1.0
     fused_axes = list(fused_axes or [])
-    builders = axis_builders(array=array, channels=channels, rate=rate, total_rows=total_rows,
-                             has_reference=has_reference, settle_ns=settle_ns, fused_method=fused_method,
-                             fused_axes=fused_axes, draws=draws, seed=seed, parts=parts)
-    active = {axis: ib for axis, ib in builders.items() if parts is None or axis in parts}
+    meta = dict(array=array, channels=channels, rate=rate, total_rows=total_rows, has_reference=has_reference,
+                settle_ns=settle_ns, fused_method=fused_method, fused_axes=fused_axes, draws=draws, seed=seed)
+    groups = [axis_builders(**meta, parts=p) for p in (shares if shares is not None else [None])]
+    active = [{axis: ib for axis, ib in g.items() if p is None or axis in p}
+              for g, p in zip(groups, shares if shares is not None else [None])]
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
     pieces = _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels)))))
+    pool = None
+    if threads > 1 and len(active) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(min(threads, len(active)), thread_name_prefix="report")
     try:
+        pending: list = []
         for block, truth, fused in pieces:
             v = block.values * k
-            for axis, (idx, b) in active.items():
+            feed = {}
+            for axis, (idx, _b) in groups[0].items():
                 ref = None
                 if has_reference and truth is not None:
                     ref = truth[:, "xyz".index(axis)] if axis in "xyz" else truth[:, 2]
                 f = fused[:, fused_axes.index(axis)] if fused is not None and axis in fused_axes else None
-                b.update(v[:, idx], block.t_ns, ref, f)
+                feed[axis] = (v[:, idx], block.t_ns, ref, f)
+            if pool is None:
+                for g in active:
+                    _update_group(g, feed)
+            else:   # the previous piece's updates end before this one's start: each builder in order
+                for fut in pending:
+                    fut.result()
+                pending = [pool.submit(_update_group, g, feed) for g in active]
             bar.update(block.n)
+        for fut in pending:
+            fut.result()
         bar.close()
-        if parts is not None:
-            return {axis: b.part_result() for axis, (_idx, b) in active.items()}
-        return assemble_report(builders, {axis: [b.part_result()] for axis, (_idx, b) in builders.items()},
+        if shares is not None:
+            return [{axis: b.part_result() for axis, (_idx, b) in g.items()} for g in active]
+        return assemble_report(groups[0], {axis: [b.part_result()] for axis, (_idx, b) in groups[0].items()},
                                log_path, method=method)
     finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         pieces.close()  # on an error too: the log's reader is released before the log is closed
-        for _idx, b in builders.values():
-            b.close()
+        for g in groups:
+            for _idx, b in g.values():
+                b.close()
+
+
+def _update_group(group: dict, feed: dict) -> None:
+    """One piece into a share's builders ({axis: (columns, builder)}); ``feed``
+    {axis: (values, t_ns, reference, fused)}, read only."""
+    for axis, (_idx, b) in group.items():
+        b.update(*feed[axis])
 
 
 def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str = "slope", tasks=None,

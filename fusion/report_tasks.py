@@ -27,6 +27,10 @@ from hil.errors import BadInput
 #: an Allan accumulator, and per channel averaged (a subset's or the average's mean).
 SERIES_COST = 1.0
 COLUMN_COST = 0.02
+#: Shares per thread when the stream's series are updated on threads in this
+#: process: the threads take them as they come free, which evens out the error
+#: of the cost estimate.
+THREAD_SHARES = 4
 
 
 @dataclass(frozen=True)
@@ -76,21 +80,29 @@ def plan_tasks(columns: dict, plans: dict, fused_axes, tasks: int) -> list[dict]
 def run_task(source: LogSource, settings: dict, parts: dict) -> dict:
     """One task: {axis: part result} of ``parts`` from the log (``settings``: the
     keyword arguments of fusion.report.build_report but the stream)."""
+    return run_shares(source, settings, [parts])[0]
+
+
+def run_shares(source: LogSource, settings: dict, shares: list, threads: int = 1,
+               progress: bool | None = False) -> list:
+    """The parts ``shares`` ([{axis: ReportPart}]) from one read of the log, updated
+    side by side on ``threads`` threads (fusion.report.build_shares): [{axis: part result}]."""
     import socket
 
-    from fusion.report import build_report
+    from fusion.report import build_shares
     from replay.align import aligned
     from replay.ros2_import import open_log
 
-    fused = settings.get("fused_method") if any(p.fused for p in parts.values()) else None
+    fused = settings.get("fused_method") if any(p.fused for s in shares for p in s.values()) else None
     try:
         r = open_log(source.path, source.topics, stamp=source.stamp, as_array=source.as_array)
     except (OSError, BadInput) as e:
         raise BadInput(f"{source.path}: cannot be read on worker {socket.gethostname()} ({e}); "
                        "the log must be at this path on every worker") from None
     with r:
-        return build_report(aligned(r, source.array, truth=source.truth, method=fused), parts=parts,
-                            progress=False, **settings)
+        kw = {k: v for k, v in settings.items() if k != "method"}
+        return build_shares(aligned(r, source.array, truth=source.truth, method=fused), shares, threads=threads,
+                            progress=progress, **kw)
 
 
 def _call(job):
@@ -98,12 +110,16 @@ def _call(job):
 
 
 def parallel_report(source: LogSource, settings: dict, tasks, *, log_path: str, method: str = "slope",
-                    n_tasks: int | None = None, progress: bool | None = None, drawn: dict | None = None) -> dict:
+                    n_tasks: int | None = None, progress: bool | None = None, drawn: dict | None = None,
+                    threads: int | None = None) -> dict:
     """The report of ``source`` from tasks run on ``tasks`` (a fusion.cluster task map:
     processes or Dask); the same dict as fusion.report.build_report on the whole
     stream. ``n_tasks``: how many (default one per worker). ``drawn``: a dict that
     gets the futures of the plots drawn from the series alone, started on the workers
-    before the subsets are fitted here (fusion.report.start_plots; for write_report)."""
+    before the subsets are fitted here (fusion.report.start_plots; for write_report).
+    ``threads``: the stream read once in this process and its shares updated on that
+    many threads (a local pool: nothing decoded twice or copied between processes);
+    the pool's processes then draw the plots. Default: the tasks run on ``tasks``."""
     from hil.progress import Progress
 
     from fusion.report import assemble_report, axis_builders, start_plots
@@ -114,12 +130,16 @@ def parallel_report(source: LogSource, settings: dict, tasks, *, log_path: str, 
     columns = {axis: len(b.channels) for axis, (_i, b) in empty.items()}
     plans = {axis: b.plan for axis, (_i, b) in empty.items()}
     fused_axes = [axis for axis in columns if settings.get("fused_method") and axis in (settings["fused_axes"] or [])]
-    plan = plan_tasks(columns, plans, fused_axes, n_tasks or tasks.workers)
-    bar = Progress(len(plan), f"report {source.array}", " tasks", enabled=progress)
-    try:
-        results = tasks.map(_call, [(source, settings, parts) for parts in plan], done=lambda: bar.update(1))
-    finally:
-        bar.close()
+    # on threads, more shares than threads: whichever thread is free takes the next
+    plan = plan_tasks(columns, plans, fused_axes, n_tasks or (THREAD_SHARES * threads if threads else tasks.workers))
+    if threads:   # one read of the log here, the shares updated on threads
+        results = run_shares(source, settings, plan, threads, progress=progress)
+    else:
+        bar = Progress(len(plan), f"report {source.array}", " tasks", enabled=progress)
+        try:
+            results = tasks.map(_call, [(source, settings, parts) for parts in plan], done=lambda: bar.update(1))
+        finally:
+            bar.close()
     parts = {axis: [r[axis] for r in results if axis in r] for axis in columns}
     def plots(report: dict) -> int:
         drawn.update(start_plots(report, tasks))

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from fusion.report import (ReportPart, assemble_report, axis_builders, build_report, stack_block_sums,
-                           subset_plan)
+from fusion.report import (ReportPart, assemble_report, axis_builders, build_report, build_shares,
+                           stack_block_sums, subset_plan)
 from fusion.report_tasks import LogSource, parallel_report, plan_tasks, run_task
 from hil.block import SampleBlock
 from hil.errors import BadInput
@@ -142,6 +142,41 @@ def test_parts_in_any_split_assemble_to_the_bits_of_the_whole_report(n_tasks):
     _same(assemble_report(empty, parts, "x.mcap", method="slope"), whole)
     assert [s["kind"] for s in whole["series"]].count("fused") == 2 and whole["rows_without_reference"] > 0
 
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_shares_updated_on_threads_from_one_read_assemble_to_the_bits_of_the_whole_report(threads):
+    """--workers on this host: the stream read once and 7 shares updated side by side on
+    threads; every builder still sees the same pieces in order, so the bits are the whole report's."""
+    blocks = _blocks()
+    whole = build_report(iter(blocks), progress=False, **SETTINGS)
+    meta = {k: SETTINGS[k] for k in ("array", "channels", "rate", "total_rows", "has_reference", "settle_ns",
+                                     "fused_method", "fused_axes", "draws")}
+    empty = axis_builders(**meta, parts={})
+    tasks = plan_tasks({"x": 5, "z": 5}, {axis: b.plan for axis, (_i, b) in empty.items()}, ["x", "z"], 7)
+    read = []
+
+    def counted():
+        for item in blocks:
+            read.append(item[0].n)
+            yield item
+
+    results = build_shares(counted(), tasks, threads=threads, progress=False, **SETTINGS)
+    assert sum(read) == 40_000   # one read for every share
+    parts = {axis: [r[axis] for r in results if axis in r] for axis in ("x", "z")}
+    _same(assemble_report(empty, parts, "x.mcap", method="slope"), whole)
+
+
+def test_a_bad_sample_on_threads_is_named_as_in_one_thread():
+    v = np.full((5_000, 2), 1e-3)
+    v[4_321, 0] = np.inf
+    seq = np.arange(5_000, dtype=np.int64)
+    blk = SampleBlock(array="a", channels=("g0.z", "g1.z"), t_ns=(seq + 1) * 10_000_000, values=v,
+                      raw=np.zeros(v.shape, np.int32), status=np.zeros(v.shape, np.uint8), seq=seq)
+    shares = [{"z": ReportPart((0,), average=False, fused=False)}, {"z": ReportPart((1,), average=True, fused=False)}]
+    with pytest.raises(BadInput, match="NaN or infinite sample at row 4321, channel g0.z"):
+        build_shares(iter([(blk, None, None)]), shares, threads=2, log_path="x.mcap", array="a",
+                     channels=["g0.z", "g1.z"], rate=100.0, total_rows=5_000, units="rad/s", progress=False)
 
 def test_block_sums_stacked_once_give_each_subset_the_bits_of_stacking_its_own_channels():
     """The subsets' noise identification reads the mean of their channels' block sums;
