@@ -970,8 +970,9 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
         for fut in pending:
             fut.result()
         bar.close()
-        if shares is not None:
-            return [{axis: b.part_result() for axis, (_idx, b) in g.items()} for g in active]
+        if shares is not None:   # each share's finished series (their fits) side by side too
+            done = map(_group_result, active) if pool is None else pool.map(_group_result, active)
+            return list(done)
         return assemble_report(groups[0], {axis: [b.part_result()] for axis, (_idx, b) in groups[0].items()},
                                log_path, method=method)
     finally:
@@ -981,6 +982,11 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
         for g in groups:
             for _idx, b in g.values():
                 b.close()
+
+
+def _group_result(group: dict) -> dict:
+    """{axis: part result} of a share's builders."""
+    return {axis: b.part_result() for axis, (_idx, b) in group.items()}
 
 
 def _update_group(group: dict, feed: dict) -> None:
