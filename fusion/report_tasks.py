@@ -105,16 +105,6 @@ def run_shares(source: LogSource, settings: dict, shares: list, threads: int = 1
                             progress=progress, **kw)
 
 
-def _plot_ready(_job=None) -> int:
-    """Import what the plots need (a pool process, before it draws); its pid."""
-    import os
-
-    from fusion.plots import pyplot
-
-    pyplot()
-    return os.getpid()
-
-
 def _call(job):
     return run_task(*job)
 
@@ -143,12 +133,9 @@ def parallel_report(source: LogSource, settings: dict, tasks, *, log_path: str, 
     # on threads, more shares than threads: whichever thread is free takes the next
     plan = plan_tasks(columns, plans, fused_axes, n_tasks or (THREAD_SHARES * threads if threads else tasks.workers))
     if threads:   # one read of the log here, the shares updated on threads
-        # the pool's processes start now, before any thread does (a fork copies only
-        # this thread), and get the plotting modules ready while the log is read
-        ready = [tasks.submit(_plot_ready, None) for _ in range(max(0, tasks.workers - 1))]
+        # the pool's processes are forked after the threads have ended (start_plots):
+        # forked before, every page this process then wrote was copied on write
         results = run_shares(source, settings, plan, threads, progress=progress)
-        for f in ready:
-            f.result()
     else:
         bar = Progress(len(plan), f"report {source.array}", " tasks", enabled=progress)
         try:
