@@ -143,7 +143,6 @@ def test_parts_in_any_split_assemble_to_the_bits_of_the_whole_report(n_tasks):
     assert [s["kind"] for s in whole["series"]].count("fused") == 2 and whole["rows_without_reference"] > 0
 
 
-
 @pytest.mark.parametrize("threads", [2, 3])
 def test_shares_updated_on_threads_from_one_read_assemble_to_the_bits_of_the_whole_report(threads):
     """--workers on this host: the stream read once and 7 shares updated side by side on
@@ -177,6 +176,7 @@ def test_a_bad_sample_on_threads_is_named_as_in_one_thread():
     with pytest.raises(BadInput, match="NaN or infinite sample at row 4321, channel g0.z"):
         build_shares(iter([(blk, None, None)]), shares, threads=2, log_path="x.mcap", array="a",
                      channels=["g0.z", "g1.z"], rate=100.0, total_rows=5_000, units="rad/s", progress=False)
+
 
 def test_block_sums_stacked_once_give_each_subset_the_bits_of_stacking_its_own_channels():
     """The subsets' noise identification reads the mean of their channels' block sums;
