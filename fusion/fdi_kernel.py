@@ -635,10 +635,7 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
             dead0[j] = dead[j]
             o = offset[j]
             k_n = 0
-            t1 = 0.0
             tk = 0.0
-            mn = np.inf
-            mx = -np.inf
             fire = 0
             r_ = rep[j]
             l_ = last[j]
