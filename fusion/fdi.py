@@ -38,7 +38,6 @@ the same mask whatever the block boundaries (online recording = replay).
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -250,30 +249,32 @@ class Thresholds:
 
 def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.ndarray, np.ndarray]:
     """Each sample minus its consensus (the median of the other valid channels of its axis),
-    and that consensus (both NaN where the sample is invalid or fewer than 3 channels are valid)."""
-    from fusion.fdi_kernel import consensus
+    and that consensus (both NaN where the sample is invalid or fewer than 3 channels are valid),
+    in Fortran order (each channel's rows contiguous, as the calibration reads them)."""
+    from fusion.fdi_kernel import consensus_columns
 
     gidx = np.concatenate([np.asarray(g, np.int64) for g in groups])
     gstart = np.cumsum([0] + [len(g) for g in groups]).astype(np.int64)
-    cons = consensus(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_), gidx, gstart)
-    cons[~valid] = np.nan
-    return y - cons, cons
+    # either layout as it comes (the averager's rows are Fortran-ordered): no copy
+    r, cons = consensus_columns(np.asarray(y, np.float64), np.asarray(valid, np.bool_), gidx, gstart)
+    return r.T, cons.T
 
 
 def subblock_kappa(r: np.ndarray, groups, sigma: np.ndarray, rows: int) -> np.ndarray:
-    """R·var(means of R rows)/σ² of each channel's calibration residuals r (NaN where invalid), the
-    median over its axis: the variance of a sub-block mean is κ_R·σ²/R. κ (32 rows) is the long-run
-    factor; a chip's low-pass filter correlates its samples over more rows than a sub-block at low
-    rates, where κ_R < κ (e.g. 2 rows at 500 Hz)."""
+    """R·var(means of R rows)/σ² of each channel's calibration residuals r (NaN where invalid; the
+    mean of a block over its valid rows, blocks without any left out), the median over its axis:
+    the variance of a sub-block mean is κ_R·σ²/R. κ (32 rows) is the long-run factor; a chip's
+    low-pass filter correlates its samples over more rows than a sub-block at low rates, where
+    κ_R < κ (e.g. 2 rows at 500 Hz)."""
+    from fusion.fdi_kernel import block_mean_variance
+
     c = r.shape[1]
     out = np.ones(c)
     nb = r.shape[0] // rows
     if rows == 1 or nb < 8:
         return out
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)   # a channel with no valid rows: NaN, skipped below
-        means = np.nanmean(r[: nb * rows].reshape(nb, rows, c), axis=1)
-        k = rows * np.nanvar(means, axis=0, ddof=1) / (sigma * sigma)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a channel with no valid rows: NaN, skipped below
+        k = rows * block_mean_variance(np.asarray(r, np.float64), rows) / (sigma * sigma)
     for g in groups:
         kg = k[g][np.isfinite(k[g])]
         if kg.size:
@@ -288,9 +289,9 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     r, med = consensus_residuals(y, valid, groups)
     from fusion.fdi_kernel import channel_levels, repeat_counts
 
-    # column by column: the kernel reads each channel's rows, contiguous in Fortran order
-    rows, sigma, moments, kappa_ch, excess_ch = channel_levels(np.asfortranarray(r), np.asfortranarray(med), _LAG,
-                                                               _MAD_SCALE, _TRIM, _KAPPA_BLOCK)
+    # column by column: each channel's rows are contiguous in r and med (Fortran order)
+    rows, sigma, moments, kappa_ch, excess_ch, finite = channel_levels(r, med, _LAG, _MAD_SCALE, _TRIM,
+                                                                       _KAPPA_BLOCK)
     good = np.isfinite(sigma) & (sigma > 0)
     fallback = float(np.median(sigma[good])) if good.any() else 1.0
     sigma = np.where(good, sigma, fallback)
@@ -310,7 +311,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
             se = math.sqrt(2.0 / nb) / math.sqrt(kc.size)
             kappa[g] = k_hat if k_hat > 1.0 + 3.0 * se else 1.0
     # repeat probability per channel, with one pseudo-count each way
-    reps, pairs = repeat_counts(np.ascontiguousarray(y, np.float64), np.ascontiguousarray(valid, np.bool_))
+    reps, pairs = repeat_counts(np.asarray(y, np.float64), np.asarray(valid, np.bool_))
     stuck_run = np.array([repeat_run((int(k) + 1.0) / (int(p) + 2.0), settings.p_stuck) for k, p in zip(reps, pairs)],
                          np.int64)
     fs = float(sample_rate)
@@ -321,7 +322,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     # has the spread of a χ² with 2/(2κ/(W−1) + e/W) degrees of freedom
     # (the calibrated σ² is such a variance too: the ratio of the two is F-distributed)
     dof = np.maximum(2.0 / (2.0 * kappa / (W - 1) + excess / W), 2.0)
-    ncal = max(int(np.median(np.sum(np.isfinite(r), axis=0))), 8)
+    ncal = max(int(np.median(finite)), 8)
     dof_cal = np.maximum(2.0 / (2.0 * kappa / (ncal - 1) + excess / ncal), 2.0)
     noise_hi, noise_lo = f_quantiles(settings.p_noise, dof, dof_cal)
     return Thresholds(regression, rows, inv, kappa, stuck_run, nu, h, noise_hi, noise_lo, W,

@@ -79,7 +79,7 @@ def scale_difference(cov_rl, cov_ml, var_l, n):
 
 @njit(cache=True)
 def _iv_line(r, m, m_lag, sel):
-    """r ≈ a + ε·(m − mean m_lag) over the rows ``sel`` (r, m in units of the residual's spread,
+    """r ≈ a + ε·(m − mean m_lag) over the rows ``sel`` (r, m in one unit,
     m_lag the consensus some rows before, NaN where there was none): (a, ε, mean m_lag,
     cov(m, m_lag), var(m_lag)), ε as the monitor takes it (:func:`scale_difference`)."""
     n = r.shape[0]
@@ -122,64 +122,150 @@ def _iv_line(r, m, m_lag, sel):
 
 
 @njit(cache=True)
-def _mad(x):
-    """Median absolute deviation from the median, and the median."""
-    med = np.median(x)
-    return np.median(np.abs(x - med)), med
+def _select(a, lo, hi, k):
+    """a[k] once a[lo:hi + 1] is put in place so that no value before k is above it and none after
+    it below (Hoare's partition about the value at k, as in Wirth's selection: equal values stop
+    both scans, so ties and constant runs cost no more than distinct values)."""
+    while lo < hi:
+        x = a[k]
+        i, j = lo, hi
+        while i <= j:
+            while a[i] < x:
+                i += 1
+            while x < a[j]:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+        if j < k:
+            lo = i
+        if k < i:
+            hi = j
+    return a[k]
+
+
+@njit(cache=True)
+def _median(a, m, b, sample):
+    """np.median of a[:m] (no NaN; the mean of the two middle values of an even count), exactly,
+    by selection. a[:m] and b[:m] are scratch. While more than 512 values are left, two order
+    statistics of 128 evenly spaced ones bracket the middle ranks (18 sample ranks, about 3
+    standard errors, either side): one pass counts the values below the bracket and keeps those
+    inside it (about 30 %, in order); a bracket that misses the middle (or keeps everything, as
+    on a run of ties) leaves the values as they were for the plain selection."""
+    k1 = m // 2
+    k0 = k1 - 1 if m % 2 == 0 else k1
+    src, dst = a, b
+    s = sample.shape[0]
+    while m > 4 * s:
+        for q in range(s):
+            sample[q] = src[(q * m) // s]
+        ra = max(0, (k0 * s) // m - 18)
+        rb = min(s - 1, (k1 * s) // m + 18)
+        p_lo = _select(sample, 0, s - 1, ra)
+        p_hi = _select(sample, ra, s - 1, rb)
+        below = 0
+        kept = 0
+        for i in range(m):
+            x = src[i]
+            below += x < p_lo
+            dst[kept] = x
+            kept += (x >= p_lo) & (x <= p_hi)
+        if below > k0 or below + kept <= k1 or kept == m:
+            break
+        k0 -= below
+        k1 -= below
+        m = kept
+        src, dst = dst, src
+    v1 = _select(src, 0, m - 1, k1)
+    if k0 == k1:
+        return v1
+    v0 = src[0]
+    for i in range(1, k1):
+        v0 = max(v0, src[i])
+    return (v0 + v1) / 2
+
+
+@njit(cache=True)
+def _mad(x, m, a, b, sample):
+    """Median absolute deviation from the median of x[:m], and the median (a, b, sample: scratch)."""
+    a[:m] = x[:m]
+    med = _median(a, m, b, sample)
+    for i in range(m):
+        a[i] = abs(x[i] - med)
+    return _median(a, m, b, sample), med
 
 
 @njit(cache=True)
 def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
     """Per channel, from its residuals r and consensus med over the calibration rows (NaN where
-    invalid): the rows behind it, σ (the RMS of the residual within ``trim`` MAD-sigmas of its
-    line, blind to spikes), the running means the monitor starts from (r, m_lag, m·m_lag,
-    r·m_lag, m_lag², raw units), the long-run variance factor and excess kurtosis (NaN where
-    there are too few rows). The line (offset and scale difference against the consensus, with
-    the consensus ``lag`` rows before as the instrument) is fitted on all rows, then on those
-    within ``trim`` MAD-sigmas of the first."""
+    invalid; either layout, read column by column): the rows behind it, σ (the RMS of the residual
+    within ``trim`` MAD-sigmas of its line, blind to spikes), the running means the monitor starts
+    from (r, m_lag, m·m_lag, r·m_lag, m_lag², raw units), the long-run variance factor and excess
+    kurtosis (NaN where there are too few rows), and the finite residuals. The line (offset and
+    scale difference against the consensus, with the consensus ``lag`` rows before as the
+    instrument) is fitted on all rows, then on those within ``trim`` MAD-sigmas of the first. The
+    working columns are allocated once for all channels."""
     n, c = r.shape
     rows = np.zeros(c, np.int64)
+    finite = np.zeros(c, np.int64)
     sigma = np.full(c, np.nan)
     moments = np.zeros((5, c))
     kappa = np.full(c, np.nan)
     excess = np.full(c, np.nan)
+    col = np.empty(n)
+    mn = np.empty(n)
+    ln = np.empty(n)
+    dev = np.empty(n)
+    wa = np.empty(n)
+    wb = np.empty(n)
+    sample = np.empty(128)
+    keep = np.empty(n, np.bool_)
+    every = np.ones(n, np.bool_)
     for j in range(c):
-        fin = np.isfinite(r[:, j])
-        col = r[:, j][fin]
-        mcol = med[:, j][fin]
-        if col.size < 8:
+        ns = 0
+        for i in range(n):
+            x = r[i, j]
+            if np.isfinite(x):
+                col[ns] = x
+                mn[ns] = med[i, j]
+                ln[ns] = med[i - lag, j] if i >= lag else np.nan
+                ns += 1
+        finite[j] = ns
+        if ns < 8:
             continue
-        rows[j] = col.size
-        lagged = np.full(n, np.nan)
-        lagged[lag:] = med[:n - lag, j]
-        mlag = lagged[fin]
-        d, _ = _mad(col)
-        s_pre = mad_scale * d
-        if not s_pre > 0:
-            s_pre = 1.0
-        rn, mn, ln = col / s_pre, mcol / s_pre, mlag / s_pre
-        a, eps, mm, cm, vl = _iv_line(rn, mn, ln, np.ones(col.size, np.bool_))
-        dev = col - s_pre * (a + eps * (mn - mm))
-        d, md = _mad(dev)
+        rows[j] = ns
+        # (the line is fitted in the column's own units: a prescale would move its last bits only)
+        a, eps, mm, cm, vl = _iv_line(col[:ns], mn[:ns], ln[:ns], every[:ns])
+        for i in range(ns):
+            dev[i] = col[i] - (a + eps * (mn[i] - mm))
+        d, md = _mad(dev, ns, wa, wb, sample)
         s0 = mad_scale * d
-        keep = np.abs(dev - md) <= trim * s0 if s0 > 0 else np.ones(col.size, np.bool_)
-        if keep.sum() >= 8:
-            a, eps, mm, cm, vl = _iv_line(rn, mn, ln, keep)
-        dev = col - s_pre * (a + eps * (mn - mm))
+        nk = 0
+        for i in range(ns):
+            keep[i] = abs(dev[i] - md) <= trim * s0 if s0 > 0 else True
+            nk += keep[i]
+        if nk >= 8:
+            a, eps, mm, cm, vl = _iv_line(col[:ns], mn[:ns], ln[:ns], keep[:ns])
+        acc = 0.0
+        for i in range(ns):
+            dev[i] = col[i] - (a + eps * (mn[i] - mm))
+            if keep[i]:
+                acc += dev[i] * dev[i]
         # The residual against a median is not normal near 0 (the middle channels set the
         # median), so the MAD alone underestimates its spread; the RMS of the samples within
         # trim MAD-sigmas is consistent and still blind to spikes.
-        inner = dev[keep]
-        sigma[j] = np.sqrt(np.mean(inner * inner)) if inner.size else 0.0
-        a, mm, cm, vl = a * s_pre, mm * s_pre, cm * s_pre * s_pre, vl * s_pre * s_pre
+        sigma[j] = np.sqrt(acc / nk) if nk else 0.0
         moments[0, j] = a
         moments[1, j] = mm
         moments[2, j] = cm + mm * mm
         moments[3, j] = a * mm + eps * cm
         moments[4, j] = vl + mm * mm
-        b = min(kappa_block, col.size // 20)
+        b = min(kappa_block, ns // 20)
         if b >= 2 and sigma[j] > 0:
-            nb = col.size // b
+            nb = ns // b
             acc = 0.0
             for q in range(nb):
                 t = 0.0
@@ -188,21 +274,70 @@ def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
                 t /= b
                 acc += t * t
             kappa[j] = b * (acc / nb) / (sigma[j] * sigma[j])
-            z = inner / sigma[j]
-            z2 = z * z
-            excess[j] = np.mean(z2 * z2) - 3.0
-    return rows, sigma, moments, kappa, excess
+            acc = 0.0
+            for i in range(ns):
+                if keep[i]:
+                    z = dev[i] / sigma[j]
+                    z2 = z * z
+                    acc += z2 * z2
+            excess[j] = acc / nk - 3.0
+    return rows, sigma, moments, kappa, excess, finite
+
+
+@njit(cache=True)
+def block_mean_variance(r, rows):
+    """Per column of r (NaN where invalid): the variance (ddof 1) of the means of its valid samples
+    in consecutive blocks of ``rows`` rows (blocks with none left out; NaN with fewer than two)."""
+    n, c = r.shape
+    nb = n // rows
+    out = np.full(c, np.nan)
+    means = np.empty(nb)
+    for j in range(c):
+        m = 0
+        for q in range(nb):
+            t = 0.0
+            cnt = 0
+            for i in range(q * rows, (q + 1) * rows):
+                x = r[i, j]
+                if x == x:
+                    t += x
+                    cnt += 1
+            if cnt > 0:
+                means[m] = t / cnt
+                m += 1
+        if m < 2:
+            continue
+        mu = 0.0
+        for q in range(m):
+            mu += means[q]
+        mu /= m
+        v = 0.0
+        for q in range(m):
+            v += (means[q] - mu) * (means[q] - mu)
+        out[j] = v / (m - 1)
+    return out
 
 
 @njit(cache=True)
 def repeat_counts(y, valid):
     """Per column: the pairs of consecutive valid samples (invalid ones skipped) and how many of
-    them repeat the same value."""
+    them repeat the same value (column by column when the columns are contiguous, as the
+    averager's Fortran-ordered rows are; row by row otherwise: the counts are the same)."""
     n, c = y.shape
     reps = np.zeros(c, np.int64)
     pairs = np.zeros(c, np.int64)
     last = np.zeros(c)
     seen = np.zeros(c, np.bool_)
+    if y.strides[0] <= y.strides[1]:
+        for j in range(c):
+            for k in range(n):
+                if valid[k, j]:
+                    if seen[j]:
+                        pairs[j] += 1
+                        reps[j] += y[k, j] == last[j]
+                    last[j] = y[k, j]
+                    seen[j] = True
+        return reps, pairs
     for k in range(n):
         for j in range(c):
             if valid[k, j]:
@@ -257,6 +392,52 @@ def consensus(y, valid, gidx, gstart):
             row_consensus(y, k, valid, excl, gidx, gstart[g], gstart[g + 1], scratch, cons)
         out[k] = cons
     return out
+
+
+@njit(cache=True)
+def consensus_columns(y, valid, gidx, gstart):
+    """The leave-one-out consensus m of every valid sample (no channel excluded: row_consensus's
+    values) and its residual y − m, as [channels, rows] arrays (each channel's rows contiguous:
+    their transposes are the [rows, channels] arrays in Fortran order); NaN where the sample is
+    invalid or has none. The rows are taken in tiles of 32, copied into row-ordered buffers first
+    (the medians gather along rows, a Fortran-ordered block's values lie along columns)."""
+    n, c = y.shape
+    r = np.empty((c, n))
+    m = np.empty((c, n))
+    scratch = np.empty(c)
+    T = 32
+    yt = np.empty((T, c))
+    vt = np.empty((T, c), np.bool_)
+    mt = np.full((T, c), np.nan)
+    for k0 in range(0, n, T):
+        nt = min(T, n - k0)
+        for j in range(c):
+            for t in range(nt):
+                yt[t, j] = y[k0 + t, j]
+                vt[t, j] = valid[k0 + t, j]
+        for t in range(nt):
+            for g in range(gstart.shape[0] - 1):
+                g0, g1 = gstart[g], gstart[g + 1]
+                nv = 0
+                for q in range(g0, g1):
+                    j = gidx[q]
+                    if vt[t, j]:
+                        scratch[nv] = yt[t, j]
+                        nv += 1
+                if nv < 3:
+                    for q in range(g0, g1):
+                        mt[t, gidx[q]] = np.nan
+                    continue
+                below, mid, above = _middle(scratch, nv)
+                for q in range(g0, g1):
+                    j = gidx[q]
+                    mt[t, j] = _leave_one_out(yt[t, j], True, nv, below, mid, above) if vt[t, j] else np.nan
+        for j in range(c):
+            for t in range(nt):
+                x = mt[t, j]
+                m[j, k0 + t] = x
+                r[j, k0 + t] = yt[t, j] - x
+    return r, m
 
 
 @njit(cache=True)
