@@ -247,14 +247,24 @@ class Thresholds:
                                                           self.kappa, self.stuck_run, self.noise_hi)}}
 
 
+def _group_index(groups, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kernels' view of the axes: their channels one after another, where each axis starts
+    (and ends), and each channel's axis (−1: none)."""
+    gidx = np.concatenate([np.asarray(g, np.int64) for g in groups]) if len(groups) else np.empty(0, np.int64)
+    gstart = np.cumsum([0] + [len(g) for g in groups]).astype(np.int64)
+    grp = np.full(c, -1, np.int64)
+    for i, g in enumerate(groups):
+        grp[np.asarray(g, np.int64)] = i
+    return gidx, gstart, grp
+
+
 def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.ndarray, np.ndarray]:
     """Each sample minus its consensus (the median of the other valid channels of its axis),
     and that consensus (both NaN where the sample is invalid or fewer than 3 channels are valid),
     in Fortran order (each channel's rows contiguous, as the calibration reads them)."""
     from fusion.fdi_kernel import consensus_columns
 
-    gidx = np.concatenate([np.asarray(g, np.int64) for g in groups])
-    gstart = np.cumsum([0] + [len(g) for g in groups]).astype(np.int64)
+    gidx, gstart, _ = _group_index(groups, y.shape[1])
     # either layout as it comes (the averager's rows are Fortran-ordered): no copy
     r, cons = consensus_columns(np.asarray(y, np.float64), np.asarray(valid, np.bool_), gidx, gstart)
     return r.T, cons.T
@@ -268,13 +278,20 @@ def subblock_kappa(r: np.ndarray, groups, sigma: np.ndarray, rows: int) -> np.nd
     κ_R < κ (e.g. 2 rows at 500 Hz)."""
     from fusion.fdi_kernel import block_mean_variance
 
-    c = r.shape[1]
-    out = np.ones(c)
-    nb = r.shape[0] // rows
-    if rows == 1 or nb < 8:
+    if rows == 1 or r.shape[0] // rows < 8:
+        return np.ones(r.shape[1])  # (not worth the kernel's call)
+    return _pooled_kappa_sub(block_mean_variance(np.asarray(r, np.float64), rows), groups, sigma, rows,
+                             r.shape[0])
+
+
+def _pooled_kappa_sub(bvar: np.ndarray, groups, sigma: np.ndarray, rows: int, n: int) -> np.ndarray:
+    """κ_R of :func:`subblock_kappa` from each channel's variance of R-row means (NaN: none) over
+    n rows (1 for sub-blocks of one row or fewer than 8 of them)."""
+    out = np.ones(bvar.shape[0])
+    if rows == 1 or n // rows < 8:
         return out
     with np.errstate(invalid="ignore", divide="ignore"):  # a channel with no valid rows: NaN, skipped below
-        k = rows * block_mean_variance(np.asarray(r, np.float64), rows) / (sigma * sigma)
+        k = rows * bvar / (sigma * sigma)
     for g in groups:
         kg = k[g][np.isfinite(k[g])]
         if kg.size:
@@ -286,12 +303,16 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
     """Thresholds from the calibration rows (robust statistics: a spike or a bad channel in the
     window does not raise the others' levels)."""
     c = y.shape[1]
-    r, med = consensus_residuals(y, valid, groups)
-    from fusion.fdi_kernel import channel_levels, repeat_counts
+    from fusion.fdi_kernel import channel_levels, consensus_rows
 
-    # column by column: each channel's rows are contiguous in r and med (Fortran order)
-    rows, sigma, moments, kappa_ch, excess_ch, finite = channel_levels(r, med, _LAG, _MAD_SCALE, _TRIM,
-                                                                       _KAPPA_BLOCK)
+    gidx, gstart, grp = _group_index(groups, c)
+    # either layout as it comes, no copy (the averager's rows are Fortran-ordered: the levels read
+    # each channel's column in place); the consensus is kept as each row's order statistics
+    y, valid = np.asarray(y, np.float64), np.asarray(valid, np.bool_)
+    count, mids = consensus_rows(y, valid, gidx, gstart)
+    R = subblock_rows(float(sample_rate))
+    rows, sigma, moments, kappa_ch, excess_ch, finite, bvar, reps, pairs = channel_levels(
+        y, valid, grp, count, mids, _LAG, _MAD_SCALE, _TRIM, _KAPPA_BLOCK, R)
     good = np.isfinite(sigma) & (sigma > 0)
     fallback = float(np.median(sigma[good])) if good.any() else 1.0
     sigma = np.where(good, sigma, fallback)
@@ -311,7 +332,6 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
             se = math.sqrt(2.0 / nb) / math.sqrt(kc.size)
             kappa[g] = k_hat if k_hat > 1.0 + 3.0 * se else 1.0
     # repeat probability per channel, with one pseudo-count each way
-    reps, pairs = repeat_counts(np.asarray(y, np.float64), np.asarray(valid, np.bool_))
     stuck_run = np.array([repeat_run((int(k) + 1.0) / (int(p) + 2.0), settings.p_stuck) for k, p in zip(reps, pairs)],
                          np.int64)
     fs = float(sample_rate)
@@ -331,7 +351,7 @@ def calibrate(y: np.ndarray, valid: np.ndarray, groups, sample_rate: float, sett
                       max(1, int(round(settings.readmit * fs))),
                       max(1, int(round(settings.step_ref * fs))),
                       max(0, int(round(settings.step_arm * fs))), dof_cal, excess,
-                      subblock_kappa(r, groups, sigma, subblock_rows(fs)))
+                      _pooled_kappa_sub(bvar, groups, sigma, R, y.shape[0]))
 
 
 #: Margin (σ) below ``spike_k`` at which a sub-block's extreme residual sends its axis to the

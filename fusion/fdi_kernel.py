@@ -14,11 +14,16 @@ from numba import njit
 
 @njit(cache=True)
 def _middle(a, m):
-    """Order statistics k−1, k, k+1 of a[:m], k = m // 2: a quickselect in place whose
+    """Order statistics k−1, k, k+1 of a[:m], k = m // 2 (:func:`_around`)."""
+    return _around(a, m, m // 2)
+
+
+@njit(cache=True)
+def _around(a, m, k):
+    """Order statistics k−1, k, k+1 of a[:m]: a quickselect in place whose
     partition step (Lomuto's, the last element as pivot) moves values by selects, not branches,
     so the random order of a row's channels costs no mispredicted jumps; then the neighbours on
     either side of k (an end without a neighbour repeats a[k])."""
-    k = m // 2
     lo, hi = 0, m - 1
     while lo < hi:
         p = a[hi]
@@ -46,6 +51,35 @@ def _middle(a, m):
     for q in range(k + 2, m):
         above = min(above, a[q])
     return below, mid, above
+
+
+@njit(cache=True)
+def _keep_between(a, m, lo, hi, out):
+    """How many of a[:m] lie below lo, and those within [lo, hi] copied to out in order (by selects:
+    every value is stored, the count moves on only past the kept ones); returns (below, kept)."""
+    below = 0
+    kept = 0
+    for i in range(m):
+        x = a[i]
+        below += x < lo
+        out[kept] = x
+        kept += (x >= lo) & (x <= hi)
+    return below, kept
+
+
+@njit(cache=True)
+def _middle_near(a, m, guess, width, cand):
+    """:func:`_middle` of a[:m] (the same values), from the values within guess ± width when they
+    hold the three middle ranks (one pass that counts the values below and keeps those inside,
+    in cand, then the selection among them); otherwise from all of a. Returns the statistics and
+    whether the window held them."""
+    k = m // 2
+    below, kept = _keep_between(a, m, guess - width, guess + width, cand)
+    if below <= k - 1 and below + kept >= k + 2:
+        b, md, ab = _around(cand, kept, k - below)
+        return b, md, ab, True
+    b, md, ab = _around(a, m, k)
+    return b, md, ab, False
 
 
 @njit(cache=True)
@@ -79,7 +113,7 @@ def scale_difference(cov_rl, cov_ml, var_l, n):
 
 @njit(cache=True)
 def _iv_line(r, m, m_lag, sel):
-    """r ≈ a + ε·(m − mean m_lag) over the rows ``sel`` (r, m in one unit,
+    """r ≈ a + ε·(m − mean m_lag) over the rows ``sel`` (r, m in units of the residual's spread,
     m_lag the consensus some rows before, NaN where there was none): (a, ε, mean m_lag,
     cov(m, m_lag), var(m_lag)), ε as the monitor takes it (:func:`scale_difference`)."""
     n = r.shape[0]
@@ -166,13 +200,7 @@ def _median(a, m, b, sample):
         rb = min(s - 1, (k1 * s) // m + 18)
         p_lo = _select(sample, 0, s - 1, ra)
         p_hi = _select(sample, ra, s - 1, rb)
-        below = 0
-        kept = 0
-        for i in range(m):
-            x = src[i]
-            below += x < p_lo
-            dst[kept] = x
-            kept += (x >= p_lo) & (x <= p_hi)
+        below, kept = _keep_between(src, m, p_lo, p_hi, dst)
         if below > k0 or below + kept <= k1 or kept == m:
             break
         k0 -= below
@@ -199,48 +227,73 @@ def _mad(x, m, a, b, sample):
 
 
 @njit(cache=True)
-def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
-    """Per channel, from its residuals r and consensus med over the calibration rows (NaN where
-    invalid; either layout, read column by column): the rows behind it, σ (the RMS of the residual
-    within ``trim`` MAD-sigmas of its line, blind to spikes), the running means the monitor starts
-    from (r, m_lag, m·m_lag, r·m_lag, m_lag², raw units), the long-run variance factor and excess
-    kurtosis (NaN where there are too few rows), and the finite residuals. The line (offset and
-    scale difference against the consensus, with the consensus ``lag`` rows before as the
-    instrument) is fitted on all rows, then on those within ``trim`` MAD-sigmas of the first. The
-    working columns are allocated once for all channels."""
-    n, c = r.shape
+def channel_levels(y, valid, grp, count, mids, lag, mad_scale, trim, kappa_block, sub_rows):
+    """Per channel, from its samples y and their consensus over the calibration rows (the row
+    statistics of :func:`consensus_rows`, with ``grp`` the axis of each channel, −1 for none; y and
+    valid in either layout, read column by column: Fortran order reads them in place): the rows
+    behind it, σ (the RMS of the residual within ``trim`` MAD-sigmas of its line, blind to
+    spikes), the running means the monitor starts from (r, m_lag, m·m_lag, r·m_lag, m_lag², raw
+    units), the long-run variance factor and excess kurtosis (NaN where there are too few
+    rows), the finite residuals, the variance of the residual's means over blocks of
+    ``sub_rows`` rows (:func:`block_mean_variance`), and the repeat counts of
+    :func:`repeat_counts`. The line (offset and scale difference against the consensus, with the
+    consensus ``lag`` rows before as the instrument) is fitted on all rows, then on those within
+    ``trim`` MAD-sigmas of the first. The working columns are allocated once for all channels
+    (no array of the calibration's size is made: a fresh one costs more in page faults than the
+    arithmetic on it)."""
+    n, c = y.shape
     rows = np.zeros(c, np.int64)
     finite = np.zeros(c, np.int64)
     sigma = np.full(c, np.nan)
     moments = np.zeros((5, c))
     kappa = np.full(c, np.nan)
     excess = np.full(c, np.nan)
+    bvar = np.full(c, np.nan)
+    reps = np.zeros(c, np.int64)
+    pairs = np.zeros(c, np.int64)
+    cons = np.empty(n)
     col = np.empty(n)
+    rn = np.empty(n)
     mn = np.empty(n)
     ln = np.empty(n)
     dev = np.empty(n)
     wa = np.empty(n)
     wb = np.empty(n)
+    idx = np.empty(n, np.int64)
+    means = np.empty(max(1, n // max(sub_rows, 1)))
     sample = np.empty(128)
     keep = np.empty(n, np.bool_)
     every = np.ones(n, np.bool_)
     for j in range(c):
+        reps[j], pairs[j] = _repeats(y, valid, j)
+        _column_consensus(y, valid, j, grp[j], count, mids, cons)
         ns = 0
         for i in range(n):
-            x = r[i, j]
+            x = y[i, j] - cons[i]
             if np.isfinite(x):
                 col[ns] = x
-                mn[ns] = med[i, j]
-                ln[ns] = med[i - lag, j] if i >= lag else np.nan
+                mn[ns] = cons[i]
+                ln[ns] = cons[i - lag] if i >= lag else np.nan
+                idx[ns] = i
                 ns += 1
         finite[j] = ns
+        if sub_rows > 1:
+            bvar[j] = _block_var(col, idx, ns, sub_rows, n // sub_rows, means)
         if ns < 8:
             continue
         rows[j] = ns
-        # (the line is fitted in the column's own units: a prescale would move its last bits only)
-        a, eps, mm, cm, vl = _iv_line(col[:ns], mn[:ns], ln[:ns], every[:ns])
+        # the line in units of the residual's spread (the 3 standard errors of ε assume them)
+        d, _ = _mad(col, ns, wa, wb, sample)
+        s_pre = mad_scale * d
+        if not s_pre > 0:
+            s_pre = 1.0
         for i in range(ns):
-            dev[i] = col[i] - (a + eps * (mn[i] - mm))
+            rn[i] = col[i] / s_pre
+            mn[i] = mn[i] / s_pre
+            ln[i] = ln[i] / s_pre
+        a, eps, mm, cm, vl = _iv_line(rn[:ns], mn[:ns], ln[:ns], every[:ns])
+        for i in range(ns):
+            dev[i] = col[i] - s_pre * (a + eps * (mn[i] - mm))
         d, md = _mad(dev, ns, wa, wb, sample)
         s0 = mad_scale * d
         nk = 0
@@ -248,16 +301,17 @@ def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
             keep[i] = abs(dev[i] - md) <= trim * s0 if s0 > 0 else True
             nk += keep[i]
         if nk >= 8:
-            a, eps, mm, cm, vl = _iv_line(col[:ns], mn[:ns], ln[:ns], keep[:ns])
+            a, eps, mm, cm, vl = _iv_line(rn[:ns], mn[:ns], ln[:ns], keep[:ns])
         acc = 0.0
         for i in range(ns):
-            dev[i] = col[i] - (a + eps * (mn[i] - mm))
+            dev[i] = col[i] - s_pre * (a + eps * (mn[i] - mm))
             if keep[i]:
                 acc += dev[i] * dev[i]
         # The residual against a median is not normal near 0 (the middle channels set the
         # median), so the MAD alone underestimates its spread; the RMS of the samples within
         # trim MAD-sigmas is consistent and still blind to spikes.
         sigma[j] = np.sqrt(acc / nk) if nk else 0.0
+        a, mm, cm, vl = a * s_pre, mm * s_pre, cm * s_pre * s_pre, vl * s_pre * s_pre
         moments[0, j] = a
         moments[1, j] = mm
         moments[2, j] = cm + mm * mm
@@ -281,7 +335,44 @@ def channel_levels(r, med, lag, mad_scale, trim, kappa_block):
                     z2 = z * z
                     acc += z2 * z2
             excess[j] = acc / nk - 3.0
-    return rows, sigma, moments, kappa, excess, finite
+    return rows, sigma, moments, kappa, excess, finite, bvar, reps, pairs
+
+
+@njit(cache=True)
+def _block_var(vals, idx, m, rows, nb, means):
+    """The variance (ddof 1) of the means of vals[:m] (taken at the increasing rows idx[:m]) over
+    the blocks of ``rows`` rows among the first nb (blocks with none left out; NaN with fewer than
+    two); means: scratch of nb."""
+    nm = 0
+    q_cur = -1
+    t = 0.0
+    cnt = 0
+    for i in range(m):
+        q = idx[i] // rows
+        if q >= nb:
+            break
+        if q != q_cur:
+            if cnt > 0:
+                means[nm] = t / cnt
+                nm += 1
+            q_cur = q
+            t = 0.0
+            cnt = 0
+        t += vals[i]
+        cnt += 1
+    if cnt > 0:
+        means[nm] = t / cnt
+        nm += 1
+    if nm < 2:
+        return np.nan
+    mu = 0.0
+    for q in range(nm):
+        mu += means[q]
+    mu /= nm
+    v = 0.0
+    for q in range(nm):
+        v += (means[q] - mu) * (means[q] - mu)
+    return v / (nm - 1)
 
 
 @njit(cache=True)
@@ -289,63 +380,36 @@ def block_mean_variance(r, rows):
     """Per column of r (NaN where invalid): the variance (ddof 1) of the means of its valid samples
     in consecutive blocks of ``rows`` rows (blocks with none left out; NaN with fewer than two)."""
     n, c = r.shape
-    nb = n // rows
     out = np.full(c, np.nan)
-    means = np.empty(nb)
+    vals = np.empty(n)
+    idx = np.empty(n, np.int64)
+    means = np.empty(max(1, n // rows))
     for j in range(c):
         m = 0
-        for q in range(nb):
-            t = 0.0
-            cnt = 0
-            for i in range(q * rows, (q + 1) * rows):
-                x = r[i, j]
-                if x == x:
-                    t += x
-                    cnt += 1
-            if cnt > 0:
-                means[m] = t / cnt
+        for i in range(n):
+            if r[i, j] == r[i, j]:
+                vals[m] = r[i, j]
+                idx[m] = i
                 m += 1
-        if m < 2:
-            continue
-        mu = 0.0
-        for q in range(m):
-            mu += means[q]
-        mu /= m
-        v = 0.0
-        for q in range(m):
-            v += (means[q] - mu) * (means[q] - mu)
-        out[j] = v / (m - 1)
+        out[j] = _block_var(vals, idx, m, rows, n // rows, means)
     return out
 
 
 @njit(cache=True)
-def repeat_counts(y, valid):
-    """Per column: the pairs of consecutive valid samples (invalid ones skipped) and how many of
-    them repeat the same value (column by column when the columns are contiguous, as the
-    averager's Fortran-ordered rows are; row by row otherwise: the counts are the same)."""
-    n, c = y.shape
-    reps = np.zeros(c, np.int64)
-    pairs = np.zeros(c, np.int64)
-    last = np.zeros(c)
-    seen = np.zeros(c, np.bool_)
-    if y.strides[0] <= y.strides[1]:
-        for j in range(c):
-            for k in range(n):
-                if valid[k, j]:
-                    if seen[j]:
-                        pairs[j] += 1
-                        reps[j] += y[k, j] == last[j]
-                    last[j] = y[k, j]
-                    seen[j] = True
-        return reps, pairs
-    for k in range(n):
-        for j in range(c):
-            if valid[k, j]:
-                if seen[j]:
-                    pairs[j] += 1
-                    reps[j] += y[k, j] == last[j]
-                last[j] = y[k, j]
-                seen[j] = True
+def _repeats(y, valid, j):
+    """Column j's pairs of consecutive valid samples (invalid ones skipped) and how many of them
+    repeat the same value."""
+    reps = 0
+    pairs = 0
+    last = 0.0
+    seen = False
+    for k in range(y.shape[0]):
+        if valid[k, j]:
+            if seen:
+                pairs += 1
+                reps += y[k, j] == last
+            last = y[k, j]
+            seen = True
     return reps, pairs
 
 
@@ -395,20 +459,23 @@ def consensus(y, valid, gidx, gstart):
 
 
 @njit(cache=True)
-def consensus_columns(y, valid, gidx, gstart):
-    """The leave-one-out consensus m of every valid sample (no channel excluded: row_consensus's
-    values) and its residual y − m, as [channels, rows] arrays (each channel's rows contiguous:
-    their transposes are the [rows, channels] arrays in Fortran order); NaN where the sample is
-    invalid or has none. The rows are taken in tiles of 32, copied into row-ordered buffers first
-    (the medians gather along rows, a Fortran-ordered block's values lie along columns)."""
+def consensus_rows(y, valid, gidx, gstart):
+    """Per axis g and row k: the valid channels in it (count[g, k]) and, with 3 or more, the
+    order statistics below, mid, above of :func:`_middle` (mids[:, g, k]; NaN otherwise), from
+    which :func:`_column_consensus` gives each sample's leave-one-out consensus (no channel excluded:
+    row_consensus's values). The rows are taken in tiles of 32, copied into row-ordered buffers
+    first (the medians gather along rows, a Fortran-ordered block's values lie along columns)."""
     n, c = y.shape
-    r = np.empty((c, n))
-    m = np.empty((c, n))
+    ng = gstart.shape[0] - 1
+    count = np.zeros((ng, n), np.int64)
+    mids = np.full((3, ng, n), np.nan)
     scratch = np.empty(c)
+    cand = np.empty(c)
+    guess = np.full(ng, np.nan)
+    width = np.zeros(ng)
     T = 32
     yt = np.empty((T, c))
     vt = np.empty((T, c), np.bool_)
-    mt = np.full((T, c), np.nan)
     for k0 in range(0, n, T):
         nt = min(T, n - k0)
         for j in range(c):
@@ -416,27 +483,67 @@ def consensus_columns(y, valid, gidx, gstart):
                 yt[t, j] = y[k0 + t, j]
                 vt[t, j] = valid[k0 + t, j]
         for t in range(nt):
-            for g in range(gstart.shape[0] - 1):
-                g0, g1 = gstart[g], gstart[g + 1]
+            for g in range(ng):
                 nv = 0
-                for q in range(g0, g1):
+                for q in range(gstart[g], gstart[g + 1]):
                     j = gidx[q]
                     if vt[t, j]:
                         scratch[nv] = yt[t, j]
                         nv += 1
-                if nv < 3:
-                    for q in range(g0, g1):
-                        mt[t, gidx[q]] = np.nan
-                    continue
-                below, mid, above = _middle(scratch, nv)
-                for q in range(g0, g1):
-                    j = gidx[q]
-                    mt[t, j] = _leave_one_out(yt[t, j], True, nv, below, mid, above) if vt[t, j] else np.nan
-        for j in range(c):
-            for t in range(nt):
-                x = mt[t, j]
-                m[j, k0 + t] = x
-                r[j, k0 + t] = yt[t, j] - x
+                count[g, k0 + t] = nv
+                if nv >= 3:
+                    # the axis' last median ± a width that grows after a miss and shrinks while
+                    # the window holds (about 1 row in 20 misses): the selection runs on a
+                    # third of the values or so, with the same result
+                    below, mid, above, hit = _middle_near(scratch, nv, guess[g], width[g], cand)
+                    if hit:
+                        width[g] *= 0.97
+                    else:
+                        width[g] = max(1.6 * width[g], 4.0 * (above - below))
+                    guess[g] = mid
+                    mids[0, g, k0 + t] = below
+                    mids[1, g, k0 + t] = mid
+                    mids[2, g, k0 + t] = above
+    return count, mids
+
+
+@njit(cache=True)
+def _consensus_of(v, ok, count, below, mid, above):
+    """The leave-one-out consensus of a sample v (ok: valid) in a row of ``count`` valid channels
+    of its axis with the order statistics below, mid, above; NaN where the sample is invalid or
+    the row has fewer than 3 valid channels. (Scalars only: no array is passed per sample.)"""
+    if not ok or count < 3:
+        return np.nan
+    return _leave_one_out(v, True, count, below, mid, above)
+
+
+@njit(cache=True)
+def _column_consensus(y, valid, j, g, count, mids, out):
+    """out[k] = the consensus of sample (k, j) of axis g (−1: none) for every row k."""
+    if g < 0:
+        out[:] = np.nan
+        return
+    for k in range(y.shape[0]):
+        out[k] = _consensus_of(y[k, j], valid[k, j], count[g, k], mids[0, g, k], mids[1, g, k], mids[2, g, k])
+
+
+@njit(cache=True)
+def consensus_columns(y, valid, gidx, gstart):
+    """The leave-one-out consensus m of every valid sample (no channel excluded) and its residual
+    y − m, as [channels, rows] arrays (each channel's rows contiguous: their transposes are the
+    [rows, channels] arrays in Fortran order); NaN where the sample is invalid or has none."""
+    n, c = y.shape
+    count, mids = consensus_rows(y, valid, gidx, gstart)
+    grp = np.full(c, -1, np.int64)
+    for g in range(gstart.shape[0] - 1):
+        for q in range(gstart[g], gstart[g + 1]):
+            grp[gidx[q]] = g
+    r = np.empty((c, n))
+    m = np.empty((c, n))
+    for j in range(c):
+        _column_consensus(y, valid, j, grp[j], count, mids, m[j])
+        for k in range(n):
+            r[j, k] = y[k, j] - m[j, k]
     return r, m
 
 
