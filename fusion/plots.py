@@ -32,13 +32,14 @@ def save(fig, path, dpi: int = 100) -> str:
     return str(path)
 
 
-def label_log_axes(ax, xlabel: str, ylabel: str, title: str) -> None:
-    """Labels, title, a grid on every decade and the legend of one log-scaled plot."""
+def label_log_axes(ax, xlabel: str, ylabel: str, title: str, legend_loc: str = "best") -> None:
+    """Labels, title, a grid on every decade and the legend of one log-scaled plot
+    (``legend_loc``: where; "best" searches the free space, which takes long among many lines)."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc=legend_loc)
 
 
 def plot_estimate(est, ref_t, ref, ref_axes, path: str | Path, *, settle_ns: int = 0) -> str:

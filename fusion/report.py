@@ -539,8 +539,11 @@ def plot_allan(report: dict, path) -> str:
                       label=f"{s['name']} five-term fit")
             _draw_regions(ax, s["coefficients"]["slope"], line.get_color(), s["name"])
         ax.plot([], [], color="0.65", lw=0.7, label="channels")
+        # lower left: below the short-τ end of every curve (white noise falls from there);
+        # a "best" place searched among 64 or more curves took a quarter of the figure
         label_log_axes(ax, "τ, s", "Allan deviation, rad/s",
-                       f"{report['array']} axis {axis}: overlapping Allan deviation ({report['analysed']})")
+                       f"{report['array']} axis {axis}: overlapping Allan deviation ({report['analysed']})",
+                       legend_loc="lower left")
     return save(fig, path, 100)
 
 
