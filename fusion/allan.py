@@ -879,7 +879,11 @@ class StreamingAllan:
         self._piece = max(1024, min(_PIECE, 1 << int(math.ceil(math.log2(2 * ring_max)))))
         # before a piece is written the oldest sample still needed is total − 2m + 1
         size = 1 << int(math.ceil(math.log2(2 * ring_max + self._piece)))
-        self._ring = np.zeros(size)
+        # not zeroed: the kernel reads only ring places it has written (samples of the
+        # last 2 m + piece), and zeroing hundreds of rings at once was most of a wide
+        # report's set-up (their pages are touched by the first piece instead, on
+        # whichever thread updates the series)
+        self._ring = np.empty(size)
         self._mask = size - 1
         self._total = 0
         self._next_j = np.zeros(ms.size, dtype=np.int64)
@@ -892,7 +896,7 @@ class StreamingAllan:
             cap[:] = 0
         self._zcap = cap
         self._zoff = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
-        self._zbuf = np.zeros(int(cap.sum()))
+        self._zbuf = np.empty(int(cap.sum()))   # block sums, read only up to their count
         self._zcount = np.zeros(ms.size, dtype=np.int64)
         self._zacc = np.zeros(ms.size)
         self._zfill = np.zeros(ms.size, dtype=np.int64)

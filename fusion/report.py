@@ -22,6 +22,7 @@ and writing files are passed in (the CLI composes them with replay).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -102,7 +103,13 @@ class _Series:
 
 def subset_plan(n_channels: int, draws: int, seed: int = 0) -> list[tuple[int, np.ndarray]]:
     """(k, channel indices) for k = 1 … N, ``draws`` distinct random subsets per k
-    (fewer when there are fewer distinct subsets), reproducible from ``seed``."""
+    (fewer when there are fewer distinct subsets), reproducible from ``seed``; the
+    index arrays are read-only (one drawing serves every share of a parallel report)."""
+    return list(_drawn_subsets(int(n_channels), int(draws), int(seed)))
+
+
+@functools.lru_cache(maxsize=16)
+def _drawn_subsets(n_channels: int, draws: int, seed: int) -> tuple:
     rng = np.random.default_rng(seed)
     plan = []
     for k in range(1, n_channels + 1):
@@ -111,7 +118,9 @@ def subset_plan(n_channels: int, draws: int, seed: int = 0) -> list[tuple[int, n
         while len(seen) < min(draws, possible):
             seen.add(tuple(sorted(rng.choice(n_channels, size=k, replace=False).tolist())))
         plan += [(k, np.array(s, np.int64)) for s in sorted(seen)]
-    return plan
+    for _k, idx in plan:
+        idx.setflags(write=False)
+    return tuple(plan)
 
 
 @dataclass(frozen=True)

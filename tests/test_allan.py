@@ -159,6 +159,42 @@ def test_streaming_equals_batch():
     assert np.max(np.abs(res.dev_hi / batch.dev_hi - 1)) < 1e-9
 
 
+def test_streaming_reads_only_the_ring_places_it_wrote(monkeypatch):
+    """The ring and the block-sum buffer are not zeroed: filled with NaN instead, every
+    deviation and block sum keeps the bits of zeroed ones (a read of a place never
+    written would give NaN)."""
+    y = drifting_rate(40_000, seed=7)
+    fills = []
+
+    def run():
+        acc = allan.StreamingAllan(RATE, max_m=1 << 12, ring_m=1 << 8, samples=y.size)
+        assert np.all(acc._ring == acc._ring[0]) or np.all(np.isnan(acc._ring))   # as allocated
+        fills.append(acc._ring[0])
+        for a in range(0, y.size, 3_001):
+            acc.update(y[a:a + 3_001])
+        return acc.result(), {int(m): acc.block_sums(int(m)) for m in acc.taus_m()}
+
+    def filled(value):
+        def alloc(shape, *a, **k):
+            out = np.zeros(shape, *a, **k)
+            out[...] = value
+            return out
+        return alloc
+
+    monkeypatch.setattr(allan.np, "empty", filled(0.0))
+    zeroed, zsums = run()
+    monkeypatch.setattr(allan.np, "empty", filled(np.nan))
+    res, sums = run()
+    monkeypatch.undo()
+    assert fills[0] == 0.0 and np.isnan(fills[1])
+    assert np.all(np.isfinite(res.dev))
+    np.testing.assert_array_equal(res.dev, zeroed.dev)
+    np.testing.assert_array_equal(res.alpha, zeroed.alpha)
+    assert sums.keys() == zsums.keys() and any(v is not None for v in sums.values())
+    for m, v in sums.items():
+        assert (v is None and zsums[m] is None) or np.array_equal(v, zsums[m]), m
+
+
 def test_streaming_memory_does_not_grow():
     acc = allan.StreamingAllan(RATE, max_m=1 << 10)
     state = lambda: sum(v.nbytes for v in vars(acc).values() if isinstance(v, np.ndarray))
