@@ -22,6 +22,7 @@ and writing files are passed in (the CLI composes them with replay).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -102,7 +103,13 @@ class _Series:
 
 def subset_plan(n_channels: int, draws: int, seed: int = 0) -> list[tuple[int, np.ndarray]]:
     """(k, channel indices) for k = 1 … N, ``draws`` distinct random subsets per k
-    (fewer when there are fewer distinct subsets), reproducible from ``seed``."""
+    (fewer when there are fewer distinct subsets), reproducible from ``seed``; the
+    index arrays are read-only (one drawing serves every share of a parallel report)."""
+    return list(_drawn_subsets(int(n_channels), int(draws), int(seed)))
+
+
+@functools.lru_cache(maxsize=16)
+def _drawn_subsets(n_channels: int, draws: int, seed: int) -> tuple:
     rng = np.random.default_rng(seed)
     plan = []
     for k in range(1, n_channels + 1):
@@ -111,7 +118,9 @@ def subset_plan(n_channels: int, draws: int, seed: int = 0) -> list[tuple[int, n
         while len(seen) < min(draws, possible):
             seen.add(tuple(sorted(rng.choice(n_channels, size=k, replace=False).tolist())))
         plan += [(k, np.array(s, np.int64)) for s in sorted(seen)]
-    return plan
+    for _k, idx in plan:
+        idx.setflags(write=False)
+    return tuple(plan)
 
 
 @dataclass(frozen=True)
@@ -539,8 +548,11 @@ def plot_allan(report: dict, path) -> str:
                       label=f"{s['name']} five-term fit")
             _draw_regions(ax, s["coefficients"]["slope"], line.get_color(), s["name"])
         ax.plot([], [], color="0.65", lw=0.7, label="channels")
+        # lower left: below the short-τ end of every curve (white noise falls from there);
+        # a "best" place searched among 64 or more curves took a quarter of the figure
         label_log_axes(ax, "τ, s", "Allan deviation, rad/s",
-                       f"{report['array']} axis {axis}: overlapping Allan deviation ({report['analysed']})")
+                       f"{report['array']} axis {axis}: overlapping Allan deviation ({report['analysed']})",
+                       legend_loc="lower left")
     return save(fig, path, 100)
 
 
