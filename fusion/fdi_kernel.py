@@ -9,7 +9,9 @@ fusion/fdi.py.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 
 @njit(cache=True)
@@ -468,6 +470,26 @@ def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
     return done
 
 
+def _float_intrinsic(name: str):
+    """A binary float64 LLVM intrinsic as a numba function: ``llvm.minimum`` and ``llvm.maximum``
+    are the IEEE 754-2019 minimum and maximum, which LLVM vectorises as reductions (a compare and
+    select does not vectorise in numba's code: the loop stays scalar, one compare per sample)."""
+
+    @intrinsic
+    def f(typingctx, a, b):
+        def codegen(context, builder, signature, args):
+            d = ir.DoubleType()
+            return builder.call(builder.module.declare_intrinsic(name, [d], ir.FunctionType(d, [d, d])), args)
+
+        return types.float64(types.float64, types.float64), codegen
+
+    return f
+
+
+_fminimum = _float_intrinsic("llvm.minimum")
+_fmaximum = _float_intrinsic("llvm.maximum")
+
+
 @njit(cache=True, fastmath=True)
 def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, bad, t1, lo, hi, nrep):
     """Over rows [a, e) of every column j: the samples not valid (``valid8``: uint8) or whose status
@@ -503,8 +525,8 @@ def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp,
             dv = col[i] - o
             s += dv
             dd = dv - sl * (i - cen)
-            mn = dd if dd < mn else mn
-            mx = dd if dd > mx else mx
+            mn = _fminimum(mn, dd)
+            mx = _fmaximum(mx, dd)
         ok = 0
         for i in range(m):
             ok += vc[i]
