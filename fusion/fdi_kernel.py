@@ -9,9 +9,7 @@ fusion/fdi.py.
 from __future__ import annotations
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
 
 @njit(cache=True)
@@ -470,39 +468,29 @@ def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
     return done
 
 
-def _float_intrinsic(name: str):
-    """A binary float64 LLVM intrinsic as a numba function: ``llvm.minimum`` and ``llvm.maximum``
-    are the IEEE 754-2019 minimum and maximum, which LLVM vectorises as reductions (a compare and
-    select does not vectorise in numba's code: the loop stays scalar, one compare per sample)."""
-
-    @intrinsic
-    def f(typingctx, a, b):
-        def codegen(context, builder, signature, args):
-            d = ir.DoubleType()
-            return builder.call(builder.module.declare_intrinsic(name, [d], ir.FunctionType(d, [d, d])), args)
-
-        return types.float64(types.float64, types.float64), codegen
-
-    return f
+@njit(cache=True, inline="always")
+def _step(v, o, sl, x, s, mn, mx):
+    """One sample of a column's running sum of v − o and extremes of v − o − sl·x."""
+    dv = v - o
+    dd = dv - sl * x
+    return s + dv, (dd if dd < mn else mn), (dd if dd > mx else mx)
 
 
-_fminimum = _float_intrinsic("llvm.minimum")
-_fmaximum = _float_intrinsic("llvm.maximum")
-
-
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, bad, t1, lo, hi, nrep):
     """Over rows [a, e) of every column j: the samples not valid (``valid8``: uint8) or whose status
     (column ``keep[j]`` of ``status``) has ``stale_bit``, and as if all were valid the sum of yᵢ − oᵢ,
     the extremes of yᵢ − oᵢ less the axis' trend slope·(k − centre), and how many values repeat
     their predecessor (``last[j]`` before row a); into ``bad``, ``t1``, ``lo``, ``hi``, ``nrep``.
     Each column's rows are read through a 1-D view (a contiguous slice of the Fortran-ordered
-    block), which lets the loops vectorise; the status bytes are read per column only when some
-    byte of the sub-block's rows (contiguous in the C-ordered status) has ``stale_bit``. Compiled
-    with fastmath: the sums may be reassociated, but the rows and their order are those of the
-    sub-block, so every block split gives the same bits; the caller discards the sums of a column
-    with an invalid sample (NaN or inf may be among them) and recounts any repeats row by row (a
-    NaN ``last`` may be counted as one)."""
+    block). The sums and extremes run down four columns at once: each column's sum is taken row
+    after row (no reassociation: the bits depend on the sub-block's rows only, not on how the
+    compiler vectorised a loop, which changed with whether the kernel was loaded from numba's
+    cache), and four independent chains of additions keep the core busy where one chain waits
+    on each addition. The status bytes are read per column only when some byte of the
+    sub-block's rows (contiguous in the C-ordered status) has ``stale_bit``. The caller discards
+    the sums of a column with an invalid sample (NaN or inf may be among them) and recounts any
+    repeats row by row (a NaN ``last`` may be counted as one)."""
     c = y.shape[1]
     m = e - a
     cen = 0.5 * (m - 1)
@@ -512,21 +500,34 @@ def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp,
         for q in range(row.shape[0]):
             stale |= row[q]
     stale &= stale_bit
+    j = 0
+    while j < c:
+        w = min(4, c - j)  # the last group may be narrower: its missing columns repeat column j
+        j1, j2, j3 = j + min(1, w - 1), j + min(2, w - 1), j + min(3, w - 1)
+        c0, c1, c2, c3 = y[a:e, j], y[a:e, j1], y[a:e, j2], y[a:e, j3]
+        o0, o1, o2, o3 = offset[j], offset[j1], offset[j2], offset[j3]
+        l0, l1, l2, l3 = slope[grp[j]], slope[grp[j1]], slope[grp[j2]], slope[grp[j3]]
+        l0 = l0 if l0 == l0 else 0.0
+        l1 = l1 if l1 == l1 else 0.0
+        l2 = l2 if l2 == l2 else 0.0
+        l3 = l3 if l3 == l3 else 0.0
+        s0 = s1 = s2 = s3 = 0.0
+        n0 = n1 = n2 = n3 = np.inf
+        x0 = x1 = x2 = x3 = -np.inf
+        for i in range(m):
+            x = i - cen
+            s0, n0, x0 = _step(c0[i], o0, l0, x, s0, n0, x0)
+            s1, n1, x1 = _step(c1[i], o1, l1, x, s1, n1, x1)
+            s2, n2, x2 = _step(c2[i], o2, l2, x, s2, n2, x2)
+            s3, n3, x3 = _step(c3[i], o3, l3, x, s3, n3, x3)
+        t1[j3], lo[j3], hi[j3] = s3, n3, x3
+        t1[j2], lo[j2], hi[j2] = s2, n2, x2
+        t1[j1], lo[j1], hi[j1] = s1, n1, x1
+        t1[j], lo[j], hi[j] = s0, n0, x0
+        j += w
     for j in range(c):
         col = y[a:e, j]
         vc = valid8[a:e, j]
-        sl = slope[grp[j]]
-        sl = sl if sl == sl else 0.0
-        o = offset[j]
-        s = 0.0
-        mn = np.inf
-        mx = -np.inf
-        for i in range(m):
-            dv = col[i] - o
-            s += dv
-            dd = dv - sl * (i - cen)
-            mn = _fminimum(mn, dd)
-            mx = _fmaximum(mx, dd)
         ok = 0
         for i in range(m):
             ok += vc[i]
@@ -539,9 +540,6 @@ def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp,
         for i in range(1, m):
             r += col[i] == col[i - 1]
         bad[j] = b
-        t1[j] = s
-        lo[j] = mn
-        hi[j] = mx
         nrep[j] = r
 
 
