@@ -246,20 +246,21 @@ class Averager:
         """Calibrated values of the kept channels [rows, kept] and whether each sample is valid.
 
         ``before``: raw rows put ahead of ``values`` (the rows of a sub-block still open at the end
-        of the last block; ``status`` then covers both), joined after the calibration (a copy of
-        the calibrated rows, not of the raw block's values and its own calibration); the bits are
-        those of the joined rows."""
+        of the last block; ``status`` then covers both): both calibrated straight into one array
+        (no copy of a calibrated block, no join of the raw values); the bits are those of the
+        joined rows."""
         values = np.asarray(values, np.float64)
         if values.ndim != 2 or values.shape[1] != len(self.all_channels):
             raise BadInput(f"array {self.array!r}: expected values [rows, {len(self.all_channels)}], "
                            f"got {list(values.shape)}")
-        y = (values[:, self.keep] - self.bias) / self.scale
-        if before is not None and before.shape[0]:
+        if before is not None and before.shape[0]:  # the same two operations per sample, in place
             nb = before.shape[0]
-            joined = np.empty((nb + values.shape[0], len(self.keep)), order="F")
-            joined[:nb] = (np.asarray(before, np.float64)[:, self.keep] - self.bias) / self.scale
-            joined[nb:] = y
-            y = joined
+            y = np.empty((nb + values.shape[0], len(self.keep)), order="F")
+            np.subtract(np.asarray(before, np.float64)[:, self.keep], self.bias, out=y[:nb])
+            np.subtract(values[:, self.keep], self.bias, out=y[nb:])
+            y /= self.scale
+        else:
+            y = (values[:, self.keep] - self.bias) / self.scale
         valid = np.isfinite(y)
         if status is not None:
             valid &= (np.asarray(status)[:, self.keep] & self.exclude_status) == 0
