@@ -10,9 +10,12 @@ each REPEATS times; the printed ratio (the median over the pairs of with /
 without − 1) is what FDI adds, over the
 whole stream and over the blocks after the first released rows (the monitors'
 calibration on the first 4000 rows is a one-time cost, in the first ratio
-only). The compiled kernels are loaded before the timing starts. Then, per block in CPU
-time of this thread: the streaming average's step without FDI and with either monitor, what
-each monitor's call takes and what the fuser adds around it (docs/fdi.md §7).
+only). The compiled kernels are loaded before the timing starts. The headline, printed
+first: per block in CPU time of this thread, the streaming average's step without FDI and
+with the sub-block monitor (what FDI costs once it runs), what the monitor's call takes and
+what the fuser adds around it; then the one-time calibration, the per-row monitor, and the
+wall times (docs/fdi.md §7). A longer stream (``python benchmarks/bench_fdi.py 10``) shows the
+whole-stream figure with the calibration's share smaller.
 
     python benchmarks/bench_fdi.py [SECONDS] [REPEATS]
 
@@ -128,7 +131,20 @@ def main() -> None:
     for method in ("ekf", "average"):
         for fdi, path in ((None, "row"), (True, "subblock"), (True, "row")):
             run(warm_emu, warm, method, fdi, path)  # load the kernels
-    print(f"{N} channels × {seconds:g} s at {FS / 1e3:g} kHz, blocks of {BLOCK} rows, median of {repeats} pairs")
+    print(f"{N} channels × {seconds:g} s at {FS / 1e3:g} kHz, blocks of {BLOCK} rows, median of {repeats} runs")
+    p = split(emu, bl, repeats)
+    # the headline: what the monitor adds to each block once it runs (CPU time of this thread)
+    print(f"  per block (CPU time of this thread): the streaming average {p['off']:.2f} ms without FDI, "
+          f"{p['sub']:.2f} ms with the sub-block monitor: FDI adds {(p['sub'] / p['off'] - 1) * 100:.1f} % "
+          f"(inside the monitor's call {p['in_sub']:.2f} ms, around it in the fuser "
+          f"{p['sub'] - p['off'] - p['in_sub']:.2f} ms; 20 % is {0.2 * p['off']:.2f} ms)")
+    print(f"  once per stream: the calibration on the first {fusers_rows(emu)} rows {p['calibrate']:.1f} ms "
+          f"({p['calibrate'] / p['off']:.0f} blocks' worth of the average's step), in the whole-stream "
+          f"figures below only")
+    print(f"  per row (fdi_path=\"row\"): {p['row']:.2f} ms per block (+{(p['row'] / p['off'] - 1) * 100:.0f} %): "
+          f"inside it {p['in_row']:.2f} ms, of which the per-row median {p['consensus']:.2f} ms; the average "
+          f"alone {p['average']:.2f} ms")
+    print("  wall time, the runs without and with FDI alternating (median of the pairs' ratios):")
     for path in ("subblock", "row"):
         for method in ("ekf", "average"):
             # the runs without and with FDI alternate (in turn first), so that both see the same load;
@@ -141,18 +157,14 @@ def main() -> None:
             steady = {fdi: statistics.median(t[1] for t in v) for fdi, v in times.items()}
             add = [statistics.median(w[i] / o[i] - 1 for w, o in zip(times[True], times[None])) * 100
                    for i in (0, 1)]
-            print(f"  {path:8s} {method:8s} without FDI {whole[None]:7.3f} s ({seconds / whole[None]:5.2f}× real "
-                  f"time), with {whole[True]:7.3f} s: FDI adds {add[0]:5.1f} %; after the first rows (calibration "
-                  f"done) {steady[None]:6.3f} s against {steady[True]:6.3f} s: adds {add[1]:5.1f} %")
-    p = split(emu, bl, repeats)
-    print(f"  per block of {BLOCK} rows (CPU time of this thread), the streaming average without FDI "
-          f"{p['off']:.2f} ms; with the sub-block monitor {p['sub']:.2f} ms (+{(p['sub'] / p['off'] - 1) * 100:.0f} %): "
-          f"inside the monitor {p['in_sub']:.2f} ms, around it in the fuser {p['sub'] - p['off'] - p['in_sub']:.2f} ms")
-    print(f"  with the per-row monitor {p['row']:.2f} ms (+{(p['row'] / p['off'] - 1) * 100:.0f} %): inside it "
-          f"{p['in_row']:.2f} ms, of which the per-row median {p['consensus']:.2f} ms; the average alone "
-          f"{p['average']:.2f} ms; the calibration {p['calibrate']:.1f} ms once")
-    print(f"  20 % of the step without FDI: {0.2 * p['off']:.2f} ms; the sub-block monitor's call takes "
-          f"{p['in_sub'] / p['off'] * 100:.1f} % of it")
+            print(f"  {path:8s} {method:8s} whole stream without FDI {whole[None]:7.3f} s ({seconds / whole[None]:5.2f}× "
+                  f"real time), with {whole[True]:7.3f} s: FDI adds {add[0]:5.1f} % (the calibration included); "
+                  f"after the first rows {steady[None]:6.3f} s against {steady[True]:6.3f} s: adds {add[1]:5.1f} %")
+
+
+def fusers_rows(emu) -> int:
+    """Rows of the calibration (the averager's variance window)."""
+    return Fuser("average", emu.channels, sample_rate=FS, units="z").avg.var_window
 
 
 if __name__ == "__main__":
