@@ -939,6 +939,9 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
                         ring[j, r] = -1
                     stats[j, 0] += e - kr
                     changes += 1
+                elif not excl[j] and alarm == 0:  # the common case: _decide counts the rows, no more
+                    stats[j, 0] += rows
+                    mask[e - 1, j] = 0
                 else:
                     was = (128 | reason[j]) if excl[j] else 0
                     changes += _decide(j, alarm, outl[j], cnt[j] == rows, excl, reason, healthy, cp, cn, h,
