@@ -264,9 +264,9 @@ def consensus_residuals(y: np.ndarray, valid: np.ndarray, groups) -> tuple[np.nd
     in Fortran order (each channel's rows contiguous, as the calibration reads them)."""
     from fusion.fdi_kernel import consensus_columns
 
-    gidx, gstart, _ = _group_index(groups, y.shape[1])
+    gidx, gstart, grp = _group_index(groups, y.shape[1])
     # either layout as it comes (the averager's rows are Fortran-ordered): no copy
-    r, cons = consensus_columns(np.asarray(y, np.float64), np.asarray(valid, np.bool_), gidx, gstart)
+    r, cons = consensus_columns(np.asarray(y, np.float64), np.asarray(valid, np.bool_), gidx, gstart, grp)
     return r.T, cons.T
 
 

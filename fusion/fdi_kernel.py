@@ -236,7 +236,7 @@ def channel_levels(y, valid, grp, count, mids, lag, mad_scale, trim, kappa_block
     units), the long-run variance factor and excess kurtosis (NaN where there are too few
     rows), the finite residuals, the variance of the residual's means over blocks of
     ``sub_rows`` rows (:func:`block_mean_variance`), and the repeat counts of
-    :func:`repeat_counts`. The line (offset and scale difference against the consensus, with the
+    :func:`_repeats`. The line (offset and scale difference against the consensus, with the
     consensus ``lag`` rows before as the instrument) is fitted on all rows, then on those within
     ``trim`` MAD-sigmas of the first. The working columns are allocated once for all channels
     (no array of the calibration's size is made: a fresh one costs more in page faults than the
@@ -528,16 +528,13 @@ def _column_consensus(y, valid, j, g, count, mids, out):
 
 
 @njit(cache=True)
-def consensus_columns(y, valid, gidx, gstart):
+def consensus_columns(y, valid, gidx, gstart, grp):
     """The leave-one-out consensus m of every valid sample (no channel excluded) and its residual
     y − m, as [channels, rows] arrays (each channel's rows contiguous: their transposes are the
-    [rows, channels] arrays in Fortran order); NaN where the sample is invalid or has none."""
+    [rows, channels] arrays in Fortran order); NaN where the sample is invalid or has none.
+    ``grp``: each channel's axis (−1: none)."""
     n, c = y.shape
     count, mids = consensus_rows(y, valid, gidx, gstart)
-    grp = np.full(c, -1, np.int64)
-    for g in range(gstart.shape[0] - 1):
-        for q in range(gstart[g], gstart[g + 1]):
-            grp[gidx[q]] = g
     r = np.empty((c, n))
     m = np.empty((c, n))
     for j in range(c):
