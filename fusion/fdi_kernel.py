@@ -753,29 +753,34 @@ def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
     return done
 
 
+_FLIP = np.int64(0x7FFFFFFFFFFFFFFF)
+
+
 @njit(cache=True, inline="always")
-def _step(v, o, sl, x, s, mn, mx):
-    """One sample of a column's running sum of v − o and extremes of v − o − sl·x."""
-    dv = v - o
-    dd = dv - sl * x
-    return s + dv, (dd if dd < mn else mn), (dd if dd > mx else mx)
+def _order_key(b):
+    """The bits b of a float64 (as int64) turned into an int64 of the same order for all non-NaN
+    values (−0 just below +0); its own inverse."""
+    return b ^ ((b >> 63) & _FLIP)
 
 
 @njit(cache=True)
-def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, bad, t1, lo, hi, nrep):
+def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, bad, t1, lo, hi, nrep, dd):
     """Over rows [a, e) of every column j: the samples not valid (``valid8``: uint8) or whose status
     (column ``keep[j]`` of ``status``) has ``stale_bit``, and as if all were valid the sum of yᵢ − oᵢ,
     the extremes of yᵢ − oᵢ less the axis' trend slope·(k − centre), and how many values repeat
-    their predecessor (``last[j]`` before row a); into ``bad``, ``t1``, ``lo``, ``hi``, ``nrep``.
-    Each column's rows are read through a 1-D view (a contiguous slice of the Fortran-ordered
-    block). The sums and extremes run down four columns at once: each column's sum is taken row
-    after row (no reassociation: the bits depend on the sub-block's rows only, not on how the
-    compiler vectorised a loop, which changed with whether the kernel was loaded from numba's
-    cache), and four independent chains of additions keep the core busy where one chain waits
-    on each addition. The status bytes are read per column only when some byte of the
-    sub-block's rows (contiguous in the C-ordered status) has ``stale_bit``. The caller discards
-    the sums of a column with an invalid sample (NaN or inf may be among them) and recounts any
-    repeats row by row (a NaN ``last`` may be counted as one)."""
+    their predecessor (``last[j]`` before row a); into ``bad``, ``t1``, ``lo``, ``hi``, ``nrep``
+    (``dd``: float64 scratch of e − a). Each column's rows are read through a 1-D view (a contiguous
+    slice of the Fortran-ordered block). The sums run down eight columns at once, each column's
+    sum taken row after row (no reassociation: the bits depend on the sub-block's rows only, not
+    on how the compiler vectorised a loop, which changed with whether the kernel was loaded from
+    numba's cache); eight independent chains of additions keep the core busy where one chain
+    waits on each addition. The extremes are exact whatever the order: the deviations are taken
+    element by element (no sum), then their minimum and maximum as integers of the same order
+    (:func:`_order_key`), which vectorise without fastmath, where a floating-point
+    compare-and-select keeps the loop scalar. The status bytes are read per column only when
+    some byte of the sub-block's rows (contiguous in the C-ordered status) has ``stale_bit``. The
+    caller discards the sums and extremes of a column with an invalid sample (NaN or inf may be
+    among them) and recounts any repeats row by row (a NaN ``last`` may be counted as one)."""
     c = y.shape[1]
     m = e - a
     cen = 0.5 * (m - 1)
@@ -787,32 +792,41 @@ def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp,
     stale &= stale_bit
     j = 0
     while j < c:
-        w = min(4, c - j)  # the last group may be narrower: its missing columns repeat column j
+        w = min(8, c - j)  # the last group may be narrower: its missing columns repeat its last one
         j1, j2, j3 = j + min(1, w - 1), j + min(2, w - 1), j + min(3, w - 1)
+        j4, j5, j6, j7 = j + min(4, w - 1), j + min(5, w - 1), j + min(6, w - 1), j + min(7, w - 1)
         c0, c1, c2, c3 = y[a:e, j], y[a:e, j1], y[a:e, j2], y[a:e, j3]
+        c4, c5, c6, c7 = y[a:e, j4], y[a:e, j5], y[a:e, j6], y[a:e, j7]
         o0, o1, o2, o3 = offset[j], offset[j1], offset[j2], offset[j3]
-        l0, l1, l2, l3 = slope[grp[j]], slope[grp[j1]], slope[grp[j2]], slope[grp[j3]]
-        l0 = l0 if l0 == l0 else 0.0
-        l1 = l1 if l1 == l1 else 0.0
-        l2 = l2 if l2 == l2 else 0.0
-        l3 = l3 if l3 == l3 else 0.0
-        s0 = s1 = s2 = s3 = 0.0
-        n0 = n1 = n2 = n3 = np.inf
-        x0 = x1 = x2 = x3 = -np.inf
+        o4, o5, o6, o7 = offset[j4], offset[j5], offset[j6], offset[j7]
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
         for i in range(m):
-            x = i - cen
-            s0, n0, x0 = _step(c0[i], o0, l0, x, s0, n0, x0)
-            s1, n1, x1 = _step(c1[i], o1, l1, x, s1, n1, x1)
-            s2, n2, x2 = _step(c2[i], o2, l2, x, s2, n2, x2)
-            s3, n3, x3 = _step(c3[i], o3, l3, x, s3, n3, x3)
-        t1[j3], lo[j3], hi[j3] = s3, n3, x3
-        t1[j2], lo[j2], hi[j2] = s2, n2, x2
-        t1[j1], lo[j1], hi[j1] = s1, n1, x1
-        t1[j], lo[j], hi[j] = s0, n0, x0
+            s0 += c0[i] - o0
+            s1 += c1[i] - o1
+            s2 += c2[i] - o2
+            s3 += c3[i] - o3
+            s4 += c4[i] - o4
+            s5 += c5[i] - o5
+            s6 += c6[i] - o6
+            s7 += c7[i] - o7
+        t1[j7], t1[j6], t1[j5], t1[j4] = s7, s6, s5, s4
+        t1[j3], t1[j2], t1[j1], t1[j] = s3, s2, s1, s0
         j += w
+    ddk = dd.view(np.int64)
     for j in range(c):
         col = y[a:e, j]
         vc = valid8[a:e, j]
+        o = offset[j]
+        sl = slope[grp[j]]
+        sl = sl if sl == sl else 0.0
+        for i in range(m):
+            dd[i] = (col[i] - o) - sl * (i - cen)
+        kl = _FLIP
+        kh = -_FLIP - 1
+        for i in range(m):
+            kk = _order_key(ddk[i])
+            kl = min(kl, kk)
+            kh = max(kh, kk)
         ok = 0
         for i in range(m):
             ok += vc[i]
@@ -826,6 +840,10 @@ def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp,
             r += col[i] == col[i - 1]
         bad[j] = b
         nrep[j] = r
+        ddk[0] = _order_key(kl)
+        lo[j] = dd[0]
+        ddk[0] = _order_key(kh)
+        hi[j] = dd[0]
 
 
 @njit(cache=True, inline="always")
@@ -916,6 +934,7 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
     plo = np.empty(c)
     phi = np.empty(c)
     prep = np.empty(c, np.int64)
+    pdev = np.empty(max(sub, 1))  # its scratch: one column's deviations from the trend
     changes = 0
     a = 0
     while a < n:
@@ -931,7 +950,7 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
         for g in range(ng):
             slope[g] = (gprev[0, g] - gprev[1, g]) / sub  # NaN without two sub-blocks of consensus
         _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, pbad, psum, plo, phi,
-                       prep)
+                       prep, pdev)
         for j in range(c):
             sl = slope[grp[j]]
             sl = sl if sl == sl else 0.0
