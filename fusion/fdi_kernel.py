@@ -9,7 +9,9 @@ fusion/fdi.py.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 
 @njit(cache=True)
@@ -756,6 +758,22 @@ def subblock_sums(y, valid, offset, row0, rows, acc_n, acc, out_n, out):
 _FLIP = np.int64(0x7FFFFFFFFFFFFFFF)
 
 
+@intrinsic
+def _bits(typingctx, x):
+    """The bits of a float64 as an int64 (a bit cast, no conversion)."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+    return types.int64(types.float64), codegen
+
+
+@intrinsic
+def _from_bits(typingctx, b):
+    """The float64 of the bits b (int64): the inverse of :func:`_bits`."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+    return types.float64(types.int64), codegen
+
+
 @njit(cache=True, inline="always")
 def _order_key(b):
     """The bits b of a float64 (as int64) turned into an int64 of the same order for all non-NaN
@@ -764,22 +782,22 @@ def _order_key(b):
 
 
 @njit(cache=True)
-def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, bad, t1, lo, hi, nrep, dd):
+def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, bad, t1, lo, hi, nrep):
     """Over rows [a, e) of every column j: the samples not valid (``valid8``: uint8) or whose status
     (column ``keep[j]`` of ``status``) has ``stale_bit``, and as if all were valid the sum of yᵢ − oᵢ,
     the extremes of yᵢ − oᵢ less the axis' trend slope·(k − centre), and how many values repeat
-    their predecessor (``last[j]`` before row a); into ``bad``, ``t1``, ``lo``, ``hi``, ``nrep``
-    (``dd``: float64 scratch of e − a). Each column's rows are read through a 1-D view (a contiguous
-    slice of the Fortran-ordered block). The sums run down eight columns at once, each column's
+    their predecessor (``last[j]`` before row a); into ``bad``, ``t1``, ``lo``, ``hi``, ``nrep``.
+    Each column's rows are read through a 1-D view (a contiguous slice of the Fortran-ordered
+    block). The sums run down eight columns at once, each column's
     sum taken row after row (no reassociation: the bits depend on the sub-block's rows only, not
     on how the compiler vectorised a loop, which changed with whether the kernel was loaded from
     numba's cache); eight independent chains of additions keep the core busy where one chain
-    waits on each addition. The extremes are exact whatever the order: the deviations are taken
-    element by element (no sum), then their minimum and maximum as integers of the same order
-    (:func:`_order_key`), which vectorise without fastmath, where a floating-point
-    compare-and-select keeps the loop scalar. The status bytes are read per column only when
-    some byte of the sub-block's rows (contiguous in the C-ordered status) has ``stale_bit``. The
-    caller discards the sums and extremes of a column with an invalid sample (NaN or inf may be
+    waits on each addition. The extremes are exact whatever the order: each deviation is taken
+    on its own (no sum) and its bits turned into an integer of the same order
+    (:func:`_order_key`), whose minimum and maximum vectorise without fastmath (a floating-point
+    compare-and-select keeps the loop scalar); the valid samples and the repeats are counted in
+    the same loop. The status bytes are read per column only when some byte of the sub-block's
+    rows (contiguous in the C-ordered status) has ``stale_bit``. The caller discards the sums and extremes of a column with an invalid sample (NaN or inf may be
     among them) and recounts any repeats row by row (a NaN ``last`` may be counted as one)."""
     c = y.shape[1]
     m = e - a
@@ -812,38 +830,32 @@ def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp,
         t1[j7], t1[j6], t1[j5], t1[j4] = s7, s6, s5, s4
         t1[j3], t1[j2], t1[j1], t1[j] = s3, s2, s1, s0
         j += w
-    ddk = dd.view(np.int64)
     for j in range(c):
         col = y[a:e, j]
         vc = valid8[a:e, j]
         o = offset[j]
         sl = slope[grp[j]]
         sl = sl if sl == sl else 0.0
-        for i in range(m):
-            dd[i] = (col[i] - o) - sl * (i - cen)
-        kl = _FLIP
-        kh = -_FLIP - 1
-        for i in range(m):
-            kk = _order_key(ddk[i])
+        # one loop down the column: the extremes' keys, the valid samples, the repeats
+        kl = _order_key(_bits((col[0] - o) - sl * (0 - cen)))
+        kh = kl
+        ok = np.int64(vc[0])
+        r = 1 if col[0] == last[j] else 0
+        for i in range(1, m):
+            kk = _order_key(_bits((col[i] - o) - sl * (i - cen)))
             kl = min(kl, kk)
             kh = max(kh, kk)
-        ok = 0
-        for i in range(m):
             ok += vc[i]
+            r += col[i] == col[i - 1]
         b = m - ok
         if stale != 0:
             kj = keep[j]
             for k in range(a, e):
                 b += (status[k, kj] & stale_bit) != 0
-        r = 1 if col[0] == last[j] else 0
-        for i in range(1, m):
-            r += col[i] == col[i - 1]
         bad[j] = b
         nrep[j] = r
-        ddk[0] = _order_key(kl)
-        lo[j] = dd[0]
-        ddk[0] = _order_key(kh)
-        hi[j] = dd[0]
+        lo[j] = _from_bits(_order_key(kl))
+        hi[j] = _from_bits(_order_key(kh))
 
 
 @njit(cache=True, inline="always")
@@ -934,7 +946,6 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
     plo = np.empty(c)
     phi = np.empty(c)
     prep = np.empty(c, np.int64)
-    pdev = np.empty(max(sub, 1))  # its scratch: one column's deviations from the trend
     changes = 0
     a = 0
     while a < n:
@@ -950,7 +961,7 @@ def fdi_run_subblocks(y, valid, valid8, status, keep, stale_bit, gidx, gstart, i
         for g in range(ng):
             slope[g] = (gprev[0, g] - gprev[1, g]) / sub  # NaN without two sub-blocks of consensus
         _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp, last, pbad, psum, plo, phi,
-                       prep, pdev)
+                       prep)
         for j in range(c):
             sl = slope[grp[j]]
             sl = sl if sl == sl else 0.0
