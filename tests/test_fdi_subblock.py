@@ -97,3 +97,44 @@ def test_subblock_rows_is_the_largest_power_of_two_within_5_ms():
     for fs in (50.0, 333.0, 8000.0, 26_667.0):
         s = subblock_rows(fs)
         assert s & (s - 1) == 0 and (s == 1 or s / fs <= 0.005 < 2 * s / fs)
+
+
+def test_the_monitors_pass_matches_plain_python_row_by_row():
+    """fusion.fdi_kernel._subblock_pass on 13 columns (its last group of columns narrower than the
+    eight it runs at once) and sub-blocks of several lengths: each column's sum taken row after row
+    (the same bits), the exact extremes of the deviations from the axis' trend (NaN slope: none),
+    the invalid or STALE samples and the repeats, against plain Python over the same rows."""
+    from fusion.fdi_kernel import _subblock_pass
+
+    rng = np.random.default_rng(5)
+    n, c = 300, 13
+    y = np.asfortranarray(np.round(rng.normal(0.0, 1.0, (n, c)), 1))  # coarse: ties and repeats
+    y[10:40, 3] = 0.0
+    y[12:18, 3] = -0.0
+    y[:, 6] = -np.abs(y[:, 6])  # a column all negative
+    valid = np.asfortranarray(rng.random((n, c)) > 0.02)
+    keep = np.arange(1, c + 1, dtype=np.int64)
+    status = np.zeros((n, c + 2), np.uint8)
+    status[150, keep[4]] = 8
+    status[151, 0] = 8  # a column not monitored: never counted
+    offset = rng.normal(0.0, 0.1, c)
+    slope = np.array([0.003, np.nan])
+    grp = (np.arange(c) % 2).astype(np.int64)
+    out = [np.empty(c, np.int64), np.empty(c), np.empty(c), np.empty(c), np.empty(c, np.int64)]
+    for a, e in ((0, 100), (100, 164), (164, 300)):
+        last = y[a - 1].copy() if a else np.full(c, np.nan)
+        _subblock_pass(y, valid.view(np.uint8), status, keep, 8, a, e, offset, slope, grp, last, *out)
+        bad, t1, lo, hi, nrep = out
+        m = e - a
+        cen = 0.5 * (m - 1)
+        for j in range(c):
+            sl = 0.0 if np.isnan(slope[grp[j]]) else float(slope[grp[j]])
+            col = [float(v) for v in y[a:e, j]]
+            s = 0.0
+            for v in col:
+                s += v - float(offset[j])
+            dev = [(v - float(offset[j])) - sl * (i - cen) for i, v in enumerate(col)]
+            stale = sum(int(status[k, keep[j]] & 8 != 0) for k in range(a, e))
+            reps = sum(col[i] == col[i - 1] for i in range(1, m)) + int(col[0] == last[j])
+            assert t1[j] == s and lo[j] == min(dev) and hi[j] == max(dev), (a, j)
+            assert bad[j] == m - int(valid[a:e, j].sum()) + stale and nrep[j] == reps, (a, j)
