@@ -447,25 +447,45 @@ def _detrend(z):
     return out
 
 
-@numba.njit(cache=True)
-def _mean_rows(a, idx):
-    out = a[idx[0]].copy()
-    for r in range(1, idx.size):
-        row = a[idx[r]]
-        for j in range(out.size):
-            out[j] += row[j]
-    return out / idx.size
+@numba.njit(cache=True, nogil=True)
+def _mean_row_sets(a, idx, starts, out):
+    """out[s] = the mean of the rows idx[starts[s]:starts[s + 1]] of ``a``, summed in their
+    given order (the GIL is released: the report's threads run it side by side)."""
+    for s in range(starts.shape[0] - 1):
+        o = out[s]
+        first = a[idx[starts[s]]]
+        for j in range(o.shape[0]):
+            o[j] = first[j]
+        for r in range(starts[s] + 1, starts[s + 1]):
+            row = a[idx[r]]
+            for j in range(o.shape[0]):
+                o[j] += row[j]
+        k = starts[s + 1] - starts[s]
+        for j in range(o.shape[0]):
+            o[j] /= k
+
+
+def mean_row_sets(a: np.ndarray, idx: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """float64[sets, columns]: row s is the mean of the rows ``idx[starts[s]:starts[s + 1]]``
+    of the 2-D float64 array ``a`` (every set non-empty), with the bits of
+    ``a[rows].mean(axis=0)`` (numpy sums such a column in row order, as this does), without
+    copying the rows out first. Of a report's piece (``a``: the channels' errors, one row
+    per channel) these are its subsets' averages, and so are the bits of numpy's
+    ``err[:, rows].mean(axis=1)``, whose gathered columns numpy lays out column by column."""
+    starts = np.asarray(starts, np.int64)
+    out = np.empty((starts.size - 1, a.shape[1]))
+    _mean_row_sets(np.ascontiguousarray(a, np.float64), np.asarray(idx, np.int64), starts, out)
+    return out
 
 
 def mean_rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """The mean of rows ``idx`` of the 2-D float64 array ``a``: the bits of
-    ``a[idx].mean(axis=0)`` (numpy sums such a column in row order, as this does), without
-    copying the rows out first. A subset average's block sums are the mean of its
-    channels' (fusion.report)."""
+    ``a[idx].mean(axis=0)`` (see :func:`mean_row_sets`). A subset average's block sums
+    are the mean of its channels' (fusion.report)."""
     idx = np.asarray(idx, np.int64)
     if idx.size == 0 or a.ndim != 2:
         return a[idx].mean(axis=0)
-    return _mean_rows(np.ascontiguousarray(a, np.float64), idx)
+    return mean_row_sets(a, idx, np.array([0, idx.size]))[0]
 
 
 def identify_noise(z: np.ndarray, dmax: int = _ID_DMAX) -> int:

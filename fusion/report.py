@@ -141,6 +141,19 @@ class ReportPart:
         return cls(tuple(range(n_channels)), True, True, tuple(range(n_subsets)))
 
 
+@dataclass(frozen=True)
+class _Piece:
+    """Rows of one axis prepared once for every builder of it (ReportBuilder.piece)."""
+
+    t_first: int               # the first row's time of the whole stream
+    uncovered: int             # rows past the settling window the reference does not cover
+    t_ns: np.ndarray           # the rows kept
+    err: np.ndarray            # float64[rows, channels]: their error against the reference
+    err_t: np.ndarray          # the same, C-contiguous [channels, rows]
+    fused_err: np.ndarray | None  # the fused output's error at its finite rows, and their times
+    fused_t: np.ndarray | None
+
+
 class ReportBuilder:
     """Accumulates the statistics of one array's report (or of one :class:`ReportPart`
     of it), block by block.
@@ -181,6 +194,10 @@ class ReportBuilder:
         # channels' block sums: the subsets keep none of their own.
         self.subsets = {j: _Series(f"k{k}:{','.join(map(str, idx))}", "subset", acc(sub_m, False))
                         for j, (k, idx) in enumerate(self.plan) if j in set(self.part.subsets)}
+        # their channels, one set after another (fusion.allan.mean_row_sets)
+        chosen = [self.plan[j][1] for j in self.subsets]
+        self._subset_rows = (np.concatenate(chosen) if chosen else np.empty(0, np.int64),
+                             np.cumsum([0] + [len(i) for i in chosen]))
         # the time-series plot: the first eight channels, the average and the fused output
         for i, s in self.chan.items():
             if i < 8:
@@ -195,48 +212,71 @@ class ReportBuilder:
 
     def update(self, values: np.ndarray, t_ns: np.ndarray, reference: np.ndarray | None = None,
                fused: np.ndarray | None = None) -> None:
+        self.add_piece(self.piece(values, t_ns, reference, fused))
+
+    def piece(self, values: np.ndarray, t_ns: np.ndarray, reference: np.ndarray | None = None,
+              fused: np.ndarray | None = None) -> "_Piece | None":
+        """The next rows as every builder of this axis takes them (:meth:`add_piece`),
+        prepared once for all of them: checked, the settling window and the rows the
+        reference does not cover left out, the error against the reference, and each
+        channel's errors as one contiguous row. Every builder of an axis has seen the same
+        rows, so any of them prepares the piece for all (the parallel report's shares)."""
         if values.shape[0] == 0:
-            return
+            return None
         if not np.all(np.isfinite(values)):
             bad = np.argwhere(~np.isfinite(values))[0]
             raise BadInput(f"array {self.array!r}: NaN or infinite sample at row {self.rows + int(bad[0])}, "
                            f"channel {self.channels[int(bad[1])]}")
-        if self.t_first is None:
-            self.t_first = int(t_ns[0])
+        t_first = int(t_ns[0]) if self.t_first is None else self.t_first
         # The settling window is left out of every statistic, and so are rows the
         # reference does not cover (counted in ``rows_without_reference``).
-        keep = t_ns >= self.t_first + self.settle_ns
+        keep = t_ns >= t_first + self.settle_ns
+        uncovered = 0
         if reference is not None:
             covered = np.isfinite(reference)
-            self.rows_without_reference += int((keep & ~covered).sum())
+            uncovered = int((keep & ~covered).sum())
             keep &= covered
         if not keep.all():
             values, t_ns = values[keep], t_ns[keep]
             reference = None if reference is None else reference[keep]
             fused = None if fused is None else fused[keep]
-            if values.shape[0] == 0:
-                return
-        ref = reference if reference is not None else 0.0
-        err = values - (ref[:, None] if reference is not None else 0.0)
-        for i, s in self.chan.items():
-            e = np.ascontiguousarray(err[:, i])
-            s.add(e)
-            if s.trace is not None:
-                s.trace.add(t_ns, e)
-        if self.average is not None:
-            e = err.mean(axis=1)
-            self.average.add(e)
-            self.average.trace.add(t_ns, e)
-        for j, s in self.subsets.items():
-            s.add(err[:, self.plan[j][1]].mean(axis=1))
-        if self.fused is not None and fused is not None:
+        # without a reference the error is the value itself (v − 0 has the bits of v)
+        err = values - reference[:, None] if reference is not None else values
+        f_err = f_t = None
+        if fused is not None:
             # The fused series starts when the filter gives estimates (NaN before).
             ok = np.isfinite(fused)
-            f_err = (fused - ref)[ok]
-            self.fused.add(f_err)
-            self.fused.trace.add(t_ns[ok], f_err)
-        self.rows += values.shape[0]
-        self.t_last = int(t_ns[-1])
+            f_err = (fused - (reference if reference is not None else 0.0))[ok]
+            f_t = t_ns[ok]
+        return _Piece(t_first, uncovered, t_ns, err, np.ascontiguousarray(err.T), f_err, f_t)
+
+    def add_piece(self, p: "_Piece | None") -> None:
+        """Accumulate a piece from :meth:`piece` (of this builder or another of its axis)."""
+        if p is None:
+            return
+        self.t_first = p.t_first
+        self.rows_without_reference += p.uncovered
+        if p.t_ns.shape[0] == 0:
+            return
+        for i, s in self.chan.items():
+            e = p.err_t[i]
+            s.add(e)
+            if s.trace is not None:
+                s.trace.add(p.t_ns, e)
+        if self.average is not None:
+            e = p.err.mean(axis=1)
+            self.average.add(e)
+            self.average.trace.add(p.t_ns, e)
+        if self.subsets:
+            from fusion.allan import mean_row_sets
+
+            for s, e in zip(self.subsets.values(), mean_row_sets(p.err_t, *self._subset_rows)):
+                s.add(e)
+        if self.fused is not None and p.fused_err is not None:
+            self.fused.add(p.fused_err)
+            self.fused.trace.add(p.fused_t, p.fused_err)
+        self.rows += p.t_ns.shape[0]
+        self.t_last = int(p.t_ns[-1])
 
     def part_result(self) -> dict:
         """What this part contributes to the report (picklable, small): its series as
@@ -953,6 +993,8 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
     groups = [axis_builders(**meta, parts=p) for p in (shares if shares is not None else [None])]
     active = [{axis: ib for axis, ib in g.items() if p is None or axis in p}
               for g, p in zip(groups, shares if shares is not None else [None])]
+    # a builder of no series per axis prepares each piece once for every share (ReportBuilder.piece)
+    prep = axis_builders(**meta, parts={})
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
     pieces = _rechunk(stream, max(1024, min(CHUNK_ROWS, CHUNK_CELLS // max(1, len(channels)))))
     pool = None
@@ -965,12 +1007,13 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
         for block, truth, fused in pieces:
             v = block.values * k
             feed = {}
-            for axis, (idx, _b) in groups[0].items():
+            for axis, (idx, b) in prep.items():
                 ref = None
                 if has_reference and truth is not None:
                     ref = truth[:, "xyz".index(axis)] if axis in "xyz" else truth[:, 2]
                 f = fused[:, fused_axes.index(axis)] if fused is not None and axis in fused_axes else None
-                feed[axis] = (v[:, idx], block.t_ns, ref, f)
+                feed[axis] = b.piece(v[:, idx], block.t_ns, ref, f)
+                b.add_piece(feed[axis])
             if pool is None:
                 for g in active:
                     _update_group(g, feed)
@@ -1003,9 +1046,9 @@ def _group_result(group: dict) -> dict:
 
 def _update_group(group: dict, feed: dict) -> None:
     """One piece into a share's builders ({axis: (columns, builder)}); ``feed``
-    {axis: (values, t_ns, reference, fused)}, read only."""
+    {axis: the piece prepared by ReportBuilder.piece}, read only."""
     for axis, (_idx, b) in group.items():
-        b.update(*feed[axis])
+        b.add_piece(feed[axis])
 
 
 def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str = "slope", tasks=None,

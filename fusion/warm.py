@@ -52,4 +52,4 @@ def warm(methods=None, *, allan: bool = True, fdi: bool = True) -> None:
         s = StreamingAllan(100.0)
         s.update(y)
         s.result()
-        mean_rows(np.ones((2, 4)), np.array([1, 0]))   # the report's subset block sums
+        mean_rows(np.ones((2, 4)), np.array([1, 0]))   # the report's subset averages and block sums

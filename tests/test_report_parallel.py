@@ -345,3 +345,26 @@ def test_mean_rows_has_the_bits_of_numpy_mean_of_the_rows():
     b = np.array([[1e16], [1.0], [-1e16], [1.0]])
     assert mean_rows(b, np.arange(4))[0] == b.mean(axis=0)[0] == 0.25
     assert mean_rows(b, np.array([0, 2, 1, 3]))[0] == 0.5
+
+
+def test_subset_averages_of_a_piece_have_the_bits_of_numpy_column_means():
+    """A report piece's subset averages (fusion.allan.mean_row_sets over the channels'
+    rows, all subsets in one call) have the bits of numpy's ``err[:, idx].mean(axis=1)``
+    on the [rows, channels] errors: numpy lays the gathered columns out one after
+    another and sums them in the subset's order, not pairwise."""
+    from fusion.allan import mean_row_sets
+
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        n = int(rng.integers(1, 3000))
+        err = rng.normal(size=(n, 64)) * 10.0 ** rng.integers(-8, 8, size=(1, 64))
+        sets = [np.sort(rng.choice(64, size=int(rng.integers(1, 65)), replace=False)) for _ in range(30)]
+        got = mean_row_sets(np.ascontiguousarray(err.T), np.concatenate(sets),
+                            np.cumsum([0] + [len(s) for s in sets]))
+        for row, idx in zip(got, sets):
+            assert row.tobytes() == err[:, idx].mean(axis=1).tobytes()
+    # the order of the sum shows: 1e16 + 1 − 1e16 + 1 is 1 in this order, 2 in another
+    err = np.array([[1e16, 1.0, -1e16, 1.0]])
+    for idx, mean in ((np.arange(4), 0.25), (np.array([0, 2, 1, 3]), 0.5)):
+        assert mean_row_sets(np.ascontiguousarray(err.T), idx, np.array([0, 4]))[0, 0] == \
+            err[:, idx].mean(axis=1)[0] == mean
