@@ -24,6 +24,9 @@ def save(fig, path, dpi: int = 100) -> str:
     from hil.paths import writing
 
     fig.tight_layout()
+    # the layout is fixed now: without this, the placeholder engine tight_layout leaves
+    # makes savefig render the whole figure once more before the real rendering
+    fig.set_layout_engine(None)
     try:
         with writing(path):
             fig.savefig(path, dpi=dpi)
