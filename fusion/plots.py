@@ -19,6 +19,12 @@ def pyplot():
     return plt
 
 
+#: Vertices per piece Agg renders a long line in: a decimated min/max trace of 4000 points
+#: (the report's time series) renders about 2.5x faster in pieces of 500, the pieces'
+#: joins invisible at the plots' scale (a few hundred pixels of a 1100 x 350 figure differ)
+AGG_PATH_CHUNK = 500
+
+
 def save(fig, path, dpi: int = 100) -> str:
     """Lay out, write and close a figure; returns the path."""
     from hil.paths import writing
@@ -28,7 +34,7 @@ def save(fig, path, dpi: int = 100) -> str:
     # makes savefig render the whole figure once more before the real rendering
     fig.set_layout_engine(None)
     try:
-        with writing(path):
+        with writing(path), pyplot().rc_context({"agg.path.chunksize": AGG_PATH_CHUNK}):
             fig.savefig(path, dpi=dpi)
     finally:
         pyplot().close(fig)
