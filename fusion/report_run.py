@@ -92,7 +92,7 @@ def _report(run, out_dir, spec, spec_path, info, array, a, fused_method, fused_a
 
             source = LogSource(str(Path(run).resolve()), array, tuple(topics or ()), stamp, as_array, info["truth"] is not None)
             rep = parallel_report(source, settings, tasks, log_path=run, method=coeff_method, progress=progress,
-                                  drawn=drawn, threads=tasks.workers if tasks.local else None)
+                                  drawn=drawn)
         else:
             rep = build_report(aligned(r, array, truth=info["truth"] is not None, method=fused_method),
                                progress=progress, **settings)

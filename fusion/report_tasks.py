@@ -77,10 +77,11 @@ def plan_tasks(columns: dict, plans: dict, fused_axes, tasks: int) -> list[dict]
     return [p for p in out if p]
 
 
-def run_task(source: LogSource, settings: dict, parts: dict) -> dict:
+def run_task(source: LogSource, settings: dict, parts: dict, progress: bool | None = False) -> dict:
     """One task: {axis: part result} of ``parts`` from the log (``settings``: the
-    keyword arguments of fusion.report.build_report but the stream)."""
-    return run_shares(source, settings, [parts])[0]
+    keyword arguments of fusion.report.build_report but the stream; ``progress``: its
+    progress line on stderr)."""
+    return run_shares(source, settings, [parts], progress=progress)[0]
 
 
 def run_shares(source: LogSource, settings: dict, shares: list, threads: int = 1,
@@ -118,8 +119,10 @@ def parallel_report(source: LogSource, settings: dict, tasks, *, log_path: str, 
     gets the futures of the plots drawn from the series alone, started on the workers
     before the subsets are fitted here (fusion.report.start_plots; for write_report).
     ``threads``: the stream read once in this process and its shares updated on that
-    many threads (a local pool: nothing decoded twice or copied between processes);
-    the pool's processes then draw the plots. Default: the tasks run on ``tasks``."""
+    many threads (nothing decoded twice), the pool's processes then drawing the
+    plots. Default, and what ``hil report --workers`` does: the tasks run on ``tasks``,
+    each reading the log; on a local pool the first runs in this process and shows
+    the progress line (docs/allan.md, "Two cores and Dask")."""
     from hil.progress import Progress
 
     from fusion.report import assemble_report, axis_builders, start_plots
@@ -136,6 +139,9 @@ def parallel_report(source: LogSource, settings: dict, tasks, *, log_path: str, 
         # the pool's processes are forked after the threads have ended (start_plots):
         # forked before, every page this process then wrote was copied on write
         results = run_shares(source, settings, plan, threads, progress=progress)
+    elif tasks.local:   # the first task runs here (fusion.cluster): its progress line is the report's
+        jobs = [(source, settings, parts, progress if i == 0 else False) for i, parts in enumerate(plan)]
+        results = tasks.map(_call, jobs)
     else:
         bar = Progress(len(plan), f"report {source.array}", " tasks", enabled=progress)
         try:
