@@ -797,8 +797,9 @@ def _subblock_pass(y, valid8, status, keep, stale_bit, a, e, offset, slope, grp,
     (:func:`_order_key`), whose minimum and maximum vectorise without fastmath (a floating-point
     compare-and-select keeps the loop scalar); the valid samples and the repeats are counted in
     the same loop. The status bytes are read per column only when some byte of the sub-block's
-    rows (contiguous in the C-ordered status) has ``stale_bit``. The caller discards the sums and extremes of a column with an invalid sample (NaN or inf may be
-    among them) and recounts any repeats row by row (a NaN ``last`` may be counted as one)."""
+    rows (contiguous in the C-ordered status) has ``stale_bit``. The caller discards the sums
+    and extremes of a column with an invalid sample (NaN or inf may be among them) and recounts
+    any repeats row by row (a NaN ``last`` may be counted as one)."""
     c = y.shape[1]
     m = e - a
     cen = 0.5 * (m - 1)
