@@ -209,7 +209,7 @@ def fuse(run, method, out, arrays, mask, ekf_output, plot_dir, as_json, topics, 
 @click.option("--method", "coeff_method", type=click.Choice(["fit", "slope"]), default="slope", show_default=True,
               help="How coefficients are read from the Allan curve: slope = regions the curve shows (IEEE 952), fit = five-term cross-check.")
 @click.option("--draws", type=click.IntRange(1, 10_000), default=3, show_default=True, help="Random subsets per k for the improvement.")
-@_workers_options("Workers: W processes (this one and W - 1 others), each reading the log for a share of the series; the plots drawn on the others while the fits run here (default 1; the same numbers for any, docs/allan.md).")
+@_workers_options("Workers: W processes (this one, reading the log once and feeding its pieces to W - 1 others), each accumulating a share of the series; the fits shared, the plots drawn on the others (default 1; the same numbers for any, docs/allan.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print report.json to stdout.")
 @_accel_options
 @_topic_option

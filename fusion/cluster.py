@@ -128,6 +128,24 @@ class _PoolMap:
         """A future of ``fn(job)`` on the pool."""
         return self.pool.submit(fn, job)
 
+    def shared(self, fn, jobs, then=None) -> list:
+        """[fn(job) for job in jobs], shared out as each side comes free: the pool takes
+        the jobs from the front, this process from the back those the pool has not
+        begun, so that neither waits while the other has work of uneven cost;
+        ``then()`` is called once the jobs are queued (work for the pool behind them)."""
+        jobs = list(jobs)
+        futures = [self.pool.submit(fn, job) for job in jobs]
+        if then is not None:
+            then()
+        out: list = [None] * len(jobs)
+        first = len(jobs)   # jobs[first:] ran here
+        while first and futures[first - 1].cancel():
+            first -= 1
+            out[first] = fn(jobs[first])
+        for i in range(first):   # the pool takes jobs in order: all before one it began are its own
+            out[i] = futures[i].result()
+        return out
+
 
 class _DaskMap:
     serial = False

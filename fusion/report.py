@@ -358,15 +358,17 @@ def assemble_parts(builder: ReportBuilder, parts: list[dict], *, method: str = "
     }
 
 
-def part_improvement(builder: ReportBuilder, parts: list[dict], tasks=None, slots: int | None = None) -> dict:
+def part_improvement(builder: ReportBuilder, parts: list[dict], tasks=None, slots: int | None = None,
+                     then=None) -> dict:
     """One axis's improvement table from its parts' subsets and channels' block sums
-    (the fits spread over ``slots`` of ``tasks``' workers, default all of them)."""
+    (the fits spread over ``slots`` of ``tasks``' workers, default all of them;
+    ``then``: see :func:`_improvement`)."""
     sums, subsets = {}, {}
     for p in parts:
         sums.update(p["block_sums"])
         subsets.update(p["subsets"])
     return _improvement(builder.plan, [subsets[j] for j in sorted(subsets)], sorted(subsets), sums,
-                        builder.has_reference, tasks, slots)
+                        builder.has_reference, tasks, slots, then)
 
 
 def stack_block_sums(sums: dict) -> dict:
@@ -395,12 +397,35 @@ def _subset_alphas(idx: np.ndarray, s: _Series, stacked: dict) -> np.ndarray:
     return carry_alphas(ident)
 
 
+#: Groups the subsets' fits are cut into when a local pool and this process share
+#: them (cluster._PoolMap.shared): about 40 ms of work each on 64 channels.
+FIT_GROUPS = 32
+#: Block sums stacked by stack_block_sums, by the file a shared fit reads them from:
+#: this process's own, and the last one a pool process read.
+_SUMS_BY_FILE: dict = {}
+
+
+def _stacked_sums(sums):
+    """``sums``, or the block sums in the file it names (read once per process)."""
+    if not isinstance(sums, str):
+        return sums
+    if sums not in _SUMS_BY_FILE:
+        import pickle
+
+        with open(sums, "rb") as f:
+            got = pickle.load(f)
+        _SUMS_BY_FILE.clear()
+        _SUMS_BY_FILE[sums] = got
+    return _SUMS_BY_FILE[sums]
+
+
 def _subset_rows(job) -> list:
     """(k, MSE, ARW) of subsets: job = ([(k, channel indices, accumulator)], the channels'
-    block sums stacked by :func:`stack_block_sums`, has_reference)."""
+    block sums stacked by :func:`stack_block_sums` or the file holding them, has_reference)."""
     from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
     subsets, sums, has_reference = job
+    sums = _stacked_sums(sums)
     rows = []
     for k, idx, s in subsets:
         mse = s.sq_sum / s.count
@@ -415,19 +440,50 @@ def _subset_rows(job) -> list:
     return rows
 
 
-def _improvement(plan, subsets, order, sums, has_reference, tasks=None, slots: int | None = None) -> dict:
+def _shared_rows(jobs: list, sums: dict, has_reference: bool, tasks, then) -> list:
+    """The rows of ``jobs`` from FIT_GROUPS groups shared by ``tasks``' local pool and
+    this process (its ``shared``); the block sums reach the pool once, in a file."""
+    import os
+    import pickle
+    import tempfile
+
+    g = max(1, min(FIT_GROUPS, len(jobs)))
+    with tempfile.TemporaryDirectory(prefix="gyrobench-fits-") as d:
+        path = os.path.join(d, "block-sums.pickle")
+        with open(path, "wb") as f:
+            pickle.dump(sums, f, protocol=pickle.HIGHEST_PROTOCOL)
+        _SUMS_BY_FILE[path] = sums
+        try:
+            parts = tasks.shared(_subset_rows, [(jobs[i::g], path, has_reference) for i in range(g)], then=then)
+        finally:
+            _SUMS_BY_FILE.pop(path, None)
+    rows: list = [None] * len(jobs)
+    for i, part in enumerate(parts):
+        rows[i::g] = part
+    return rows
+
+
+def _improvement(plan, subsets, order, sums, has_reference, tasks=None, slots: int | None = None,
+                 then=None) -> dict:
     """The improvement table from the subsets' accumulators (``order``: their indices
     into ``plan``) and the channels' block sums; ``tasks``: a fusion.cluster task map
     the subsets' noise identification and fits are spread over, ``slots`` of its
-    workers (default all; in order: the same rows for any)."""
+    workers (default all; in order: the same rows for any); ``then``: work to queue
+    behind the fits, when ``tasks`` is a local pool the fits are shared with (its
+    ``shared``)."""
     jobs = [(plan[j][0], plan[j][1], s) for j, s in zip(order, subsets) if s.count]
     sums = stack_block_sums(sums)   # one array per τ: stacked once, pickled as one buffer
-    w = 1 if tasks is None else max(1, tasks.workers if slots is None else slots)
-    # dealt out in turn (the cost grows with k), put back in order
-    groups = [(jobs[g::w], sums, has_reference) for g in range(w)]
-    rows: list = [None] * len(jobs)
-    for g, part in enumerate(map(_subset_rows, groups) if w == 1 else tasks.map(_subset_rows, groups)):
-        rows[g::w] = part
+    if then is not None and hasattr(tasks, "shared"):
+        rows = _shared_rows(jobs, sums, has_reference, tasks, then)
+    else:
+        if then is not None:
+            then()
+        w = 1 if tasks is None else max(1, tasks.workers if slots is None else slots)
+        # dealt out in turn (the cost grows with k), put back in order
+        groups = [(jobs[g::w], sums, has_reference) for g in range(w)]
+        rows = [None] * len(jobs)
+        for g, part in enumerate(map(_subset_rows, groups) if w == 1 else tasks.map(_subset_rows, groups)):
+            rows[g::w] = part
     ks_a, mse_a, arw_a = (np.array([r[i] for r in rows]) for i in range(3))
     table = []
     for k in sorted({r[0] for r in rows}):
@@ -975,13 +1031,15 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
                  rate: float, total_rows: int, units: str, scale_factor: float | None = None,
                  has_reference: bool = False, settle_ns: int = 0, fused_method: str | None = None,
                  fused_axes=None, draws: int = 3, seed: int = 0, method: str = "slope",
-                 progress: bool | None = None):
+                 progress: bool | None = None, sink=None):
     """The parts ``shares`` (a list of {axis: ReportPart}) of one report, accumulated
     from one pass over ``stream`` (as :func:`build_report`): [{axis: part result}], one
     per share. With ``threads`` > 1 the shares' builders are updated side by side on
     that many threads (their kernels release the GIL) while the next piece is read
     and decoded here; every builder still sees the same pieces in the same order, so
-    the bits do not depend on ``threads``. ``shares`` None: the whole report."""
+    the bits do not depend on ``threads``. ``shares`` None: the whole report.
+    ``sink(feed)``: called with every piece as the builders take it ({axis: piece},
+    for :func:`fed_shares` in other processes), and with None after the last."""
     from hil.progress import Progress
 
     if units == "z" and not scale_factor:
@@ -990,9 +1048,7 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
     fused_axes = list(fused_axes or [])
     meta = dict(array=array, channels=channels, rate=rate, total_rows=total_rows, has_reference=has_reference,
                 settle_ns=settle_ns, fused_method=fused_method, fused_axes=fused_axes, draws=draws, seed=seed)
-    groups = [axis_builders(**meta, parts=p) for p in (shares if shares is not None else [None])]
-    active = [{axis: ib for axis, ib in g.items() if p is None or axis in p}
-              for g, p in zip(groups, shares if shares is not None else [None])]
+    groups, active = _share_builders(shares, meta)
     # a builder of no series per axis prepares each piece once for every share (ReportBuilder.piece)
     prep = axis_builders(**meta, parts={})
     bar = Progress(total_rows, f"report {array}", " samples", enabled=progress)
@@ -1014,6 +1070,8 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
                 f = fused[:, fused_axes.index(axis)] if fused is not None and axis in fused_axes else None
                 feed[axis] = b.piece(v[:, idx], block.t_ns, ref, f)
                 b.add_piece(feed[axis])
+            if sink is not None:
+                sink(feed)
             if pool is None:
                 for g in active:
                     _update_group(g, feed)
@@ -1022,6 +1080,8 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
                     fut.result()
                 pending = [pool.submit(_update_group, g, feed) for g in active]
             bar.update(block.n)
+        if sink is not None:
+            sink(None)
         for fut in pending:
             fut.result()
         bar.close()
@@ -1034,9 +1094,41 @@ def build_shares(stream, shares: list | None, *, threads: int = 1, log_path: str
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
         pieces.close()  # on an error too: the log's reader is released before the log is closed
-        for g in groups:
-            for _idx, b in g.values():
-                b.close()
+        _close_groups(groups)
+
+
+def fed_shares(feeds, shares: list, *, array: str, channels, rate: float, total_rows: int,
+               has_reference: bool = False, settle_ns: int = 0, fused_method: str | None = None,
+               fused_axes=None, draws: int = 3, seed: int = 0) -> list:
+    """The parts ``shares`` from pieces another :func:`build_shares` prepared and handed
+    to its ``sink`` (``feeds``: those {axis: piece} in order): [{axis: part result}],
+    the same bits as from reading the stream here."""
+    meta = dict(array=array, channels=channels, rate=rate, total_rows=total_rows, has_reference=has_reference,
+                settle_ns=settle_ns, fused_method=fused_method, fused_axes=list(fused_axes or []), draws=draws,
+                seed=seed)
+    groups, active = _share_builders(shares, meta)
+    try:
+        for feed in feeds:
+            for g in active:
+                _update_group(g, feed)
+        return [_group_result(g) for g in active]
+    finally:
+        _close_groups(groups)
+
+
+def _share_builders(shares: list | None, meta: dict) -> tuple[list, list]:
+    """Each share's {axis: (columns, builder)} (``shares`` None: the whole report), and
+    the same restricted to the axes the share names."""
+    groups = [axis_builders(**meta, parts=p) for p in (shares if shares is not None else [None])]
+    active = [{axis: ib for axis, ib in g.items() if p is None or axis in p}
+              for g, p in zip(groups, shares if shares is not None else [None])]
+    return groups, active
+
+
+def _close_groups(groups: list) -> None:
+    for g in groups:
+        for _idx, b in g.values():
+            b.close()
 
 
 def _group_result(group: dict) -> dict:
@@ -1056,7 +1148,8 @@ def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str =
     """The report from :func:`axis_builders`' builders and {axis: [part results]}.
     ``before_fits(report)``: called with the report before its improvement tables are
     filled in (they are None until then), e.g. to start drawing the plots that need
-    none; it returns how many of ``tasks``' workers it keeps busy (the fits take the rest)."""
+    none; it returns how many of ``tasks``' workers it keeps busy (the fits take the
+    rest), and work to queue behind the first fits (or None; :func:`_improvement`)."""
     results = []
     for axis, (_idx, b) in builders.items():
         r = assemble_parts(b, parts[axis], method=method, tasks=tasks, fits=before_fits is None)
@@ -1064,8 +1157,9 @@ def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str =
         results.append(r)
     report = merge(results, log_path)
     if before_fits is not None:
-        busy = before_fits(report)
+        busy, then = before_fits(report)
         slots = None if tasks is None else max(1, tasks.workers - int(busy or 0))
         for axis, (_idx, b) in builders.items():
-            report["improvement"][axis] = part_improvement(b, parts[axis], tasks, slots)
+            report["improvement"][axis] = part_improvement(b, parts[axis], tasks, slots, then)
+            then = None
     return report
