@@ -359,16 +359,16 @@ def assemble_parts(builder: ReportBuilder, parts: list[dict], *, method: str = "
 
 
 def part_improvement(builder: ReportBuilder, parts: list[dict], tasks=None, slots: int | None = None,
-                     then=None) -> dict:
+                     then=None, shared: bool = False) -> dict:
     """One axis's improvement table from its parts' subsets and channels' block sums
     (the fits spread over ``slots`` of ``tasks``' workers, default all of them;
-    ``then``: see :func:`_improvement`)."""
+    ``then``, ``shared``: see :func:`_improvement`)."""
     sums, subsets = {}, {}
     for p in parts:
         sums.update(p["block_sums"])
         subsets.update(p["subsets"])
     return _improvement(builder.plan, [subsets[j] for j in sorted(subsets)], sorted(subsets), sums,
-                        builder.has_reference, tasks, slots, then)
+                        builder.has_reference, tasks, slots, then, shared)
 
 
 def stack_block_sums(sums: dict) -> dict:
@@ -464,16 +464,16 @@ def _shared_rows(jobs: list, sums: dict, has_reference: bool, tasks, then) -> li
 
 
 def _improvement(plan, subsets, order, sums, has_reference, tasks=None, slots: int | None = None,
-                 then=None) -> dict:
+                 then=None, shared: bool = False) -> dict:
     """The improvement table from the subsets' accumulators (``order``: their indices
     into ``plan``) and the channels' block sums; ``tasks``: a fusion.cluster task map
     the subsets' noise identification and fits are spread over, ``slots`` of its
-    workers (default all; in order: the same rows for any); ``then``: work to queue
-    behind the fits, when ``tasks`` is a local pool the fits are shared with (its
-    ``shared``)."""
+    workers (default all; in order: the same rows for any); ``shared``: instead shared
+    by a local pool and this process as each comes free (the task map's ``shared``);
+    ``then()``: work to queue behind the fits (called once they are queued)."""
     jobs = [(plan[j][0], plan[j][1], s) for j, s in zip(order, subsets) if s.count]
     sums = stack_block_sums(sums)   # one array per τ: stacked once, pickled as one buffer
-    if then is not None and hasattr(tasks, "shared"):
+    if shared and hasattr(tasks, "shared"):
         rows = _shared_rows(jobs, sums, has_reference, tasks, then)
     else:
         if then is not None:
@@ -1149,7 +1149,8 @@ def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str =
     ``before_fits(report)``: called with the report before its improvement tables are
     filled in (they are None until then), e.g. to start drawing the plots that need
     none; it returns how many of ``tasks``' workers it keeps busy (the fits take the
-    rest), and work to queue behind the first fits (or None; :func:`_improvement`)."""
+    rest), and work to queue behind the first axis's fits, which a local pool then
+    shares with this process (or None: the fits on the free workers; :func:`_improvement`)."""
     results = []
     for axis, (_idx, b) in builders.items():
         r = assemble_parts(b, parts[axis], method=method, tasks=tasks, fits=before_fits is None)
@@ -1159,7 +1160,8 @@ def assemble_report(builders: dict, parts: dict, log_path: str, *, method: str =
     if before_fits is not None:
         busy, then = before_fits(report)
         slots = None if tasks is None else max(1, tasks.workers - int(busy or 0))
+        shared = then is not None
         for axis, (_idx, b) in builders.items():
-            report["improvement"][axis] = part_improvement(b, parts[axis], tasks, slots, then)
+            report["improvement"][axis] = part_improvement(b, parts[axis], tasks, slots, then, shared)
             then = None
     return report

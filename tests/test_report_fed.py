@@ -165,6 +165,25 @@ def test_a_bad_sample_read_by_the_reader_ends_the_report_with_its_line(monkeypat
             _in_thread(lambda: parallel_report(source, dict(SETTINGS, seed=0), tasks, log_path="x.mcap"))
 
 
+def test_a_local_pool_fed_and_sharing_the_fits_of_two_axes_gives_the_bits_of_one_process(monkeypatch, tmp_path):
+    """The reader feeds the pool, the time-series figure starts on the pool, both axes'
+    fits are shared with it and the Allan figure waits behind the first axis's: the
+    report is the one-process report's, bit for bit."""
+    from fusion.cluster import task_map
+
+    whole = build_report(iter(_blocks()), progress=False, **SETTINGS)
+    source = _source_of(_blocks(), monkeypatch, tmp_path)
+    drawn: dict = {}
+    with task_map(2) as tasks:
+        got = _in_thread(lambda: parallel_report(source, dict(SETTINGS, seed=0), tasks, log_path="x.mcap",
+                                                 drawn=drawn))
+        assert sorted(drawn) == ["allan_png", "timeseries_png"]
+        assert all(f.result()[:8] == b"\x89PNG\r\n\x1a\n" for f in drawn.values())
+    for s in got["series"]:   # the plot traces are compared too, not only the numbers
+        assert "_plot" in s
+    _same(got, whole)
+
+
 def _boom_after_three(group, feed, _count=[0]):
     _count[0] += 1
     if _count[0] > 3:
