@@ -405,18 +405,48 @@ FIT_GROUPS = 32
 _SUMS_BY_FILE: dict = {}
 
 
+#: Longest a pool process waits for the block sums' file this process is writing.
+SUMS_WAIT_S = 120.0
+
+
 def _stacked_sums(sums):
-    """``sums``, or the block sums in the file it names (read once per process)."""
+    """``sums``, or the block sums in the file it names (read once per process; the file
+    is written beside the fits that need it, so this waits until it is there)."""
     if not isinstance(sums, str):
         return sums
     if sums not in _SUMS_BY_FILE:
+        import os
         import pickle
+        import time
 
+        deadline = time.monotonic() + SUMS_WAIT_S
+        while not os.path.exists(sums):
+            if os.path.exists(sums + ".failed") or time.monotonic() > deadline:
+                raise RuntimeError(f"{sums}: the channels' block sums were not written for the subsets' fits")
+            time.sleep(0.002)
         with open(sums, "rb") as f:
             got = pickle.load(f)
         _SUMS_BY_FILE.clear()
         _SUMS_BY_FILE[sums] = got
     return _SUMS_BY_FILE[sums]
+
+
+def _write_sums(path: str, sums: dict) -> None:
+    """The block sums into ``path``, whole or not at all (a partial file, then a rename;
+    on an error a ``.failed`` file beside it where it can, which ends the readers' wait)."""
+    import os
+    import pickle
+
+    try:
+        with open(path + ".part", "wb") as f:
+            pickle.dump(sums, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(path + ".part", path)
+    except OSError as e:
+        try:
+            with open(path + ".failed", "w") as f:
+                f.write(str(e))
+        except OSError:
+            pass   # the readers give up after SUMS_WAIT_S
 
 
 def _subset_rows(job) -> list:
@@ -442,21 +472,26 @@ def _subset_rows(job) -> list:
 
 def _shared_rows(jobs: list, sums: dict, has_reference: bool, tasks, then) -> list:
     """The rows of ``jobs`` from FIT_GROUPS groups shared by ``tasks``' local pool and
-    this process (its ``shared``); the block sums reach the pool once, in a file."""
-    import os
-    import pickle
+    this process (its ``shared``). The block sums reach the pool once, in a file written
+    on a thread while this process starts on its groups (the pool's first group comes
+    after a figure)."""
+    import shutil
     import tempfile
+    import threading
+    from pathlib import Path
 
     g = max(1, min(FIT_GROUPS, len(jobs)))
-    with tempfile.TemporaryDirectory(prefix="gyrobench-fits-") as d:
-        path = os.path.join(d, "block-sums.pickle")
-        with open(path, "wb") as f:
-            pickle.dump(sums, f, protocol=pickle.HIGHEST_PROTOCOL)
-        _SUMS_BY_FILE[path] = sums
-        try:
-            parts = tasks.shared(_subset_rows, [(jobs[i::g], path, has_reference) for i in range(g)], then=then)
-        finally:
-            _SUMS_BY_FILE.pop(path, None)
+    folder = tempfile.mkdtemp(prefix="gyrobench-fits-")
+    path = str(Path(folder) / "block-sums.pickle")
+    _SUMS_BY_FILE[path] = sums
+    writer = threading.Thread(target=_write_sums, args=(path, sums), name="report-sums", daemon=True)
+    writer.start()
+    try:
+        parts = tasks.shared(_subset_rows, [(jobs[i::g], path, has_reference) for i in range(g)], then=then)
+    finally:
+        writer.join()
+        _SUMS_BY_FILE.pop(path, None)
+        shutil.rmtree(folder, ignore_errors=True)
     rows: list = [None] * len(jobs)
     for i, part in enumerate(parts):
         rows[i::g] = part

@@ -222,3 +222,32 @@ def test_feeding_needs_a_local_pool_with_a_worker_per_task():
         assert not can_feed(tasks, 1)
     with task_map(3) as tasks:
         assert can_feed(tasks, 3) and can_feed(tasks, 2) and not can_feed(tasks, 4)
+
+
+def test_a_pool_process_waits_for_the_block_sums_file_and_stops_waiting_when_it_failed(tmp_path, monkeypatch):
+    """The file is written on a thread beside the fits: a reader waits until it is whole
+    (written under another name, then renamed), and a failed write ends the wait."""
+    import fusion.report as rp
+
+    sums = {1: np.arange(12.0).reshape(3, 4), 2: None}
+    path = str(tmp_path / "block-sums.pickle")
+    t = threading.Timer(0.3, rp._write_sums, args=(path, sums))
+    t.start()
+    got = rp._stacked_sums(path)   # not there yet: waits for it
+    t.join()
+    assert got[2] is None and got[1].tobytes() == sums[1].tobytes()
+    rp._SUMS_BY_FILE.clear()
+    bad = str(tmp_path / "missing-folder" / "block-sums.pickle")
+    rp._write_sums(bad, sums)   # its folder does not exist: nothing written, no .failed either
+    monkeypatch.setattr(rp, "SUMS_WAIT_S", 0.2)
+    with pytest.raises(RuntimeError, match="block sums were not written"):
+        rp._stacked_sums(bad)   # gives up after its wait
+    fail = str(tmp_path / "again.pickle")
+    open(fail + ".failed", "w").write("disk full")
+    monkeypatch.setattr(rp, "SUMS_WAIT_S", 60.0)
+    import time
+
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="block sums were not written"):
+        rp._stacked_sums(fail)
+    assert time.monotonic() - t0 < 5.0   # the failure marker ends the wait at once
