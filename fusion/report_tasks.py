@@ -37,6 +37,8 @@ COLUMN_COST = 0.02
 READ_COST = 1.0
 #: Pieces a fed task receives ahead of its updates, so that the reader does not wait.
 FEED_DEPTH = 3
+#: Longest the reader waits for its fed tasks to connect (a worker kept busy elsewhere).
+FEED_START_S = 120.0
 #: The settings a fed task needs (fusion.report.fed_shares): the builders', none of the log's.
 FED_KEYS = ("array", "channels", "rate", "total_rows", "has_reference", "settle_ns", "fused_method", "fused_axes",
             "draws", "seed")
@@ -241,6 +243,7 @@ def _fed_report(source: LogSource, settings: dict, plan: list, tasks, progress) 
     import shutil
     import socket
     import tempfile
+    import time
     from pathlib import Path
 
     folder = tempfile.mkdtemp(prefix="gyrobench-report-")
@@ -253,6 +256,7 @@ def _fed_report(source: LogSource, settings: dict, plan: list, tasks, progress) 
         server.listen(len(plan))
         futures = [tasks.submit(_fed_task, (path, meta, parts)) for parts in plan[1:]]
         server.settimeout(0.2)
+        deadline = time.monotonic() + FEED_START_S
         while len(conns) < len(futures):
             try:
                 conns.append(server.accept()[0])
@@ -261,6 +265,9 @@ def _fed_report(source: LogSource, settings: dict, plan: list, tasks, progress) 
                     if f.done():
                         f.result()   # its error
                         raise RuntimeError("a report task ended before it was fed")
+                if time.monotonic() > deadline:   # its worker never came free: no hang
+                    raise RuntimeError(f"{len(futures) - len(conns)} report task(s) did not start within "
+                                       f"{FEED_START_S:g} s")
         for c in conns:
             c.settimeout(None)
 

@@ -113,7 +113,7 @@ def test_shared_jobs_run_on_both_sides_in_order_and_then_queues_behind_them():
 def _slow_where(job):
     import time
 
-    time.sleep(0.02)
+    time.sleep(0.05)
     return _where(job)
 
 
@@ -251,3 +251,23 @@ def test_a_pool_process_waits_for_the_block_sums_file_and_stops_waiting_when_it_
     with pytest.raises(RuntimeError, match="block sums were not written"):
         rp._stacked_sums(fail)
     assert time.monotonic() - t0 < 5.0   # the failure marker ends the wait at once
+
+
+def _sleep(seconds):
+    import time
+
+    time.sleep(seconds)
+    return seconds
+
+
+def test_a_fed_task_that_cannot_start_ends_the_report_with_one_error_not_a_hang(monkeypatch, tmp_path):
+    import fusion.report_tasks as rt
+    from fusion.cluster import task_map
+
+    source = _source_of(_blocks(), monkeypatch, tmp_path)
+    monkeypatch.setattr(rt, "FEED_START_S", 0.5)
+    with task_map(2) as tasks:
+        busy = tasks.submit(_sleep, 2.0)   # the pool's one worker is taken
+        with pytest.raises(RuntimeError, match=r"1 report task\(s\) did not start within 0.5 s"):
+            _in_thread(lambda: parallel_report(source, dict(SETTINGS, seed=0), tasks, log_path="x.mcap"))
+        assert busy.result() == 2.0
