@@ -449,25 +449,56 @@ def _write_sums(path: str, sums: dict) -> None:
             pass   # the readers give up after SUMS_WAIT_S
 
 
-def _subset_rows(job) -> list:
+def _subset_rows(job, alphas=None) -> list:
     """(k, MSE, ARW) of subsets: job = ([(k, channel indices, accumulator)], the channels'
-    block sums stacked by :func:`stack_block_sums` or the file holding them, has_reference)."""
+    block sums stacked by :func:`stack_block_sums` or the file holding them, has_reference);
+    ``alphas``: their noise exponents already identified (:func:`_alphas_tau_by_tau`; None
+    for one that could not be), instead of from the stacked sums."""
     from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
     subsets, sums, has_reference = job
-    sums = _stacked_sums(sums)
+    if alphas is None:
+        sums = _stacked_sums(sums)
     rows = []
-    for k, idx, s in subsets:
+    for i, (k, idx, s) in enumerate(subsets):
         mse = s.sq_sum / s.count
         if not has_reference:
             mse -= (s.total / s.count) ** 2
         try:
-            arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(alphas=_subset_alphas(idx, s, sums)),
-                                                        terms="QNBK").N)
+            a = _subset_alphas(idx, s, sums) if alphas is None else alphas[i]
+            if a is None:
+                raise BadInput("no noise exponents")
+            arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(alphas=a), terms="QNBK").N)
         except BadInput:
             arw = math.nan
         rows.append((k, mse, arw))
     return rows
+
+
+def _alphas_tau_by_tau(subsets: list, sums: dict) -> list:
+    """Each subset's noise exponents per τ, as :func:`_subset_alphas` gives them from
+    :func:`stack_block_sums` (the same array for each τ, so the same bits), but with one
+    τ's channels stacked at a time: the stack of every τ at once grows with the record
+    (docs/allan.md, cost model). None for a subset whose identification failed."""
+    from fusion.allan import carry_alphas, identify_noise, mean_rows
+
+    taus = [[int(m) for m in s.allan.taus_m()] for _k, _idx, s in subsets]
+    ident: list = [dict() for _ in subsets]
+    failed = [False] * len(subsets)
+    first = sums[0] if sums else {}
+    for m in sorted({m for t in taus for m in t}):
+        stacked = None
+        if first.get(m) is not None:
+            stacked = np.stack([sums[c][m] for c in range(len(sums))])
+        for i, (_k, idx, _s) in enumerate(subsets):
+            if m not in taus[i] or failed[i]:
+                continue
+            try:
+                ident[i][m] = None if stacked is None else identify_noise(mean_rows(stacked, idx))
+            except BadInput:
+                failed[i] = True
+        del stacked
+    return [None if failed[i] else carry_alphas([ident[i][m] for m in taus[i]]) for i in range(len(subsets))]
 
 
 def _shared_rows(jobs: list, sums: dict, has_reference: bool, tasks, then) -> list:
@@ -507,17 +538,21 @@ def _improvement(plan, subsets, order, sums, has_reference, tasks=None, slots: i
     by a local pool and this process as each comes free (the task map's ``shared``);
     ``then()``: work to queue behind the fits (called once they are queued)."""
     jobs = [(plan[j][0], plan[j][1], s) for j, s in zip(order, subsets) if s.count]
-    sums = stack_block_sums(sums)   # one array per τ: stacked once, pickled as one buffer
+    w = 1 if tasks is None else max(1, tasks.workers if slots is None else slots)
     if shared and hasattr(tasks, "shared"):
-        rows = _shared_rows(jobs, sums, has_reference, tasks, then)
+        rows = _shared_rows(jobs, stack_block_sums(sums), has_reference, tasks, then)
+    elif w == 1:   # here: one τ's block sums stacked at a time
+        if then is not None:
+            then()
+        rows = _subset_rows((jobs, None, has_reference), alphas=_alphas_tau_by_tau(jobs, sums))
     else:
         if then is not None:
             then()
-        w = 1 if tasks is None else max(1, tasks.workers if slots is None else slots)
+        sums = stack_block_sums(sums)   # one array per τ: stacked once, pickled as one buffer
         # dealt out in turn (the cost grows with k), put back in order
         groups = [(jobs[g::w], sums, has_reference) for g in range(w)]
         rows = [None] * len(jobs)
-        for g, part in enumerate(map(_subset_rows, groups) if w == 1 else tasks.map(_subset_rows, groups)):
+        for g, part in enumerate(tasks.map(_subset_rows, groups)):
             rows[g::w] = part
     ks_a, mse_a, arw_a = (np.array([r[i] for r in rows]) for i in range(3))
     table = []
