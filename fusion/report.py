@@ -376,25 +376,16 @@ def stack_block_sums(sums: dict) -> dict:
     {column: {m: block sums | None}}: one array per τ, stacked once for every subset
     (a subset's rows ``[idx]`` are the same values in the same layout as stacking its
     channels' sums, so their mean has the same bits)."""
-    if not sums:
-        return {}
-    cols = range(len(sums))   # row i is column i
-    return {m: (None if sums[0][m] is None else np.stack([sums[c][m] for c in cols])) for m in sums[0]}
+    return {m: _stack_at(sums, m) for m in (sums[0] if sums else ())}
 
 
-def _subset_alphas(idx: np.ndarray, s: _Series, stacked: dict) -> np.ndarray:
-    """Noise exponents per τ of a subset average, identified from the mean of its
-    channels' block sums (``stacked``: :func:`stack_block_sums`)."""
-    from fusion.allan import carry_alphas, identify_noise, mean_rows
-
-    ident = []
-    for m in s.allan.taus_m():
-        m = int(m)
-        if stacked.get(m) is None:
-            ident.append(None)
-            continue
-        ident.append(identify_noise(mean_rows(stacked[m], idx)))
-    return carry_alphas(ident)
+def _stack_at(sums: dict, m: int):
+    """The channels' block sums at τ = m stacked (row i is column i; None where they
+    are too few or there are no channels): one value of :func:`stack_block_sums`."""
+    first = sums[0] if sums else {}
+    if first.get(m) is None:
+        return None
+    return np.stack([sums[c][m] for c in range(len(sums))])
 
 
 #: Groups the subsets' fits are cut into when a local pool and this process share
@@ -449,23 +440,23 @@ def _write_sums(path: str, sums: dict) -> None:
             pass   # the readers give up after SUMS_WAIT_S
 
 
-def _subset_rows(job, alphas=None) -> list:
+def _subset_rows(job, stacked_at=None) -> list:
     """(k, MSE, ARW) of subsets: job = ([(k, channel indices, accumulator)], the channels'
     block sums stacked by :func:`stack_block_sums` or the file holding them, has_reference);
-    ``alphas``: their noise exponents already identified (:func:`_alphas_tau_by_tau`; None
-    for one that could not be), instead of from the stacked sums."""
+    ``stacked_at(m)``: instead, each τ's stack made when it is needed (the job's sums unused)."""
     from fusion.noise import fit_coefficients, to_deg_per_sqrt_hour
 
     subsets, sums, has_reference = job
-    if alphas is None:
-        sums = _stacked_sums(sums)
+    if stacked_at is None:
+        stacked_at = _stacked_sums(sums).get
+    alphas = _alphas_tau_by_tau(subsets, stacked_at)
     rows = []
     for i, (k, idx, s) in enumerate(subsets):
         mse = s.sq_sum / s.count
         if not has_reference:
             mse -= (s.total / s.count) ** 2
         try:
-            a = _subset_alphas(idx, s, sums) if alphas is None else alphas[i]
+            a = alphas[i]
             if a is None:
                 raise BadInput("no noise exponents")
             arw = to_deg_per_sqrt_hour(fit_coefficients(s.allan.result(alphas=a), terms="QNBK").N)
@@ -475,21 +466,19 @@ def _subset_rows(job, alphas=None) -> list:
     return rows
 
 
-def _alphas_tau_by_tau(subsets: list, sums: dict) -> list:
-    """Each subset's noise exponents per τ, as :func:`_subset_alphas` gives them from
-    :func:`stack_block_sums` (the same array for each τ, so the same bits), but with one
-    τ's channels stacked at a time: the stack of every τ at once grows with the record
-    (docs/allan.md, cost model). None for a subset whose identification failed."""
+def _alphas_tau_by_tau(subsets: list, stacked_at) -> list:
+    """Each subset average's noise exponents per τ, identified from the mean of its
+    channels' block sums (``stacked_at(m)``: their stack at τ = m, :func:`_stack_at`, or
+    None), one τ for every subset before the next, so that a stack made on demand is
+    held one τ at a time: all of them at once grow with the record (docs/allan.md, cost
+    model). None for a subset whose identification failed."""
     from fusion.allan import carry_alphas, identify_noise, mean_rows
 
     taus = [[int(m) for m in s.allan.taus_m()] for _k, _idx, s in subsets]
     ident: list = [dict() for _ in subsets]
     failed = [False] * len(subsets)
-    first = sums[0] if sums else {}
     for m in sorted({m for t in taus for m in t}):
-        stacked = None
-        if first.get(m) is not None:
-            stacked = np.stack([sums[c][m] for c in range(len(sums))])
+        stacked = stacked_at(m)
         for i, (_k, idx, _s) in enumerate(subsets):
             if m not in taus[i] or failed[i]:
                 continue
@@ -544,7 +533,7 @@ def _improvement(plan, subsets, order, sums, has_reference, tasks=None, slots: i
     elif w == 1:   # here: one τ's block sums stacked at a time
         if then is not None:
             then()
-        rows = _subset_rows((jobs, None, has_reference), alphas=_alphas_tau_by_tau(jobs, sums))
+        rows = _subset_rows((jobs, None, has_reference), stacked_at=lambda m: _stack_at(sums, m))
     else:
         if then is not None:
             then()
